@@ -87,8 +87,8 @@ class ExpertsPolicy(BasePolicy):
         self.critics = ExpertCritics(
             num_experts, self.context_dim, critic_hidden_sizes, critic_activation, context_low=low, context_high=high
         ).to(dtype)
-        self.expert_optimizer = th.optim.Adam(self.experts.parameters(), lr=lr_schedule(1))
-        self.critic_optimizer = th.optim.Adam(self.critics.parameters(), lr=critic_learning_rate)
+        self.expert_optimizer = th.optim.Adam(self.experts.parameters(), lr=lr_schedule(1), fused=True)
+        self.critic_optimizer = th.optim.Adam(self.critics.parameters(), lr=critic_learning_rate, fused=True)
 
     @property
     def dtype(self) -> th.dtype:

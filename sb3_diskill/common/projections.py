@@ -39,6 +39,7 @@ __all__ = [
     "TrustRegionProjection",
     "euclidean_mean_distance",
     "frob_cov_distance",
+    "kl_eta_from_spectrum",
     "project_cov_frob",
     "project_cov_kl",
     "project_cov_w2",
@@ -50,10 +51,8 @@ __all__ = [
 
 PROJECTION_TYPES = ("kl", "w2", "frob")
 
-#: KL covariance projection root solver: bisection steps on log(eta) over the bracket, then safeguarded Newton steps
-KL_BISECTION_STEPS = 16
-KL_NEWTON_STEPS = 6
-KL_LOG_ETA_BRACKET = (-50.0, 50.0)
+#: KL covariance projection root solver: most safeguarded Newton steps (3-5 are typical)
+KL_MAX_ROOT_STEPS = 100
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -318,41 +317,65 @@ def _kl_cov_eigen_terms(lam: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, n
     denom = 1.0 + eta * lam  # (..., d)
     u = (lam - 1.0) / denom  # s - 1
     log_s = np.log(lam) + np.log1p(eta) - np.log1p(eta * lam)
-    terms = np.where(np.abs(u) < 0.5, u - np.log1p(u), u - log_s)
+    with np.errstate(divide="ignore", invalid="ignore"):  # np.where evaluates both branches
+        terms = np.where(np.abs(u) < 0.5, u - np.log1p(u), u - log_s)
     value = 0.5 * terms.sum(-1)
     deriv = -0.5 * (np.square(lam - 1.0) / ((1.0 + eta) * np.square(denom))).sum(-1)
     return value, deriv
 
 
-def _solve_kl_eta(m: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Root ``eta* >= 0`` of ``f(eta) = eps`` (see :func:`_kl_cov_eigen_terms`), batched, in float64, no grad.
+def kl_eta_from_spectrum(lam: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Root ``eta* >= 0`` of ``f(eta) = eps`` (see :func:`_kl_cov_eigen_terms`) from the whitened spectrum, in numpy.
 
-    ``KL_BISECTION_STEPS`` bisection steps on ``log(eta)`` over ``KL_LOG_ETA_BRACKET`` (final bracket width
-    ``100 / 2^16`` ~ 1.5e-3 in log eta), then ``KL_NEWTON_STEPS`` Newton steps on ``eta`` with the analytic
-    derivative, clamped to the final bracket (quadratic convergence from there: float64 precision within the six
-    steps). A fixed number of steps, all batch elements at once.
+    Rows with ``f(0) <= eps`` (inside the bound) get ``eta* = 0``. The others start from the closed form
+    ``eta_0 = sqrt(f(0) / eps) - 1``, exact to second order in ``lam - 1`` (as the mean projection), and take
+    safeguarded Newton steps on ``log eta`` with the analytic derivative: a step that leaves the bracket of known
+    signs is replaced by a bisection, or by a step of 2 in ``log eta`` while one end of the bracket is unknown. All
+    rows at once; it stops when every row's step is below ``1e-13`` in ``log eta`` (typically 3-6 steps near the
+    trust region), at most ``KL_MAX_ROOT_STEPS``.
+
+    :param lam: eigenvalues of ``Sigma_old^-1/2 Sigma Sigma_old^-1/2`` (..., d), float64, > 0
+    :param eps: covariance bound
+    :return: eta* (...) and f'(eta*) (...) (f'(0) for the rows inside the bound)
+    """
+    f0, _ = _kl_cov_eigen_terms(lam, np.zeros(lam.shape[:-1]))
+    active = f0 > eps
+    # Newton on t = log(eta): f decays like a power of eta for large eta, where steps in eta crawl
+    t = np.where(active, np.log(np.sqrt(np.maximum(f0, eps) / eps) - 1.0 + 1e-300), 0.0)
+    lo = np.full_like(t, -np.inf)
+    hi = np.full_like(t, np.inf)
+    for _ in range(KL_MAX_ROOT_STEPS):
+        value, deriv = _kl_cov_eigen_terms(lam, np.exp(t))
+        over = value > eps  # bound still violated: the root lies above eta
+        lo = np.where(over, t, lo)
+        hi = np.where(over, hi, t)
+        slope = np.exp(t) * deriv  # df/dt < 0
+        with np.errstate(over="ignore", divide="ignore"):  # a vanishing slope: the safeguard takes over
+            newton = t - (value - eps) / np.where(slope < 0, slope, -1.0)
+        fallback = np.where(np.isinf(hi), t + 2.0, np.where(np.isinf(lo), t - 2.0, 0.5 * (lo + hi)))
+        new_t = np.where((newton >= lo) & (newton <= hi), newton, fallback)
+        converged = np.abs(new_t - t) <= 1e-13
+        t = new_t
+        if converged[active].all():
+            break
+    eta = np.where(active, np.exp(t), 0.0)
+    _, deriv = _kl_cov_eigen_terms(lam, eta)
+    return eta, deriv
+
+
+def _solve_kl_eta(m: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Root ``eta* >= 0`` of ``f(eta) = eps`` for ``m = L_old^-1 L``, batched, in float64, no grad.
+
+    The spectrum is the squared singular values of ``m`` (accurate also for a badly conditioned ``m``); the root is
+    :func:`kl_eta_from_spectrum`.
 
     :param m: ``L_old^-1 L`` (..., d, d)
     :param eps: covariance bound
     :return: eta* (...) and f'(eta*) (...), float64 tensors on ``m``'s device
     """
     lam = torch.linalg.svdvals(m.detach().double()).square().cpu().numpy()  # (..., d)
-    batch = lam.shape[:-1]
-    lo = np.full(batch, KL_LOG_ETA_BRACKET[0])
-    hi = np.full(batch, KL_LOG_ETA_BRACKET[1])
-    for _ in range(KL_BISECTION_STEPS):
-        mid = 0.5 * (lo + hi)
-        value, _ = _kl_cov_eigen_terms(lam, np.exp(mid))
-        too_far = value > eps  # bound still violated: need a larger eta
-        lo = np.where(too_far, mid, lo)
-        hi = np.where(too_far, hi, mid)
-    eta_lo, eta_hi = np.exp(lo), np.exp(hi)
-    eta = eta_hi  # feasible end of the bracket
-    for _ in range(KL_NEWTON_STEPS):
-        value, deriv = _kl_cov_eigen_terms(lam, eta)
-        step = np.where(deriv < 0, (value - eps) / np.where(deriv < 0, deriv, 1.0), 0.0)
-        eta = np.minimum(np.maximum(eta - step, eta_lo), eta_hi)
-    _, deriv = _kl_cov_eigen_terms(lam, eta)
+    lam = np.maximum(lam, np.finfo(np.float64).tiny)
+    eta, deriv = kl_eta_from_spectrum(lam, eps)
     return (
         torch.as_tensor(eta, dtype=torch.float64, device=m.device),
         torch.as_tensor(deriv, dtype=torch.float64, device=m.device),
@@ -404,8 +427,7 @@ def project_cov_kl(chol: torch.Tensor, chol_old: torch.Tensor, eps_sigma: float)
     ``kl_cov_part(Sigma~(eta) || Sigma_old) = eps_sigma``; elsewhere returns ``chol`` unchanged.
 
     The 1-D root is found per batch element (all experts at once, no Python loop over experts) on the spectrum of
-    ``L_old^-1 L`` in float64: ``KL_BISECTION_STEPS`` bisection steps on ``log eta`` in [-50, 50], then
-    ``KL_NEWTON_STEPS`` clamped Newton steps. The
+    ``L_old^-1 L`` in float64 by safeguarded Newton steps (:func:`kl_eta_from_spectrum`). The
     gradient through ``eta`` uses the implicit function theorem, ``d eta / d theta = -(dF/d theta) / (dF/d eta)``
     with ``F(eta, theta) = kl_cov_part(Sigma~(eta)) - eps_sigma`` (as for the KL layer of Otto et al., 2021):
     ``eta`` enters the graph as

@@ -6,8 +6,9 @@ import torch as th
 
 from sb3_diskill.common import gaussian
 from sb3_diskill.common.critics import ExpertCritics
+from sb3_diskill.common.expert_objective import ExpertObjective
 from sb3_diskill.common.experts import GaussianExperts
-from sb3_diskill.common.projections import TrustRegionProjection, trust_region_loss
+from sb3_diskill.common.projections import TrustRegionProjection
 
 
 def normalize_per_expert(values: th.Tensor, eps: float = 1e-8) -> th.Tensor:
@@ -33,7 +34,8 @@ def expert_update(
     region before the loss, plus the regression term kappa * KL(raw || stop_grad(projected)) that
     keeps the unprojected network near the region. The ratio uses the projected density; no
     ratio clipping. After the epochs the Cholesky parameter is overwritten with the projected one.
-    The per-expert losses are summed: experts share no weights, so each gets its own gradient.
+    The per-expert losses are summed: experts share no weights, so each gets its own gradient. The loss is
+    :class:`~sb3_diskill.common.expert_objective.ExpertObjective` (pi_old factorised once per update).
 
     :param experts: the K experts (updated in place)
     :param optimizer: Adam over the experts' parameters
@@ -47,18 +49,12 @@ def expert_update(
     :return: statistics for the logger
     """
     with th.no_grad():
-        mean_old, chol_old = experts(contexts)  # (K, n, dtheta), (K, dtheta, dtheta)
-        log_prob_old = gaussian.log_prob(params, mean_old, chol_old[:, None])  # (K, n)
-    num_experts = contexts.shape[0]
+        inputs = experts.normalizer(contexts)  # (K, n, dc), fixed during the update
+        mean_old, chol_old = experts.mean_net(inputs), experts.cholesky()  # (K, n, dtheta), (K, dtheta, dtheta)
+    objective = ExpertObjective(projection, mean_old, chol_old, params, advantages, alpha, trust_region_coeff)
+    loss, parts = th.zeros(()), {}
     for _ in range(epochs):
-        mean, chol = experts(contexts)
-        mean_proj, chol_proj = projection(mean, chol, mean_old, chol_old)
-        log_prob = gaussian.log_prob(params, mean_proj, chol_proj[:, None])  # (K, n)
-        ratio = th.exp(log_prob - log_prob_old)  # (K, n)
-        surrogate = (ratio * advantages).mean(dim=1)  # (K,)
-        entropy = gaussian.entropy(chol_proj)  # (K,)
-        tr_loss = trust_region_loss(mean, chol, mean_proj, chol_proj)  # mean over experts and contexts
-        loss = -surrogate.sum() - alpha * entropy.sum() + trust_region_coeff * num_experts * tr_loss
+        loss, parts = objective(experts.mean_net(inputs), experts.cholesky())
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -69,8 +65,8 @@ def expert_update(
         experts.cholesky.set_cholesky(chol_proj)
         stats = {
             "expert_loss": loss.item(),
-            "surrogate": surrogate.mean().item(),
-            "trust_region_loss": tr_loss.item(),
+            "surrogate": parts["surrogate"].mean().item() if parts else 0.0,
+            "trust_region_loss": parts["trust_region_loss"].item() if parts else 0.0,
             "kl_mean_raw": gaussian.kl_mean_part(mean, mean_old, chol_old[:, None]).mean().item(),
             "kl_cov_raw": gaussian.kl_cov_part(chol, chol_old).mean().item(),
             "kl_mean_projected": gaussian.kl_mean_part(mean_proj, mean_old, chol_old[:, None]).mean().item(),

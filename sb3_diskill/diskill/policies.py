@@ -98,7 +98,7 @@ class MPPolicy(ExpertsPolicy):
         # (N_ref, dc) environment contexts that normalise pi(c|o) at inference; set by the algorithm
         # and saved with the policy (a buffer, so its shape is fixed for load_state_dict).
         self.register_buffer("reference_contexts", th.zeros(num_reference_contexts, self.context_dim, dtype=dtype))
-        self.context_optimizer = th.optim.Adam(self.context_dist.parameters(), lr=context_learning_rate)
+        self.context_optimizer = th.optim.Adam(self.context_dist.parameters(), lr=context_learning_rate, fused=True)
 
     def set_reference_contexts(self, contexts: np.ndarray | th.Tensor) -> None:
         """Set the reference batch of environment contexts that normalises pi(c|o) at inference.
