@@ -27,12 +27,15 @@ DEFAULT_IDS = ("diskill/Reacher5L-v0", "diskill/TableTennisHard-v0")
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=3, help="timed iterations (after one warm-up)")
-    parser.add_argument("--threads-torch", type=int, default=1)
+    parser.add_argument(
+        "--threads-torch", type=int, default=None, help="torch threads (default: torch's own, all cores)"
+    )
     parser.add_argument("--ids", nargs="*", default=list(DEFAULT_IDS))
     args = parser.parse_args()
-    th.set_num_threads(args.threads_torch)
+    if args.threads_torch is not None:
+        th.set_num_threads(args.threads_torch)
     table = load_hyperparams("diskill")
-    print(f"seconds per iteration (mean of {args.iterations}, after one warm-up); torch threads {args.threads_torch}")
+    print(f"seconds per iteration (mean of {args.iterations}, after one warm-up); torch threads {th.get_num_threads()} (expert and critic updates: 1)")
     print("| task | K x n | " + " | ".join(PHASES) + " | iteration | updates share | whole run (h) |")
     print("|---" * (len(PHASES) + 5) + "|")
     for env_id in args.ids:

@@ -146,7 +146,10 @@ class BatchedMLP(nn.Module):
             )
         h = x  # (K, n, in) or (n, in): matmul broadcasts a shared (n, in) batch over the K members
         for layer, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = th.matmul(h, weight) + bias  # (K, n, out_l)
+            if h.ndim == 3:
+                h = th.baddbmm(bias, h, weight)  # (K, n, out_l): the bias add inside the product, one pass less
+            else:
+                h = th.matmul(h, weight) + bias  # (K, n, out_l)
             if layer < self.num_layers - 1:
                 h = self.activation(h)
         return h  # (K, n, out_dim)

@@ -353,7 +353,8 @@ def kl_eta_from_spectrum(lam: np.ndarray, eps: float) -> tuple[np.ndarray, np.nd
         with np.errstate(over="ignore", divide="ignore"):  # a vanishing slope: the safeguard takes over
             newton = t - (value - eps) / np.where(slope < 0, slope, -1.0)
         fallback = np.where(np.isinf(hi), t + 2.0, np.where(np.isinf(lo), t - 2.0, 0.5 * (lo + hi)))
-        new_t = np.where((newton >= lo) & (newton <= hi), newton, fallback)
+        step_ok = np.isfinite(newton) & (newton >= lo) & (newton <= hi)
+        new_t = np.where(active, np.where(step_ok, newton, fallback), 0.0)  # inactive rows stay at eta = 1, unused
         converged = np.abs(new_t - t) <= 1e-13
         t = new_t
         if converged[active].all():

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch as th
 
 from sb3_diskill.common import gaussian
@@ -9,6 +12,27 @@ from sb3_diskill.common.critics import ExpertCritics
 from sb3_diskill.common.expert_objective import ExpertObjective
 from sb3_diskill.common.experts import GaussianExperts
 from sb3_diskill.common.projections import TrustRegionProjection
+
+
+@contextmanager
+def torch_threads(num_threads: int) -> Iterator[None]:
+    """Run a block with ``num_threads`` torch intra-op threads, then restore the previous number.
+
+    The expert and critic updates work on tensors of a few hundred rows, where a second thread costs more than it
+    gives (reacher, 100 epochs: expert update 0.39 s on one thread, 0.48 s on two); the context update, on the
+    whole env batch, gains from every thread.
+
+    :param num_threads: threads inside the block
+    """
+    previous = th.get_num_threads()
+    if previous == num_threads:
+        yield
+        return
+    th.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        th.set_num_threads(previous)
 
 
 def normalize_per_expert(values: th.Tensor, eps: float = 1e-8) -> th.Tensor:
@@ -34,6 +58,7 @@ def expert_update(
     region before the loss, plus the regression term kappa * KL(raw || stop_grad(projected)) that
     keeps the unprojected network near the region. The ratio uses the projected density; no
     ratio clipping. After the epochs the Cholesky parameter is overwritten with the projected one.
+    The epochs run on one torch thread (:func:`torch_threads`).
     The per-expert losses are summed: experts share no weights, so each gets its own gradient. The loss is
     :class:`~sb3_diskill.common.expert_objective.ExpertObjective` (pi_old factorised once per update).
 
@@ -53,11 +78,12 @@ def expert_update(
         mean_old, chol_old = experts.mean_net(inputs), experts.cholesky()  # (K, n, dtheta), (K, dtheta, dtheta)
     objective = ExpertObjective(projection, mean_old, chol_old, params, advantages, alpha, trust_region_coeff)
     loss, parts = th.zeros(()), {}
-    for _ in range(epochs):
-        loss, parts = objective(experts.mean_net(inputs), experts.cholesky())
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    with torch_threads(1):
+        for _ in range(epochs):
+            loss, parts = objective(experts.mean_net(inputs), experts.cholesky())
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
 
     with th.no_grad():
         mean, chol = experts(contexts)
@@ -79,7 +105,7 @@ def expert_update(
 def critic_update(
     critics: ExpertCritics, optimizer: th.optim.Optimizer, contexts: th.Tensor, returns: th.Tensor, epochs: int
 ) -> dict[str, float]:
-    """Regress each expert's V_o(c) onto the raw returns of its samples (MSE, full batch).
+    """Regress each expert's V_o(c) onto the raw returns of its samples (MSE, full batch), on one torch thread.
 
     :param critics: the K critics (updated in place)
     :param optimizer: Adam over the critics' parameters
@@ -88,11 +114,13 @@ def critic_update(
     :param epochs: full-batch Adam steps
     :return: statistics for the logger
     """
-    for _ in range(epochs):
-        loss = critics.loss(contexts, returns)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    loss = th.zeros(())
+    with torch_threads(1):
+        for _ in range(epochs):
+            loss = critics.loss(contexts, returns)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
     return {"critic_loss": loss.item()}
 
 
