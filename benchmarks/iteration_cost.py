@@ -35,7 +35,8 @@ def main() -> None:
     if args.threads_torch is not None:
         th.set_num_threads(args.threads_torch)
     table = load_hyperparams("diskill")
-    print(f"seconds per iteration (mean of {args.iterations}, after one warm-up); torch threads {th.get_num_threads()} (expert and critic updates: 1)")
+    threads = f"torch threads {th.get_num_threads()} (expert and critic updates: 1)"
+    print(f"seconds per iteration (mean of {args.iterations}, after one warm-up); {threads}")
     print("| task | K x n | " + " | ".join(PHASES) + " | iteration | updates share | whole run (h) |")
     print("|---" * (len(PHASES) + 5) + "|")
     for env_id in args.ids:

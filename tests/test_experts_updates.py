@@ -76,3 +76,18 @@ def test_critic_update_fits_returns():
     before = critics.loss(contexts, returns).item()
     stats = critic_update(critics, optimizer, contexts, returns, epochs=300)
     assert stats["critic_loss"] < 0.05 * before
+
+
+def test_torch_threads_restores_the_thread_count():
+    from sb3_diskill.common.updates import torch_threads
+
+    before = th.get_num_threads()
+    with torch_threads(1):
+        assert th.get_num_threads() == 1
+    assert th.get_num_threads() == before
+    try:
+        with torch_threads(1):
+            raise RuntimeError("inside")
+    except RuntimeError:
+        pass
+    assert th.get_num_threads() == before
