@@ -311,12 +311,16 @@ class DiSkilL(BlackBoxAlgorithm):
             log_resp = self._own_log_responsibilities(contexts, params, log_gating_old[:, idx.reshape(-1)])
             expert_entropy = gaussian.entropy(policy.experts.cholesky())  # (K,)
             reward = returns - float(self.return_rms.mean) + self.alpha * (log_resp + expert_entropy[:, None])  # (K, n)
-            log_p_old = log_ctx_old.gather(1, idx)  # (K, n)
-            gating_term = log_gating_old if self.curriculum else th.zeros_like(log_gating_old)  # (K, N)
+            # the loop runs in the energy networks' dtype (float32 by default: half the memory traffic on (K, N))
+            ctx_dtype = next(policy.context_dist.parameters()).dtype
+            inputs = env_contexts.to(ctx_dtype)  # (N, dc)
+            reward = reward.to(ctx_dtype)
+            log_p_old = log_ctx_old.gather(1, idx).to(ctx_dtype)  # (K, n)
+            gating_term = (log_gating_old if self.curriculum else th.zeros_like(log_gating_old)).to(ctx_dtype)
         parameters = list(policy.context_dist.parameters())
         clip = self.context_clip_range
         for _ in range(self.context_epochs):
-            log_ctx = policy.batch_log_context_probs(env_contexts)  # (K, N)
+            log_ctx = policy.context_dist.log_probs(inputs)  # (K, N) normalised over the env batch, Eq. 6
             ratio = th.exp(log_ctx.gather(1, idx) - log_p_old)  # (K, n)
             surrogate = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward).mean(dim=1)  # (K,)
             probs = log_ctx.exp()
