@@ -6,9 +6,7 @@ import time
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
@@ -86,8 +84,6 @@ class BBRL(BlackBoxAlgorithm):
         device: th.device | str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
-        if isinstance(env, str):
-            env = gym.make(env)
         super().__init__(
             policy,
             env,
@@ -98,10 +94,9 @@ class BBRL(BlackBoxAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
-            supported_action_spaces=(spaces.Box,),
         )
-        if int(samples_per_iteration) != samples_per_iteration or samples_per_iteration < 2:
-            raise ValueError(f"samples_per_iteration must be an integer >= 2, got {samples_per_iteration}")
+        self._check_integers(2, samples_per_iteration=samples_per_iteration)
+        self._check_integers(0, expert_epochs=expert_epochs, critic_epochs=critic_epochs)
         self.samples_per_iteration = int(samples_per_iteration)
         self.expert_hidden_sizes = list(expert_hidden_sizes)
         self.expert_activation = expert_activation

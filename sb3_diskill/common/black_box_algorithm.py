@@ -10,11 +10,14 @@ from __future__ import annotations
 import time
 from typing import Any, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 
 SelfBlackBoxAlgorithm = TypeVar("SelfBlackBoxAlgorithm", bound="BlackBoxAlgorithm")
@@ -25,7 +28,56 @@ class BlackBoxAlgorithm(BaseAlgorithm):
 
     Subclasses implement :meth:`_iteration`, which collects one batch of episodes and updates the
     policy, returning (returns (M,), infos, stats).
+
+    :param policy: the policy class or its alias
+    :param env: a black-box env or its id (made with plain ``gym.make``)
+    :param learning_rate: learning rate of the policy's main optimiser (or a schedule)
+    :param policy_kwargs: extra keyword arguments of the policy
+    :param stats_window_size: window of the rolling episode statistics
+    :param tensorboard_log: TensorBoard log folder (None: no TensorBoard)
+    :param verbose: 0 none, 1 training logs
+    :param device: torch device
+    :param seed: random seed
     """
+
+    def __init__(
+        self,
+        policy: str | type[BasePolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule,
+        *,
+        policy_kwargs: dict[str, Any] | None,
+        stats_window_size: int,
+        tensorboard_log: str | None,
+        verbose: int,
+        device: th.device | str,
+        seed: int | None,
+    ) -> None:
+        if isinstance(env, str):
+            env = gym.make(env)
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            supported_action_spaces=(spaces.Box,),
+        )
+
+    @staticmethod
+    def _check_integers(minimum: int, **values: float) -> None:
+        """Raise a ValueError naming the first argument that is not an integer >= ``minimum``.
+
+        :param minimum: smallest allowed value
+        :param values: argument name -> value
+        """
+        for name, value in values.items():
+            if int(value) != value or value < minimum:
+                raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
 
     def _black_box(self, method: str, *args: Any) -> Any:
         assert self.env is not None, "the algorithm needs an env to learn"

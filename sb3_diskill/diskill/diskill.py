@@ -6,9 +6,7 @@ import time
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
-import gymnasium as gym
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.running_mean_std import RunningMeanStd
@@ -124,8 +122,6 @@ class DiSkilL(BlackBoxAlgorithm):
         device: th.device | str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
-        if isinstance(env, str):
-            env = gym.make(env)
         super().__init__(
             policy,
             env,
@@ -136,23 +132,15 @@ class DiSkilL(BlackBoxAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
-            supported_action_spaces=(spaces.Box,),
         )
-        for name, value in (
-            ("num_experts", num_experts),
-            ("samples_per_expert", samples_per_expert),
-            ("context_batch_size", context_batch_size),
-            ("num_reference_contexts", num_reference_contexts),
-        ):
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value}")
-        for name, value in (
-            ("expert_epochs", expert_epochs),
-            ("critic_epochs", critic_epochs),
-            ("context_epochs", context_epochs),
-        ):
-            if int(value) != value or value < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {value}")
+        self._check_integers(
+            1,
+            num_experts=num_experts,
+            samples_per_expert=samples_per_expert,
+            context_batch_size=context_batch_size,
+            num_reference_contexts=num_reference_contexts,
+        )
+        self._check_integers(0, expert_epochs=expert_epochs, critic_epochs=critic_epochs, context_epochs=context_epochs)
         if alpha < 0 or beta < 0:
             raise ValueError(f"alpha and beta must be >= 0, got alpha={alpha}, beta={beta}")
         self.num_experts = int(num_experts)

@@ -12,10 +12,8 @@ import time
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
-import gymnasium as gym
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
@@ -151,8 +149,6 @@ class SVSL(BlackBoxAlgorithm):
         device: th.device | str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
-        if isinstance(env, str):
-            env = gym.make(env)
         super().__init__(
             policy,
             env,
@@ -163,23 +159,20 @@ class SVSL(BlackBoxAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
-            supported_action_spaces=(spaces.Box,),
         )
-        for name, value in (
-            ("add_component_every", add_component_every),
-            ("fine_tune_every", fine_tune_every),
-            ("num_components_add", num_components_add),
-            ("num_initial_components", num_initial_components),
-            ("max_components", max_components),
-        ):
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value}")
+        self._check_integers(
+            1,
+            add_component_every=add_component_every,
+            fine_tune_every=fine_tune_every,
+            num_components_add=num_components_add,
+            num_initial_components=num_initial_components,
+            max_components=max_components,
+        )
         if num_initial_components > max_components:
             raise ValueError(
                 f"num_initial_components ({num_initial_components}) must be <= max_components ({max_components})"
             )
-        if int(samples_per_component) != samples_per_component or samples_per_component < 2:
-            raise ValueError(f"samples_per_component must be an integer >= 2, got {samples_per_component}")
+        self._check_integers(2, samples_per_component=samples_per_component)
         if alpha < 0 or beta < 0:
             raise ValueError(f"alpha and beta must be >= 0, got alpha={alpha}, beta={beta}")
         if not (expert_kl_bound > 0 and context_kl_bound > 0):
