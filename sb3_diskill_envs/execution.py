@@ -17,6 +17,9 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS  # [time, qpos, qvel, act, history, plugin]
+# MuJoCo's mjMAXVAL: ``mj_fwdActuation`` zeroes every control of a physics step in which one control is NaN
+# or has |ctrl| > mjMAXVAL (warning mjWARN_BADCTRL), so such controls are never executed as given.
+MAX_CONTROL = float(mujoco.mjMAXVAL)
 
 
 def motors_to_pd_servos(model: mujoco.MjModel, p_gains: np.ndarray, d_gains: np.ndarray) -> None:
@@ -70,6 +73,26 @@ def pd_controls(
     """
     gear = model.actuator_gear[:, 0]  # (nu,)
     return gear * (desired_pos + (np.asarray(d_gains) / np.asarray(p_gains)) * desired_vel)
+
+
+def control_bound_violation(control: np.ndarray, gear: np.ndarray) -> np.ndarray:
+    """How far a batch of servo controls lies outside what MuJoCo executes, per episode.
+
+    MuJoCo zeroes all controls of a physics step in which any control is NaN or exceeds :data:`MAX_CONTROL`
+    in magnitude (``mju_isBad`` in ``mj_fwdActuation``), so an episode with such a control does not track
+    its desired trajectory. The violation is the summed magnitude ``|ctrl| / gear`` (the servo target in
+    joint units) of the offending entries: 0 for an executable episode, at least ``MAX_CONTROL / gear``
+    otherwise, and ``inf`` where a control is not finite.
+
+    :param control: servo controls of :func:`pd_controls`, (B, T, nu)
+    :param gear: actuator gears, (nu,)
+    :return: (B,) >= 0
+    """
+    magnitude = np.abs(control) / np.abs(gear)  # (B, T, nu); NaN stays NaN
+    bad = ~(np.abs(control) <= MAX_CONTROL)  # (B, T, nu): NaN or too large, as mju_isBad
+    with np.errstate(over="ignore"):
+        excess = np.where(bad, np.nan_to_num(magnitude, nan=np.inf), 0.0).sum(axis=(1, 2))  # (B,)
+    return excess
 
 
 def sensor_slices(model: mujoco.MjModel) -> dict[str, slice]:
@@ -140,20 +163,43 @@ class BatchRollout:
             self._pool = mj_rollout.Rollout(nthread=self.num_threads if self.num_threads > 1 else 0)
 
     def run(self, initial_state: np.ndarray, control: np.ndarray) -> np.ndarray:
-        """Simulate a batch.
+        """Simulate a batch and record its sensors only.
+
+        The rewards are computed from sensors, so the state trajectory (B, nstep, nstate) that
+        ``mujoco.rollout`` records by default is not asked for (it was most of an episode's memory):
+        the rollout runs on its unchecked path with no state output, after the shapes are checked here.
 
         :param initial_state: full physics states, (B, nstate) (``mjSTATE_FULLPHYSICS``)
         :param control: controls for every physics step, (B, nstep, nu)
         :return: sensordata, (B, nstep, nsensordata); row j is evaluated at the state before step j
         """
+        initial_state = np.ascontiguousarray(initial_state, dtype=np.float64)
+        control = np.ascontiguousarray(control, dtype=np.float64)
+        nstate = mujoco.mj_stateSize(self.model, STATE_SPEC)
+        batch = initial_state.shape[0]
+        if initial_state.ndim != 2 or initial_state.shape[1] != nstate:
+            raise ValueError(f"initial_state must have shape (B, {nstate}), got {initial_state.shape}")
+        if control.ndim != 3 or control.shape[0] != batch or control.shape[2] != self.model.nu:
+            raise ValueError(f"control must have shape ({batch}, nstep, {self.model.nu}), got {control.shape}")
+        nstep = control.shape[1]
+        sensordata = np.empty((batch, nstep, self.model.nsensordata))
+        if batch == 0 or nstep == 0:
+            return sensordata
         self._ensure_pool()
         assert self._pool is not None and self._datas is not None
         datas = self._datas if self.num_threads > 1 else self._datas[:1]
-        _, sensordata = self._pool.rollout(
-            self.model,
+        self._pool.rollout(
+            [self.model] * batch,
             datas,
-            np.ascontiguousarray(initial_state, dtype=np.float64),
-            np.ascontiguousarray(control, dtype=np.float64),
+            initial_state,
+            control,
+            control_spec=mujoco.mjtState.mjSTATE_CTRL.value,
+            skip_checks=True,  # shapes checked above; the unchecked path also takes ``state=None``
+            nstep=nstep,
+            initial_warmstart=None,
+            state=None,
+            sensordata=sensordata,
+            chunk_size=None,
         )
         return sensordata
 

@@ -12,6 +12,9 @@ extensions serve the algorithms, which batch over experts and samples:
 
 from __future__ import annotations
 
+import functools
+import numbers
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -19,6 +22,62 @@ import numpy as np
 from gymnasium import spaces
 
 RESET_OPTIONS = frozenset({"context"})
+REAL_KINDS = "biuf"  # numpy dtype kinds of real numbers: bool, signed and unsigned integers, floats
+
+
+def as_real_array(value: Any, name: str) -> np.ndarray:
+    """``value`` as a float64 array, refusing what is not an array of real numbers.
+
+    ``np.asarray(value, dtype=float64)`` alone would parse numeric strings and drop imaginary parts.
+
+    :param value: array-like of real numbers
+    :param name: the argument's name, for error messages
+    :return: float64 array (no copy when ``value`` is one already)
+    """
+    try:
+        array = np.asarray(value)
+    except (ValueError, TypeError) as exc:  # ragged nesting and the like
+        raise ValueError(f"{name} must be an array of real numbers, got {type(value).__name__}: {exc}") from exc
+    if array.dtype.kind not in REAL_KINDS:
+        raise TypeError(f"{name} must hold real numbers (bool, integer or float dtype), got dtype {array.dtype}")
+    return np.asarray(array, dtype=np.float64)
+
+
+def check_count(n: Any, name: str = "n") -> int:
+    """A non-negative integer count (Python or numpy integer; not bool, not float).
+
+    :param n: the count
+    :param name: the argument's name, for error messages
+    :return: ``n`` as an int
+    """
+    if isinstance(n, bool | np.bool_) or not isinstance(n, numbers.Integral):
+        raise ValueError(f"{name} must be a non-negative integer, got {n!r} ({type(n).__name__})")
+    if n < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {n!r}")
+    return int(n)
+
+
+def _validated_sampler(sample: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
+    """Wrap a task's ``sample_contexts(n, rng)`` with the checks of :meth:`ContextualBlackBoxEnv.sample_contexts`,
+    so that a task implements only the sampling of ``n >= 1`` contexts with a given generator."""
+
+    @functools.wraps(sample)
+    def sample_contexts(self: ContextualBlackBoxEnv, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        n = check_count(n)
+        if rng is None:
+            rng = self.np_random
+        elif not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator or None, got {type(rng).__name__}")
+        dc = self.observation_space.shape[0]
+        if n == 0:
+            return np.empty((0, dc))
+        contexts = sample(self, n, rng)
+        if np.shape(contexts) != (n, dc):  # a task bug, not bad input
+            raise RuntimeError(f"{type(self).__name__}.sample_contexts gave shape {np.shape(contexts)}, not {(n, dc)}")
+        return contexts
+
+    sample_contexts._validated = True  # type: ignore[attr-defined]
+    return sample_contexts
 
 
 class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -31,21 +90,35 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
 
     Parameters outside ``action_space`` are executed as they are (nothing is clipped): the Box is
     the region the parameterisation is meant for, and a task's validity check decides what happens
-    to trajectories it cannot execute.
+    to trajectories it cannot execute (``executed=False`` and a finite rejection return).
+
+    Input checks (here, for every task): contexts, parameters and actions must be arrays of real
+    numbers (``TypeError`` for strings, complex or object arrays) of the right shape, finite, and
+    contexts in the valid set (``ValueError``); ``sample_contexts`` takes a non-negative integer
+    ``n`` and a ``numpy.random.Generator`` or ``None`` (the env's ``np_random``), and returns
+    ``(0, dc)`` for ``n = 0`` (a subclass's ``sample_contexts`` is wrapped with these checks, so it
+    only samples ``n >= 1`` contexts from a given generator); ``execute`` on a batch of 0 returns
+    empty arrays with the same info keys as a batch of one.
     """
 
     observation_space: spaces.Box
     action_space: spaces.Box
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        sample = cls.__dict__.get("sample_contexts")
+        if sample is not None and not getattr(sample, "_validated", False):
+            cls.sample_contexts = _validated_sampler(sample)  # type: ignore[method-assign]
+
     def __init__(self) -> None:
         self._context: np.ndarray | None = None
 
     # ----------------------------------------------------------------------------------- contexts
-    def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_contexts(self, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
         """Sample ``n`` valid contexts from the task's context distribution p(c), without simulating.
 
-        :param n: number of contexts
-        :param rng: random generator
+        :param n: number of contexts, a non-negative integer
+        :param rng: random generator; ``None`` uses the env's ``np_random`` (seeded by ``reset(seed=...)``)
         :return: contexts, (n, dc)
         """
         raise NotImplementedError
@@ -83,16 +156,24 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
         """
         contexts = self._check_contexts(contexts, "contexts")
         params = self._check_params(params, "params", batch=contexts.shape[0])
+        if contexts.shape[0] == 0:
+            # An empty batch: run one placeholder episode (a fixed valid context, the parameter Box's centre)
+            # so that the empty arrays carry the same keys, dtypes and trailing shapes as any other batch.
+            space = self.action_space
+            placeholder = self.sample_contexts(1, np.random.default_rng(0)), ((space.low + space.high) / 2)[None]
+            returns, infos = self._execute(*placeholder)
+            return returns[:0], {key: value[:0] for key, value in infos.items()}
         return self._execute(contexts, params)
 
     def _check_contexts(self, contexts: Any, name: str) -> np.ndarray:
         dc = self.observation_space.shape[0]
-        contexts = np.asarray(contexts, dtype=np.float64)
+        contexts = as_real_array(contexts, name)
         if contexts.ndim != 2 or contexts.shape[1] != dc:
             raise ValueError(f"{name} must have shape (B, {dc}), got {contexts.shape}")
         if not np.all(np.isfinite(contexts)):
             raise ValueError(f"{name} must be finite, got NaN or inf")
-        valid = self.contexts_valid(contexts)
+        with np.errstate(over="ignore", invalid="ignore"):  # huge finite contexts: a task's norms overflow
+            valid = self.contexts_valid(contexts)
         if not np.all(valid):
             bad = contexts[~valid][0]
             raise ValueError(f"{name} must lie in {self.context_set_description()}, got {bad}")
@@ -100,7 +181,7 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _check_params(self, params: Any, name: str, batch: int) -> np.ndarray:
         p = self.action_space.shape[0]
-        params = np.asarray(params, dtype=np.float64)
+        params = as_real_array(params, name)
         if params.shape != (batch, p):
             raise ValueError(f"{name} must have shape ({batch}, {p}), got {params.shape}")
         if not np.all(np.isfinite(params)):
@@ -116,14 +197,16 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
         :return: the context and an empty info dict
         """
         super().reset(seed=seed)
-        options = options or {}
+        options = {} if options is None else options
+        if not isinstance(options, Mapping):
+            raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
         unknown = set(options) - RESET_OPTIONS
         if unknown:
             raise ValueError(
                 f"options has unknown keys {sorted(unknown)}; expected a subset of {sorted(RESET_OPTIONS)}"
             )
         if "context" in options:
-            context = np.asarray(options["context"], dtype=np.float64)
+            context = as_real_array(options["context"], "options['context']")
             dc = self.observation_space.shape[0]
             if context.shape != (dc,):
                 raise ValueError(f"options['context'] must have shape ({dc},), got {context.shape}")
@@ -143,7 +226,7 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._context is None:
             raise gym.error.ResetNeeded("Call reset() before step().")
         p = self.action_space.shape[0]
-        action = np.asarray(action, dtype=np.float64)
+        action = as_real_array(action, "action")
         if action.shape != (p,):
             raise ValueError(f"action must have shape ({p},), got {action.shape}")
         params = self._check_params(action[None], "action", batch=1)

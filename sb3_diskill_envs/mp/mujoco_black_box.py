@@ -19,6 +19,7 @@ from sb3_diskill_envs.execution import (
     STATE_SPEC,
     BatchRollout,
     EpisodeRecord,
+    control_bound_violation,
     motors_to_pd_servos,
     pd_controls,
     sensor_slices,
@@ -34,6 +35,15 @@ def load_asset(file_name: str) -> mujoco.MjModel:
         return mujoco.MjModel.from_xml_path(str(p))
 
 
+# Rejection violations are capped here so that every task's rejection penalty (an affine function of the
+# violation with small coefficients) stays finite, also for parameters whose desired trajectory overflows.
+MAX_VIOLATION = 1e300
+# Memory budget of one simulated chunk of ``execute``: its controls and recorded sensors (bytes); the reward
+# temporaries of a chunk are a few times this. A batch runs chunk by chunk, so its peak memory does not grow
+# with the batch size.
+CHUNK_BYTES = 16 * 2**20
+
+
 def joint_limit_violation(desired_pos: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """Summed violation of the joint position limits by a desired trajectory.
 
@@ -45,8 +55,30 @@ def joint_limit_violation(desired_pos: np.ndarray, low: np.ndarray, high: np.nda
     :param high: upper limits (D,) (+inf for unlimited joints)
     :return: (B,) >= 0
     """
-    excess = np.maximum(desired_pos - high, 0.0) + np.maximum(low - desired_pos, 0.0)  # (B, T, D)
-    return excess.sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", over="ignore"):  # an infinite desired position gives NaN (inf - inf)
+        excess = np.maximum(desired_pos - high, 0.0) + np.maximum(low - desired_pos, 0.0)  # (B, T, D)
+        return excess.sum(axis=(1, 2))
+
+
+def _merge_chunks(parts: list[tuple[np.ndarray, dict[str, np.ndarray]]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Concatenate the (returns, infos) of consecutive chunks of a batch. A key that some chunks lack (they
+    executed no episode) is 0 for their rows, as for the rejected rows of a chunk that has it."""
+    sizes = [ret.shape[0] for ret, _ in parts]
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    returns = np.concatenate([ret for ret, _ in parts])
+    keys = list(dict.fromkeys(k for _, infos in parts for k in infos))
+    merged: dict[str, np.ndarray] = {}
+    for key in keys:
+        values = [infos[key] for _, infos in parts if key in infos]
+        if len(values) == len(parts):
+            merged[key] = np.concatenate(values)
+            continue
+        out = np.zeros((starts[-1], *values[0].shape[1:]), dtype=np.result_type(*values))
+        for (_, infos), lo, hi in zip(parts, starts[:-1], starts[1:], strict=True):
+            if key in infos:
+                out[lo:hi] = infos[key]
+        merged[key] = out
+    return returns, merged
 
 
 class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
@@ -60,6 +92,14 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     - ``p_gains``, ``d_gains``: PD gains of the tracking controller, (D,);
     - ``reward_terms``: names of the reward terms that :meth:`episode_returns` reports (0 for rejected
       trajectories).
+
+    A desired trajectory is rejected before simulation (``executed=False``) when it leaves the joint limits,
+    when a learned duration leaves its bounds, or when one of its servo controls is beyond what MuJoCo
+    executes (NaN or ``|ctrl| > mjMAXVAL = 1e10``: MuJoCo would zero the controls, warning BADCTRL), so an
+    episode flagged executed ran as given. ``execute`` simulates a batch in chunks of ``chunk_size``
+    episodes (an attribute; by default about 16 MiB of controls and sensors, at least 8 episodes per thread)
+    and records only the sensors, so its peak memory does not grow with the batch; the chunking does not
+    change any result.
 
     :param mp_config: the ProDMP configuration (its ``num_dof`` must equal the number of actuators)
     :param param_bound: the parameter Box is ``[-param_bound, param_bound]^P`` (learned tau/delay
@@ -106,6 +146,10 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         motors_to_pd_servos(self.model, self.p_gains, self.d_gains)
         self.dt = float(self.model.opt.timestep) * self.frame_skip  # control time step (s)
         self._rollout = BatchRollout(self.model, num_threads=num_threads)
+        # Episodes per simulated chunk of ``execute``: the memory budget, but at least 8 per thread so that
+        # the threads stay busy until a chunk's end.
+        episode_bytes = 8 * (self.horizon * self.frame_skip + 1) * (self.model.nsensordata + 2 * self.model.nu)
+        self.chunk_size = max(CHUNK_BYTES // episode_bytes, 8 * self._rollout.num_threads)
         self._sensors = sensor_slices(self.model)
         jnt = self.model.actuator_trnid[:, 0]  # (D,) tracked joints
         limited = self.model.jnt_limited[jnt].astype(bool)
@@ -188,6 +232,24 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         return violation
 
     def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        # Chunk by chunk (``chunk_size`` episodes): every episode is computed on its own, so the returns do
+        # not depend on the chunking, and a batch's memory is bounded by one chunk's.
+        batch, size = contexts.shape[0], self.chunk_size
+        if batch <= size:
+            return self._execute_chunk(contexts, params)
+        return _merge_chunks(
+            [self._execute_chunk(contexts[i : i + size], params[i : i + size]) for i in range(0, batch, size)]
+        )
+
+    def _execute_chunk(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The pipeline of :meth:`_execute` on one chunk: desired trajectory, validity, rollout, returns.
+
+        A trajectory is rejected before simulation (``executed=False``, return :meth:`invalid_returns`) if it
+        leaves the joint limits, if its learned duration leaves its bounds, or if a servo control exceeds what
+        MuJoCo executes (:func:`~sb3_diskill_envs.execution.control_bound_violation`: MuJoCo would zero the
+        controls, warning BADCTRL); its ``trajectory_violation`` is the sum of the three, at most
+        :data:`MAX_VIOLATION`.
+        """
         batch = contexts.shape[0]
         duration_violation = self._duration_violation(params)
         # Trajectories with an out-of-bound duration are rejected; their (never executed) desired
@@ -198,7 +260,14 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             params[:, :n_time], self.action_space.low[:n_time], self.action_space.high[:n_time]
         )
         desired_pos, desired_vel = self.desired_trajectories(contexts, gen_params)  # (B, T, D)
-        violation = joint_limit_violation(desired_pos, self.joint_low, self.joint_high) + duration_violation
+        servo = pd_controls(self.model, desired_pos, desired_vel, self.p_gains, self.d_gains)  # (B, T, nu)
+        with np.errstate(over="ignore", invalid="ignore"):
+            violation = (
+                joint_limit_violation(desired_pos, self.joint_low, self.joint_high)
+                + duration_violation
+                + control_bound_violation(servo, self.model.actuator_gear[:, 0])
+            )  # (B,)
+        violation = np.minimum(np.nan_to_num(violation, nan=MAX_VIOLATION), MAX_VIOLATION)
         valid = violation <= 0.0
 
         returns = np.empty(batch)
@@ -212,7 +281,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         if not np.all(valid):
             returns[~valid] = self.invalid_returns(violation[~valid])
         if np.any(valid):
-            control = self._physics_controls(desired_pos[valid], desired_vel[valid])
+            control = self._hold_for_frame_skip(servo[valid])
             sensordata = self._rollout.run(self.initial_states(contexts[valid]), control)
             record = EpisodeRecord(sensordata, self._sensors, self.frame_skip)
             ret_valid, terms = self.episode_returns(contexts[valid], record)
@@ -256,6 +325,10 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         is held for its ``frame_skip`` physics steps; one extra step lets the last sensor row read the
         final state."""
         control = pd_controls(self.model, desired_pos, desired_vel, self.p_gains, self.d_gains)  # (B, T, nu)
+        return self._hold_for_frame_skip(control)
+
+    def _hold_for_frame_skip(self, control: np.ndarray) -> np.ndarray:
+        """Servo controls of the control steps (B, T, nu) -> of the physics steps (B, T * frame_skip + 1, nu)."""
         control = np.repeat(control, self.frame_skip, axis=1)  # (B, T * frame_skip, nu)
         return np.concatenate([control, control[:, -1:]], axis=1)
 

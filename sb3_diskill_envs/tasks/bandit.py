@@ -39,8 +39,11 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
     ## Parameter space (action space)
 
     ``Box(-3, 3, (2,), float64)``. The modes always lie inside (``|x| <= 2``, ``|y| <= 0.5``). Parameters outside
-    the box are executed as given (the return is defined on all of R^2), not clipped; non-finite parameters or a
-    wrong shape raise ``ValueError``.
+    the box are executed as given (the return is defined on all of R^2), not clipped, up to ``|theta_i| <=
+    PARAM_LIMIT = 1e10`` (the bound beyond which MuJoCo refuses controls, so every task rejects parameters of such
+    size); beyond it an episode is rejected (``executed=False``) with the finite return
+    ``-(PARAM_LIMIT + max_i |theta_i|)``, below the return of every executed episode (``> -1.5e10``), where the
+    distances would otherwise overflow to ``-inf``. Non-finite parameters or a wrong shape raise ``ValueError``.
 
     ## Rewards
 
@@ -58,7 +61,7 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
     the episode's context (the terminal observation): call ``reset`` for the next context. ``info`` holds
     ``success`` (``d <= success_radius``), ``mode`` (index of the nearest mode), ``distance`` (``d``),
     ``reward_distance``, ``reward_bump``, ``trajectory_length`` (``0``: no simulator steps) and ``executed``
-    (``True``).
+    (``False`` only for parameters beyond ``PARAM_LIMIT``, whose other entries are 0).
 
     ## Arguments
 
@@ -81,6 +84,8 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
     CONTEXT_DIM = 2
     PARAM_DIM = 2
     PARAM_BOUND = 3.0
+    #: Largest |theta_i| that is executed: MuJoCo's mjMAXVAL, the control bound of the simulated tasks.
+    PARAM_LIMIT = 1e10
 
     def __init__(self, success_radius: float = 0.25, bump_width: float = 0.3) -> None:
         super().__init__()
@@ -101,9 +106,7 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
         :param rng: Random generator; ``None`` uses the environment's ``np_random`` (seeded by ``reset(seed=...)``).
         :return: Contexts of shape ``(n, 2)``, uniform in ``[-1, 1]^2``.
         """
-        if int(n) != n or n < 0:
-            raise ValueError(f"n must be a non-negative integer, got {n!r}")
-        rng = self.np_random if rng is None else rng
+        # n and rng are checked (and None replaced by np_random) by the base class's wrapper
         low, high = self.observation_space.low, self.observation_space.high
         return rng.uniform(low, high, size=(int(n), self.CONTEXT_DIM))  # (n, 2)
 
@@ -125,11 +128,15 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
         Evaluate a validated batch of episodes (called by ``execute`` and ``step``), vectorised.
 
         :param contexts: Contexts of shape ``(B, 2)``, float64, in the context space.
-        :param params: Finite parameters of shape ``(B, 2)``, float64 (executed as given, not clipped).
+        :param params: Finite parameters of shape ``(B, 2)``, float64 (executed as given, not clipped, up to
+            ``PARAM_LIMIT``).
         :return: Returns of shape ``(B,)`` and a dict of per-episode arrays of shape ``(B,)``: ``success`` (bool),
             ``mode`` (int64), ``distance``, ``reward_distance``, ``reward_bump`` (float64), ``trajectory_length``
-            (int64, zeros) and ``executed`` (bool, all ``True``).
+            (int64, zeros) and ``executed`` (bool, ``False`` beyond ``PARAM_LIMIT``).
         """
+        magnitude = np.abs(params).max(axis=-1)  # (B,)
+        executed = magnitude <= self.PARAM_LIMIT  # (B,)
+        params = np.where(executed[:, None], params, 0.0)  # rejected rows: placeholders, overwritten below
         centers = self._mode_centers(contexts)  # (B, 2, 2)
         dists = np.linalg.norm(params[:, None, :] - centers, axis=-1)  # (B, 2)
         distance = np.min(dists, axis=-1)  # (B,)
@@ -144,8 +151,12 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
             "reward_distance": reward_distance,
             "reward_bump": reward_bump,
             "trajectory_length": np.zeros(batch, dtype=np.int64),
-            "executed": np.ones(batch, dtype=bool),
+            "executed": executed,
         }
+        if not np.all(executed):
+            for value in infos.values():
+                value[~executed] = 0
+            returns[~executed] = -(self.PARAM_LIMIT + magnitude[~executed])
         return returns, infos
 
     def render(self) -> None:

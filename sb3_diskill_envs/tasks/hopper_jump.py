@@ -190,12 +190,15 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
     ``reward_contact_distance``, ``reward_healthy``) and ``max_height``, ``goal_distance``,
     ``contact_distance``, ``landed``, ``healthy`` (the last two as 0/1).
     Trajectory validity: by default every desired trajectory is executed, as by the authors (the paper
-    defines no r_traj for HJ; the simulator's joint limits act). The PD servo only saturates when the
-    desired position is far from the current one, so the high jumps drive thigh and leg towards goals
-    beyond their upper limit 0 (the straight leg). ``check_joint_limits=True`` instead rejects a desired
-    trajectory that leaves the joint limits (thigh and leg [-150, 0] deg, foot [-45, 45] deg) before
-    simulation with ``r_traj = -sum (|q_d| - |q_b|)`` over the violating entries (``executed=False``);
-    this changes the task: near-zero parameters are mostly rejected and far lower jumps are reachable.
+    defines no r_traj for HJ; the simulator's joint limits act), except one whose servo controls MuJoCo
+    would refuse (a servo target ``q_d + (Kd / Kp) qd_d`` beyond 1e10 / gear = 5e7 rad, from parameters
+    of about 2e7 on): it is rejected with ``r_traj = -sum |ctrl| / gear`` over those entries
+    (``executed=False``). The PD servo only saturates when the desired position is far from the current
+    one, so the high jumps drive thigh and leg towards goals beyond their upper limit 0 (the straight leg).
+    ``check_joint_limits=True`` instead rejects a desired trajectory that leaves the joint limits (thigh
+    and leg [-150, 0] deg, foot [-45, 45] deg) before simulation with ``r_traj = -sum (|q_d| - |q_b|)``
+    over the violating entries (``executed=False``); this changes the task: near-zero parameters are
+    mostly rejected and far lower jumps are reachable.
 
     ## Success
     The heel's landing after the first jump lies within 0.05 m of the goal and the hopper is healthy at
