@@ -39,6 +39,11 @@ def _mid_joints():
     return np.tile(0.5 * (PANDA_Q_MIN + PANDA_Q_MAX), (1, 1))
 
 
+def _rod_quat(alpha: float) -> np.ndarray:
+    """A unit quaternion at rotation angle ``alpha`` from h_0: |q . h_0| = cos(alpha / 2)."""
+    return np.array([0.0, np.cos(alpha / 2), np.sin(alpha / 2), 0.0])
+
+
 def test_step_terms_on_constructed_states():
     box = np.zeros((4, 3))
     tip = np.array([[0.3, 0.4, 0.0], [0.01, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 0.0, 0.2]])
@@ -49,12 +54,34 @@ def test_step_terms_on_constructed_states():
     qvel = np.zeros((4, 7))
     qvel[2, 5] = -(PANDA_QD_MAX[5] + 0.5)
     qvel[3, 1] = PANDA_QD_MAX[1] - 0.1  # inside the bound: no penalty
-    terms = box_pushing_step_terms(box, tip, rod, qpos, qvel, np.array([10.0, 0.0, 1.0, 0.0]))
-    np.testing.assert_allclose(terms["reward_rod"], [-0.5, -0.05, -10.0, -0.2])  # clip(||p - h||, 0.05, 10)
-    # clip((2 / pi) arccos |h . h0|, 0.25, 2): aligned -> 0.25 (clip), upright -> 1, 45 deg -> 0.5, -h0 -> 0.25
-    np.testing.assert_allclose(terms["reward_rod_rotation"], [-0.25, -1.0, -0.5, -0.25], atol=1e-12)
-    np.testing.assert_allclose(terms["reward_ctrl"], [-0.2, 0.0, -0.02, 0.0])
-    np.testing.assert_allclose(terms["reward_joint_bounds"], [0.0, -0.3, -0.5, 0.0], atol=1e-12)
+    cost = np.array([10.0, 0.0, 1.0, 0.0])
+    release = box_pushing_step_terms(box, tip, rod, qpos, qvel, cost)  # the default
+    paper = box_pushing_step_terms(box, tip, rod, qpos, qvel, cost, variant="paper")
+    # release: -2 clip(||p - h||, 0.05, 100); paper: -clip(||p - h||, 0.05, 10)
+    np.testing.assert_allclose(release["reward_rod"], [-1.0, -0.1, -40.0, -0.4])
+    np.testing.assert_allclose(paper["reward_rod"], [-0.5, -0.05, -10.0, -0.2])
+    # rod tilt alpha: aligned 0, upright pi, 45 deg about x pi / 2, -h0 (the same orientation) 0
+    np.testing.assert_allclose(release["reward_rod_rotation"], [0.0, -1.0, -0.5, 0.0], atol=1e-12)
+    np.testing.assert_allclose(paper["reward_rod_rotation"], [-0.25, -1.0, -0.5, -0.25], atol=1e-12)
+    for terms in (release, paper):  # shared by both variants
+        np.testing.assert_allclose(terms["reward_ctrl"], [-0.2, 0.0, -0.02, 0.0])
+        np.testing.assert_allclose(terms["reward_joint_bounds"], [0.0, -0.3, -0.5, 0.0], atol=1e-12)
+    with pytest.raises(ValueError, match="variant"):
+        box_pushing_step_terms(box, tip, rod, qpos, qvel, cost, variant="authors")
+
+
+def test_rod_rotation_term_below_and_above_a_quarter_turn():
+    alphas = np.array([0.0, np.pi / 6, np.pi / 4 - 1e-6, np.pi / 4 + 1e-6, np.pi / 3, 0.9 * np.pi])
+    rod = np.stack([_rod_quat(a) for a in alphas])
+    zeros3, zeros7 = np.zeros((6, 3)), np.zeros((6, 7))
+    release = box_pushing_step_terms(zeros3, zeros3, rod, zeros7 + _mid_joints(), zeros7, np.zeros(6))
+    paper = box_pushing_step_terms(zeros3, zeros3, rod, zeros7 + _mid_joints(), zeros7, np.zeros(6), "paper")
+    # release: alpha / pi above pi / 4, nothing below (a jump from 0 to 0.25 at pi / 4)
+    expected = [0.0, 0.0, 0.0, 0.25 + 1e-6 / np.pi, 1.0 / 3.0, 0.9]
+    np.testing.assert_allclose(release["reward_rod_rotation"], -np.array(expected), atol=1e-9)
+    # paper: clip(alpha / pi, 0.25, 2): at least 0.25 per step, continuous at pi / 4
+    expected = [0.25, 0.25, 0.25, 0.25 + 1e-6 / np.pi, 1.0 / 3.0, 0.9]
+    np.testing.assert_allclose(paper["reward_rod_rotation"], -np.array(expected), atol=1e-9)
 
 
 def test_final_terms_on_constructed_states():
@@ -62,11 +89,20 @@ def test_final_terms_on_constructed_states():
     goal = np.tile([0.5, 0.0, -0.01], (3, 1))
     box_quat = yaw_quat(np.array([0.3, 0.3, 0.3 + np.pi / 2]))
     goal_quat = yaw_quat(np.array([0.3, 0.3 + 2 * np.pi, 0.3]))  # the second is the same pose (q -> -q)
-    terms = box_pushing_final_terms(box, box_quat, goal, goal_quat)
+    qvel = np.zeros((3, 7))
+    qvel[1, [0, 6]] = [3.0, -4.0]  # ||qd_T|| = 5
+    qvel[2] = 0.1  # ||qd_T|| = 0.1 sqrt(7)
+    terms = box_pushing_final_terms(box, box_quat, qvel, goal, goal_quat)
     np.testing.assert_allclose(terms["reward_goal"], [0.0, -35.0, 0.0], atol=1e-9)  # -350 ||p - p_goal||
     # -200 (1 / pi) arccos |r . r_goal|: a quarter turn is arccos(cos(pi / 4)) = pi / 4 -> -50
     np.testing.assert_allclose(terms["reward_rotation"], [0.0, 0.0, -50.0], atol=1e-6)
     np.testing.assert_allclose(terms["box_goal_rotation"], [0.0, 0.0, np.pi / 2], atol=1e-6)
+    # release: -50 ||qd_T||
+    np.testing.assert_allclose(terms["reward_final_velocity"], [0.0, -250.0, -5.0 * np.sqrt(7)], atol=1e-12)
+    paper = box_pushing_final_terms(box, box_quat, qvel, goal, goal_quat, variant="paper")
+    np.testing.assert_array_equal(paper["reward_final_velocity"], 0.0)  # not in the appendix
+    for name in ("reward_goal", "reward_rotation", "box_goal_distance", "box_goal_rotation"):
+        np.testing.assert_array_equal(paper[name], terms[name])
 
 
 def test_return_sums_steps_and_adds_final_terms_once():
@@ -81,15 +117,24 @@ def test_return_sums_steps_and_adds_final_terms_once():
     tip = box + np.array([0.0, 0.0, 0.1])
     rod = np.tile(H0, (b, t, 1))
     qpos, qvel = np.tile(_mid_joints(), (b, t, 1)), np.zeros((b, t, 7))
+    qvel[2, 0, :2] = [1.0, 1.0]  # an earlier step's velocity: not in the final term
+    qvel[2, -1, :2] = [0.6, 0.8]  # ||qd_T|| = 1
     cost = np.ones((b, t))
     returns, terms = box_pushing_return(box, box_quat, tip, rod, qpos, qvel, cost, goal, goal_quat)
-    np.testing.assert_allclose(terms["reward_rod"], -0.1 * t)
-    np.testing.assert_allclose(terms["reward_rod_rotation"], -0.25 * t)
+    np.testing.assert_allclose(terms["reward_rod"], -2 * 0.1 * t)
+    np.testing.assert_allclose(terms["reward_rod_rotation"], 0.0)  # upright rod: no penalty below pi / 4
     np.testing.assert_allclose(terms["reward_ctrl"], -0.02 * t)
     np.testing.assert_allclose(terms["reward_goal"], [0.0, -14.0, -21.0], atol=1e-9)
     np.testing.assert_allclose(terms["reward_rotation"], [0.0, -200 * 0.2 / np.pi, 0.0], atol=1e-9)
-    np.testing.assert_allclose(returns, -0.37 * t + terms["reward_goal"] + terms["reward_rotation"])
+    np.testing.assert_allclose(terms["reward_final_velocity"], [0.0, 0.0, -50.0])
+    final = terms["reward_goal"] + terms["reward_rotation"]
+    np.testing.assert_allclose(returns, -0.22 * t + final + terms["reward_final_velocity"])
     np.testing.assert_array_equal(terms["success"], [True, True, False])
+    # the appendix: rod weight 1, the 0.25 floor of the rod rotation, no final velocity term
+    returns, terms = box_pushing_return(box, box_quat, tip, rod, qpos, qvel, cost, goal, goal_quat, "paper")
+    np.testing.assert_allclose(terms["reward_rod"], -0.1 * t)
+    np.testing.assert_allclose(terms["reward_rod_rotation"], -0.25 * t)
+    np.testing.assert_allclose(returns, -0.37 * t + final)
     box_quat[1, -1] = yaw_quat(np.array(0.6))  # rotation error beyond 0.5 rad
     _, terms = box_pushing_return(box, box_quat, tip, rod, qpos, qvel, cost, goal, goal_quat)
     assert not terms["success"][1]
@@ -122,6 +167,10 @@ def test_invalid_context_raises(env):
         gym.make("diskill/BoxPushingObstacle-v0", num_params=30)
     with pytest.raises(ValueError, match="context_distribution"):
         gym.make("diskill/BoxPushingObstacle-v0", context_distribution="gaussian")
+    with pytest.raises(ValueError, match="variant"):
+        gym.make("diskill/BoxPushingObstacle-v0", variant="appendix")
+    with pytest.raises(ValueError, match="variant"):
+        gym.make("diskill/BoxPushingObstacleStep-v0", variant="appendix")
 
 
 def test_goal_and_obstacle_sit_where_the_context_says(env):
@@ -196,29 +245,44 @@ def test_no_trajectory_is_rejected(env):
     assert infos["reward_joint_bounds"][0] < 0.0  # executed and penalised through err(q, qd) instead
 
 
-def test_paper_variant_holds_still_with_zero_parameters():
+def test_paper_mp_holds_still_with_zero_parameters():
     env = gym.make("diskill/BoxPushingObstacle-v0", num_params=28, num_threads=1).unwrapped
     assert env.action_space.shape == (28,)
     returns, infos = env.execute(CONTEXT[None], np.zeros((1, 28)))
     # goal = initial configuration: the arm holds still, the rod stays upright in the box
     assert infos["reward_ctrl"][0] > -1e-3
-    np.testing.assert_allclose(infos["reward_rod_rotation"], -0.25 * HORIZON, atol=1e-6)
+    np.testing.assert_allclose(infos["reward_rod_rotation"], 0.0)  # release: upright, below pi / 4
+    assert -0.5 < infos["reward_final_velocity"][0] <= 0.0  # -50 ||qd_T||: at rest
     np.testing.assert_allclose(infos["box_goal_distance"], np.linalg.norm(BOX_START[:2] - CONTEXT[:2]), atol=2e-3)
     assert not infos["success"][0]
     env.close()
 
 
-def test_step_based_version():
-    env = gym.make("diskill/BoxPushingObstacleStep-v0")
+def test_paper_variant_through_the_env(env):
+    paper = gym.make("diskill/BoxPushingObstacle-v0", variant="paper", num_threads=1).unwrapped
+    rng = np.random.default_rng(1)
+    contexts = env.sample_contexts(3, rng)
+    params = rng.normal(size=(3, 35)) * 0.3
+    ret_release, release = env.execute(contexts, params)
+    ret_paper, infos = paper.execute(contexts, params)
+    # the same episodes: the shared terms agree, the rod term doubles (all distances inside both clips)
+    for name in ("reward_ctrl", "reward_joint_bounds", "reward_goal", "reward_rotation", "box_goal_distance"):
+        np.testing.assert_array_equal(release[name], infos[name])
+    np.testing.assert_allclose(release["reward_rod"], 2 * infos["reward_rod"])
+    np.testing.assert_array_equal(infos["reward_final_velocity"], 0.0)
+    qd_final = env.record_sensors(contexts, params, *JOINT_VEL_SENSORS)[:, -1]  # (3, 7) qd_T
+    np.testing.assert_allclose(release["reward_final_velocity"], -50 * np.linalg.norm(qd_final, axis=1))
+    assert np.all(release["reward_final_velocity"] < -1.0)  # the arm still moves at T
+    for ret, terms in ((ret_release, release), (ret_paper, infos)):
+        np.testing.assert_allclose(ret, sum(terms[k] for k in env.reward_terms if k.startswith("reward_")))
+    paper.close()
+
+
+def _step_episode(variant):
+    env = gym.make("diskill/BoxPushingObstacleStep-v0", variant=variant)
     obs, _ = env.reset(seed=0, options={"context": CONTEXT})
-    assert obs.shape == (38,)
-    np.testing.assert_allclose(obs[:7], INIT_QPOS)
-    np.testing.assert_allclose(obs[14:17], BOX_START, atol=1e-9)
-    np.testing.assert_allclose(obs[21:23], CONTEXT[:2])  # goal position
-    assert abs(obs[24:28] @ yaw_quat(np.array(CONTEXT[2]))) == pytest.approx(1.0)
-    np.testing.assert_allclose(obs[28:30], CONTEXT[3:])  # obstacle position
     rng = np.random.default_rng(0)
-    states, costs, total, steps, terminated = [], [], 0.0, 0, False
+    states, costs, total, steps, terminated = [obs], [], 0.0, 0, False
     while not terminated:
         action = np.clip(rng.normal(size=7) * 0.3, -1, 1)
         obs, reward, terminated, truncated, info = env.step(action)
@@ -226,8 +290,21 @@ def test_step_based_version():
         costs.append(np.sum(np.square(10 * action)))
         total += reward
         steps += 1
+    return env, np.array(states), np.array(costs), total, steps, info
+
+
+@pytest.mark.parametrize("variant", ["release", "paper"])
+def test_step_based_version(variant):
+    env, states, costs, total, steps, info = _step_episode(variant)
+    obs = states[0]
+    assert obs.shape == (38,)
+    np.testing.assert_allclose(obs[:7], INIT_QPOS)
+    np.testing.assert_allclose(obs[14:17], BOX_START, atol=1e-9)
+    np.testing.assert_allclose(obs[21:23], CONTEXT[:2])  # goal position
+    assert abs(obs[24:28] @ yaw_quat(np.array(CONTEXT[2]))) == pytest.approx(1.0)
+    np.testing.assert_allclose(obs[28:30], CONTEXT[3:])  # obstacle position
     assert steps == HORIZON and isinstance(info["success"], bool)
-    s = np.array(states)[None]  # (1, T, 38): the same return from the observed states
+    s = states[None, 1:]  # (1, T, 38): the same return from the observed states after each step
     returns, terms = box_pushing_return(
         s[..., 14:17],
         s[..., 17:21],
@@ -235,12 +312,15 @@ def test_step_based_version():
         s[..., 34:38],
         s[..., :7],
         s[..., 7:14],
-        np.array(costs)[None],
+        costs[None],
         s[:, -1, 21:24],
         s[:, -1, 24:28],
+        variant,
     )
     np.testing.assert_allclose(total, returns[0], rtol=1e-9)
     np.testing.assert_allclose(info["box_goal_distance"], terms["box_goal_distance"][0])
+    expected_velocity = -50 * np.linalg.norm(s[0, -1, 7:14]) if variant == "release" else 0.0
+    np.testing.assert_allclose(info["reward_final_velocity"], expected_velocity)
     with pytest.raises(ValueError, match=r"options\['context'\]"):
         env.reset(options={"context": np.full(5, 10.0)})
     with pytest.raises(ValueError, match="action"):

@@ -16,7 +16,10 @@ from sb3_diskill_envs.tasks.mini_golf import (
     CONTEXT_LOW,
     HORIZON,
     INIT_QPOS,
+    PAPER_CONTEXT_HIGH,
+    PAPER_CONTEXT_LOW,
     invalid_return,
+    joint_excess,
     mini_golf_return,
 )
 
@@ -27,6 +30,13 @@ GOAL = np.array([[0.0, -0.7, 0.0]])
 @pytest.fixture(scope="module")
 def env():
     env = gym.make("diskill/MiniGolf-v0", num_threads=1).unwrapped
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def paper_env():
+    env = gym.make("diskill/MiniGolf-v0", variant="paper", num_threads=1).unwrapped
     yield env
     env.close()
 
@@ -96,19 +106,87 @@ def test_invalid_return():
     np.testing.assert_allclose(invalid_return(np.array([0.5, 0.0]), np.array([0.1, 0.0])), [-21.0, -5.0])
 
 
-def test_rejected_trajectories(env):
-    params = np.zeros((3, 29))
-    params[:, 0] = [2.0, 1.0, 1.0]  # tau 2.0 s: 0.3 s beyond 1.7
-    params[2, 1 + 3 * 4 + 3] = 60.0  # a large weight of joint 4: the desired trajectory leaves its limits
-    returns, infos = env.execute(np.tile(CONTEXT, (3, 1)), params)
-    np.testing.assert_array_equal(infos["executed"], [False, True, False])
+def test_release_penalty_on_a_constructed_trajectory(env):
+    # a desired trajectory (100 x 7): joint 4 above its upper limit by 0.07 rad for 10 steps, joint 1 below
+    # its lower limit by 0.7 rad at one step, every other entry inside; duration 1.8 s, 0.1 s beyond 1.7
+    pos = np.tile(0.5 * (env.joint_low + env.joint_high), (1, HORIZON, 1))
+    pos[0, 40:50, 3] = env.joint_high[3] + 0.07
+    pos[0, 60, 0] = env.joint_low[0] - 0.7
+    joint_sum = joint_limit_violation(pos, env.joint_low, env.joint_high)
+    np.testing.assert_allclose(joint_sum, [10 * 0.07 + 0.7])
+    release = joint_excess(joint_sum, HORIZON * 7)  # the mean over the 700 entries: 1.4 / 700 = 0.002
+    np.testing.assert_allclose(release, [0.002])
+    # the release: -20 (0.002 + 3 * 0.1) - 5 = -11.04; the appendix: -20 (1.4 + 0.3) - 5 = -39
+    np.testing.assert_allclose(invalid_return(release, np.array([0.1])), [-11.04])
+    paper = joint_excess(joint_sum, HORIZON * 7, variant="paper")
+    np.testing.assert_allclose(invalid_return(paper, np.array([0.1])), [-39.0])
+    with pytest.raises(ValueError, match="variant"):
+        joint_excess(joint_sum, HORIZON * 7, variant="mean")
+
+
+def test_rejected_trajectories(env, paper_env):
+    params = np.zeros((4, 29))
+    params[:, 0] = [2.0, 1.0, 1.0, 2.0]  # tau 2.0 s: 0.3 s beyond 1.7
+    params[2:, 1 + 3 * 4 + 3] = 60.0  # a large weight of joint 4: the desired trajectory leaves its limits
+    contexts = np.tile(CONTEXT, (4, 1))
+    returns, infos = env.execute(contexts, params)
+    np.testing.assert_array_equal(infos["executed"], [False, True, False, False])
     np.testing.assert_allclose(returns[0], -20 * 3 * 0.3 - 5)
-    pos, _ = env.desired_trajectories(CONTEXT[None], params[2:])
-    violation = joint_limit_violation(pos, env.joint_low, env.joint_high)
-    assert violation[0] > 0
-    np.testing.assert_allclose(returns[2], -20 * violation[0] - 5)
-    np.testing.assert_allclose(infos["trajectory_violation"][[0, 2]], [0.9, violation[0]])
-    assert np.all(infos["trajectory_length"][[0, 2]] == 0) and infos["trajectory_length"][1] == HORIZON * 10
+    # the rejected trajectory is generated with tau clipped into [0.45, 1.7]
+    generated = params[2:].copy()
+    generated[:, 0] = np.clip(generated[:, 0], 0.45, 1.7)
+    pos, _ = env.desired_trajectories(contexts[2:], generated)
+    joint_sum = joint_limit_violation(pos, env.joint_low, env.joint_high)  # (2,)
+    assert np.all(joint_sum > 0)
+    # the release: -20 (mean excess over the 100 x 7 entries + 3 x duration excess) - 5
+    mean = joint_sum / (HORIZON * 7)
+    np.testing.assert_allclose(returns[2:], -20 * (mean + 3 * np.array([0.0, 0.3])) - 5)
+    np.testing.assert_allclose(infos["trajectory_violation"][[0, 2, 3]], [0.9, mean[0], mean[1] + 0.9])
+    assert np.all(infos["trajectory_length"][[0, 2, 3]] == 0) and infos["trajectory_length"][1] == HORIZON * 10
+    # the appendix (variant="paper"): the summed excess, 700 times larger
+    paper_returns, paper_infos = paper_env.execute(contexts, params)
+    np.testing.assert_array_equal(paper_infos["executed"], infos["executed"])
+    np.testing.assert_allclose(paper_returns[[0, 2, 3]], -20 * np.array([0.9, joint_sum[0], joint_sum[1] + 0.9]) - 5)
+    np.testing.assert_allclose(paper_infos["trajectory_violation"][[2, 3]], joint_sum + [0.0, 0.9])
+    np.testing.assert_allclose(paper_returns[1], returns[1])  # executed episodes: the same return
+
+
+def _goal_x_samples(env, n=5000):
+    contexts = env.sample_contexts(n, np.random.default_rng(0))
+    assert contexts.shape == (n, 4)
+    assert np.all(env.contexts_valid(contexts))
+    return contexts[:, 3]
+
+
+def test_sampled_goal_range(env, paper_env):
+    # the release's goal x in [0.18, 0.67]: samples reach both ends (5000 draws: gaps ~1e-4), none outside
+    goal_x = _goal_x_samples(env)
+    assert 0.18 <= goal_x.min() < 0.182 and 0.668 < goal_x.max() <= 0.67
+    np.testing.assert_allclose([CONTEXT_LOW[3], CONTEXT_HIGH[3]], [0.18, 0.67])
+    np.testing.assert_allclose(env.observation_space.low, CONTEXT_LOW)
+    np.testing.assert_allclose(env.observation_space.high, CONTEXT_HIGH)
+    # the paper's [0.25, 0.6]
+    goal_x = _goal_x_samples(paper_env)
+    assert 0.25 <= goal_x.min() < 0.252 and 0.598 < goal_x.max() <= 0.6
+    np.testing.assert_allclose(paper_env.observation_space.low, PAPER_CONTEXT_LOW)
+    np.testing.assert_allclose(paper_env.observation_space.high, PAPER_CONTEXT_HIGH)
+    # the other coordinates are shared
+    np.testing.assert_array_equal(CONTEXT_LOW[:3], PAPER_CONTEXT_LOW[:3])
+    np.testing.assert_array_equal(CONTEXT_HIGH[:3], PAPER_CONTEXT_HIGH[:3])
+    near_wall = np.array([0.425, 0.5, -0.3, 0.2])  # goal x 0.2: the release's, outside the paper's range
+    env.reset(options={"context": near_wall})
+    with pytest.raises(ValueError, match=r"options\['context'\]"):
+        paper_env.reset(options={"context": near_wall})
+
+
+def test_variant_options():
+    assert gym.make("diskill/MiniGolf-v0").unwrapped.cond3 == "authors"
+    assert gym.make("diskill/MiniGolf-v0", variant="paper").unwrapped.cond3 == "paper"
+    assert gym.make("diskill/MiniGolf-v0", variant="paper", cond3="authors").unwrapped.cond3 == "authors"
+    with pytest.raises(ValueError, match="variant"):
+        gym.make("diskill/MiniGolf-v0", variant="appendix")
+    with pytest.raises(ValueError, match="cond3"):
+        gym.make("diskill/MiniGolf-v0", cond3="other")
 
 
 def test_sampler_and_context_box(env):
@@ -186,7 +264,7 @@ def test_ball_through_the_gate_gets_the_bonus(env):
     np.testing.assert_allclose(returns, 6.0, atol=1e-4)
 
 
-def test_ball_off_the_gate_bounces_back(env):
+def test_ball_off_the_gate_bounces_back(env, paper_env):
     context, state, q = _struck_ball_state(env, goal_offset=-0.1)
     record = _simulate(env, state, q)
     ball_y = record.physics("ball_pos")[0, :, 1]
@@ -196,6 +274,10 @@ def test_ball_off_the_gate_bounces_back(env):
     expected = 2 - 2 * np.tanh(terms["min_ball_goal_distance"]) + 0.5 - 0.5 * np.tanh(ball_y.min() + 0.75)
     np.testing.assert_allclose(terms["reward_task"], expected)
     assert 0.2 < terms["reward_task"][0] < 2.5  # a hit beats a miss (cond. 2 <= 0.2)
+    # variant="paper": the appendix's cond. 3 on the same episode
+    _, paper = paper_env.episode_returns(context[None], record)
+    expected = 2 - 2 * np.tanh(terms["min_ball_goal_distance"]) - np.tanh(abs(ball_y.min() + 0.75))
+    np.testing.assert_allclose(paper["reward_task"], expected)
 
 
 def test_render_frame():

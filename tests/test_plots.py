@@ -14,6 +14,7 @@ from sb3_diskill import BBRL, DiSkilL, plots
 from sb3_diskill.common.mixture import active_experts
 from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback, model_hparams
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
+from sb3_diskill_envs.tasks.reacher import LINK_LENGTHS
 
 REACHER = "diskill/Reacher5L-v0"
 BANDIT = "diskill/MultimodalBandit-v0"
@@ -43,14 +44,14 @@ def test_planar_arm_fk_matches_mujoco():
     env = gym.make(REACHER).unwrapped
     data = mujoco.MjData(env.model)
     q = np.random.default_rng(0).uniform(-2, 2, size=(8, 5))
-    joints = plots.planar_arm_fk(q, np.full(5, 0.1))  # (8, 6, 2)
+    joints = plots.planar_arm_fk(q, LINK_LENGTHS)  # (8, 6, 2)
     assert joints.shape == (8, 6, 2)
     np.testing.assert_allclose(joints[:, 0], 0.0)
     for qi, ji in zip(q, joints, strict=True):
         data.qpos[:5] = qi
         mujoco.mj_forward(env.model, data)
         np.testing.assert_allclose(ji[-1], data.site("fingertip").xpos[:2], atol=1e-12)
-    np.testing.assert_allclose(plots.planar_arm_fk(np.zeros(5), np.full(5, 0.1))[-1], [0.5, 0.0])
+    np.testing.assert_allclose(plots.planar_arm_fk(np.zeros(5), LINK_LENGTHS)[-1], [0.51, 0.0])
     with pytest.raises(ValueError, match="5 joints"):
         plots.planar_arm_fk(np.zeros((2, 4)), np.full(5, 0.1))
 
@@ -61,10 +62,10 @@ def test_reacher_tip_paths_follow_the_desired_trajectory(reacher_model):
     tp = plots.task_paths(env, GOALS, params)
     horizon = env.horizon
     assert tp.paths.shape == (2, horizon + 1, 2) and tp.poses.shape == (2, 6, 2)
-    np.testing.assert_allclose(tp.paths[:, 0], [[0.5, 0.0]] * 2)  # the arm starts straight along +x
+    np.testing.assert_allclose(tp.paths[:, 0], [[0.51, 0.0]] * 2)  # the arm starts straight along +x
     np.testing.assert_allclose(tp.poses[:, -1], tp.paths[:, -1])  # the final pose ends at the path's end
     desired, _ = env.desired_trajectories(GOALS, params)
-    np.testing.assert_allclose(tp.paths[:, 1:], plots.planar_arm_fk(desired, np.full(5, 0.1))[:, :, -1])
+    np.testing.assert_allclose(tp.paths[:, 1:], plots.planar_arm_fk(desired, LINK_LENGTHS)[:, :, -1])
     np.testing.assert_allclose(tp.targets, GOALS)
 
 

@@ -66,8 +66,8 @@ def test_zero_parameters_keep_the_arm_straight():
     env = gym.make("diskill/Reacher5L-v0").unwrapped
     goals = np.array([[0.0, 0.3], [-0.2, -0.2]])
     returns, infos = env.execute(goals, np.zeros((2, 30)))
-    # Desired trajectory == initial state: no torque, no motion, the tip stays at (0.5, 0).
-    expected_distance = np.linalg.norm(goals - np.array([0.5, 0.0]), axis=1)
+    # Desired trajectory == initial state: no torque, no motion, the tip stays at (0.51, 0).
+    expected_distance = np.linalg.norm(goals - np.array([0.51, 0.0]), axis=1)
     np.testing.assert_allclose(infos["distance"], expected_distance, atol=1e-9)
     np.testing.assert_allclose(returns, -200 * expected_distance, atol=1e-7)
     assert np.all(infos["executed"]) and np.all(infos["trajectory_length"] == HORIZON * 2)
@@ -104,22 +104,42 @@ def _final_joint_angles(env, goals, params):
     return np.array(finals)
 
 
-def test_invalid_trajectory_is_rejected_before_simulation():
+def test_no_trajectory_is_rejected_and_joint_5_is_limited_in_the_model():
+    # The release checks no desired trajectory on 5LR; only joint 5 is limited, by the simulator.
     env = gym.make("diskill/Reacher5L-v0").unwrapped
+    model = env.model
+    limited = [bool(model.jnt_limited[model.joint(f"joint{j}").id]) for j in range(5)]
+    assert limited == [False, False, False, False, True]
+    np.testing.assert_allclose(model.jnt_range[model.joint("joint4").id], [-3.0, 3.0])
     params = np.zeros((2, 30))
-    params[0, 6 * 1 + 5] = 15.0  # relative goal of joint 2: 0.3 * 15 = 4.5 rad, beyond its +-3 rad limit
-    returns, infos = env.execute(np.zeros((2, 2)), params)
-    assert not infos["executed"][0] and infos["executed"][1]
-    assert infos["trajectory_length"][0] == 0
-    assert infos["trajectory_violation"][0] > 0
-    np.testing.assert_allclose(returns[0], -infos["trajectory_violation"][0])
+    params[0, 6 * 1 + 5] = 15.0  # relative goal of joint 2: 0.3 * 15 = 4.5 rad
+    params[1, 6 * 4 + 5] = 15.0  # joint 5 beyond its limit: the simulator stops it at 3 rad
+    _, infos = env.execute(np.zeros((2, 2)), params)
+    assert infos["executed"].all()
+    np.testing.assert_array_equal(infos["trajectory_violation"], [0.0, 0.0])
+    assert infos["trajectory_length"].tolist() == [2 * HORIZON, 2 * HORIZON]
+
+
+def test_fingertip_and_mp_duration_match_the_release():
+    env = gym.make("diskill/Reacher5L-v0").unwrapped
+    assert env.mp_config.duration == 1.5  # the release's MP default tau, not the 4 s episode
+    np.testing.assert_allclose(env.model.site("fingertip").pos, [0.11, 0.0, 0.0])
+    # The desired motion happens within about tau = 1.5 s and has settled by the end of the 4 s episode: for
+    # random parameters the mean final sum qd_d^2 is about 0.003 (0.41 with tau = 4 s, still moving at the end).
+    params = np.random.default_rng(0).normal(size=(256, 30))
+    _, vel = env.desired_trajectories(np.zeros((256, 2)), params)  # (B, T, D)
+    times = np.arange(1, HORIZON + 1) * env.dt
+    speed = np.abs(vel).max(axis=(0, 2))  # (T,) largest desired joint speed at each time
+    assert times[speed.argmax()] <= 1.6
+    assert speed[times > 3.5].max() < 0.15 * speed.max()
+    assert np.square(vel[:, -1]).sum(-1).mean() < 0.01
 
 
 def test_25_parameter_variant():
     env = gym.make("diskill/Reacher5L-v0", num_params=25).unwrapped
     assert env.action_space.shape == (25,)
     returns, _ = env.execute(np.zeros((1, 2)), np.zeros((1, 25)))
-    np.testing.assert_allclose(returns, [-200 * 0.5], atol=1e-7)
+    np.testing.assert_allclose(returns, [-200 * 0.51], atol=1e-7)
     with pytest.raises(ValueError, match="num_params"):
         gym.make("diskill/Reacher5L-v0", num_params=27)
 
@@ -135,6 +155,6 @@ def test_step_based_version_same_return_at_rest():
         total += reward
         steps += 1
     assert steps == HORIZON
-    np.testing.assert_allclose(total, -200 * np.linalg.norm([0.5, -0.3]), atol=1e-7)
+    np.testing.assert_allclose(total, -200 * np.linalg.norm([0.51, -0.3]), atol=1e-7)
     assert info["success"] is False
     env.close()

@@ -1,5 +1,7 @@
-<!-- 5-link planar reacher (sb3-diskill, MIT). Links of 0.1 m each (reach 0.5 m), Gymnasium Reacher's
-     joint damping/armature, RK4 at 0.01 s. The arm starts straight along +x (all joint angles 0).
+<!-- 5-link planar reacher (sb3-diskill, MIT). Links of 0.1 m each and the fingertip 0.11 m past the last
+     joint (reach 0.51 m), joints 1-4 unlimited and joint 5 limited to [-3, 3] rad, as the authors' 5-link
+     reacher (fancy_gym reacher_5links.xml); Gymnasium Reacher's joint damping/armature, RK4 at 0.01 s. The
+     arm starts straight along +x (all joint angles 0).
      The goal is a marker on two slide joints (no contact, no mass effect on the arm) so that it is part
      of the simulator state and one model serves a whole batch of contexts. -->
 <mujoco model="reacher5l">
@@ -11,28 +13,35 @@
   </default>
   <visual>
     <global offwidth="480" offheight="480"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
   </visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.82 0.84 0.86" rgb2="0.74 0.76 0.79" width="256" height="256"/>
+    <material name="floor" texture="grid" texrepeat="7 7" reflectance="0"/>
+  </asset>
   <worldbody>
-    <light pos="0 0 2" dir="0 0 -1"/>
-    <geom name="ground" type="plane" pos="0 0 0" size="0.7 0.7 10" rgba="0.95 0.95 0.95 1"/>
+    <light pos="0 0 2" dir="0 0 -1" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+    <geom name="ground" type="plane" pos="0 0 0" size="0.7 0.7 10" material="floor"/>
+    <!-- the context space: goals on the disk of radius 0.5 (visual only) -->
+    <geom name="workspace" type="cylinder" pos="0 0 0.001" size="0.5 0.0005" rgba="0.97 0.97 0.94 1"/>
     <geom name="root" type="cylinder" fromto="0 0 0 0 0 0.02" size=".011" rgba="0.9 0.4 0.6 1"/>
     <camera name="top" pos="0 0 1.3" xyaxes="1 0 0 0 1 0"/>
     <body name="link0" pos="0 0 .01">
       <joint name="joint0" type="hinge" axis="0 0 1" limited="false"/>
       <geom type="capsule" fromto="0 0 0 0.1 0 0" size=".01" rgba="0.0 0.4 0.6 1"/>
       <body name="link1" pos="0.1 0 0">
-        <joint name="joint1" type="hinge" axis="0 0 1" limited="true" range="-3.0 3.0"/>
+        <joint name="joint1" type="hinge" axis="0 0 1" limited="false"/>
         <geom type="capsule" fromto="0 0 0 0.1 0 0" size=".01" rgba="0.0 0.4 0.6 1"/>
         <body name="link2" pos="0.1 0 0">
-          <joint name="joint2" type="hinge" axis="0 0 1" limited="true" range="-3.0 3.0"/>
+          <joint name="joint2" type="hinge" axis="0 0 1" limited="false"/>
           <geom type="capsule" fromto="0 0 0 0.1 0 0" size=".01" rgba="0.0 0.4 0.6 1"/>
           <body name="link3" pos="0.1 0 0">
-            <joint name="joint3" type="hinge" axis="0 0 1" limited="true" range="-3.0 3.0"/>
+            <joint name="joint3" type="hinge" axis="0 0 1" limited="false"/>
             <geom type="capsule" fromto="0 0 0 0.1 0 0" size=".01" rgba="0.0 0.4 0.6 1"/>
             <body name="link4" pos="0.1 0 0">
               <joint name="joint4" type="hinge" axis="0 0 1" limited="true" range="-3.0 3.0"/>
               <geom type="capsule" fromto="0 0 0 0.1 0 0" size=".01" rgba="0.0 0.4 0.6 1"/>
-              <site name="fingertip" pos="0.1 0 0" size="0.01" rgba="0.0 0.8 0.6 1"/>
+              <site name="fingertip" pos="0.11 0 0" size="0.01" rgba="0.0 0.8 0.6 1"/>
             </body>
           </body>
         </body>

@@ -12,6 +12,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.utils import EzPickle
 
 from sb3_diskill_envs.execution import EpisodeRecord
+from sb3_diskill_envs.mp.black_box import as_real_array
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
 from sb3_diskill_envs.tasks.panda import (
@@ -45,12 +46,22 @@ CLEARANCE = 0.15  # m: obstacle centre to box start and to goal centre (paper ap
 AUTHORS_GOAL_CLEARANCE = 0.3  # m: goal centre to box start in the authors' context sampler
 SUCCESS_DISTANCE = 0.05  # m
 SUCCESS_ROTATION = 0.5  # rad
-ROD_WEIGHT = 1.0
+# Reward variants: "release" (default) is the authors' temporal-sparse reward in their fancy_gym
+# (box_pushing_obstacle_env.py, BoxPushingObstacleTemporalSparse, the env of configs/box_pushing.yml);
+# "paper" is the appendix's formula as printed.
+VARIANTS = ("release", "paper")
+ROD_WEIGHT = 2.0  # release: -2 clip(||p - h_pos||, 0.05, 100)
+ROD_CLIP = (0.05, 100.0)
+PAPER_ROD_WEIGHT = 1.0  # appendix: -clip(||p - h_pos||, 0.05, 10)
+PAPER_ROD_CLIP = (0.05, 10.0)
+ROD_ANGLE_THRESHOLD = np.pi / 4  # release: the rod-rotation penalty angle / pi applies above this angle only
+PAPER_ROD_ROTATION_CLIP = (0.25, 2.0)  # appendix: clip(angle / pi, 0.25, 2)
+FINAL_VELOCITY_WEIGHT = 50.0  # release: -50 ||qd_T|| at the end (not in the appendix)
 CTRL_WEIGHT = 0.02
 GOAL_WEIGHT = 350.0
 ROTATION_WEIGHT = 200.0
 STEP_TERMS = ("reward_rod", "reward_rod_rotation", "reward_ctrl", "reward_joint_bounds")
-FINAL_TERMS = ("reward_goal", "reward_rotation")
+FINAL_TERMS = ("reward_goal", "reward_rotation", "reward_final_velocity")
 BOX_SENSORS = ("box_pos", "box_quat", "tip_pos", "rod_quat")
 JOINT_POS_SENSORS = tuple(f"q{i}" for i in range(1, 8))
 JOINT_VEL_SENSORS = tuple(f"qd{i}" for i in range(1, 8))
@@ -103,6 +114,11 @@ def sample_contexts(n: int, rng: np.random.Generator, distribution: str = "autho
     return np.concatenate(accepted)[:n]
 
 
+def _check_variant(variant: str) -> None:
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+
+
 def box_pushing_step_terms(
     box_pos: np.ndarray,
     tip_pos: np.ndarray,
@@ -110,11 +126,17 @@ def box_pushing_step_terms(
     qpos: np.ndarray,
     qvel: np.ndarray,
     action_cost: np.ndarray,
+    variant: str = "release",
 ) -> dict[str, np.ndarray]:
-    """Rewards given at every control step (paper appendix, BPO), from the state after the step.
+    """Rewards given at every control step, from the state after the step.
 
-    -R_rod - R_rod_rotation - 0.02 tau_t - err(q, qd) with R_rod = clip(||p - h_pos||, 0.05, 10),
-    R_rod_rotation = clip((2 / pi) arccos |h_rot . h_0|, 0.25, 2), h_0 = (0, 1, 0, 0).
+    ``-R_rod - R_rod_rotation - 0.02 tau_t - err(q, qd)`` with ``alpha`` the rotation angle between the rod
+    orientation h_rot and h_0 = (0, 1, 0, 0) (rod pointing down), ``alpha = 2 arccos |h_rot . h_0|``:
+
+    - ``"release"`` (the authors' code): ``R_rod = 2 clip(||p - h_pos||, 0.05, 100)``,
+      ``R_rod_rotation = alpha / pi`` if ``alpha > pi / 4`` else 0;
+    - ``"paper"`` (appendix): ``R_rod = clip(||p - h_pos||, 0.05, 10)``,
+      ``R_rod_rotation = clip((2 / pi) arccos |h_rot . h_0|, 0.25, 2) = clip(alpha / pi, 0.25, 2)``.
 
     :param box_pos: box centre p, (..., 3)
     :param tip_pos: rod tip h_pos, (..., 3)
@@ -122,36 +144,56 @@ def box_pushing_step_terms(
     :param qpos: joint positions, (..., 7)
     :param qvel: joint velocities, (..., 7)
     :param action_cost: tau_t = sum_i (10 a_i)^2, (...)
+    :param variant: ``"release"`` (default) or ``"paper"``
     :return: ``reward_rod``, ``reward_rod_rotation``, ``reward_ctrl``, ``reward_joint_bounds``, each (...)
     """
-    rod_distance = np.clip(np.linalg.norm(box_pos - tip_pos, axis=-1), 0.05, 10.0)  # R_rod
-    rod_rotation = np.clip(2.0 / np.pi * quat_angle(rod_quat, ROD_QUAT_DESIRED), 0.25, 2.0)  # R_rod_rotation
+    _check_variant(variant)
+    distance = np.linalg.norm(box_pos - tip_pos, axis=-1)  # ||p - h_pos||
+    rod_angle = 2.0 * quat_angle(rod_quat, ROD_QUAT_DESIRED)  # alpha in [0, pi]
+    if variant == "release":
+        reward_rod = -ROD_WEIGHT * np.clip(distance, *ROD_CLIP)
+        reward_rod_rotation = -np.where(rod_angle > ROD_ANGLE_THRESHOLD, rod_angle / np.pi, 0.0)
+    else:
+        reward_rod = -PAPER_ROD_WEIGHT * np.clip(distance, *PAPER_ROD_CLIP)
+        reward_rod_rotation = -np.clip(rod_angle / np.pi, *PAPER_ROD_ROTATION_CLIP)
     return {
-        "reward_rod": -ROD_WEIGHT * rod_distance,
-        "reward_rod_rotation": -rod_rotation,
+        "reward_rod": reward_rod,
+        "reward_rod_rotation": reward_rod_rotation,
         "reward_ctrl": -CTRL_WEIGHT * action_cost,  # -0.02 tau_t
         "reward_joint_bounds": -joint_bound_error(qpos, qvel),  # -err(q, qd)
     }
 
 
 def box_pushing_final_terms(
-    box_pos: np.ndarray, box_quat: np.ndarray, goal_pos: np.ndarray, goal_quat: np.ndarray
+    box_pos: np.ndarray,
+    box_quat: np.ndarray,
+    qvel: np.ndarray,
+    goal_pos: np.ndarray,
+    goal_quat: np.ndarray,
+    variant: str = "release",
 ) -> dict[str, np.ndarray]:
-    """Rewards added at t = T (paper appendix, BPO): -350 R_goal - 200 R_rotation, with R_goal = ||p - p_goal||
-    and R_rotation = (1 / pi) arccos |r . r_goal|.
+    """Rewards added at t = T: ``-350 R_goal - 200 R_rotation`` (paper appendix and the authors' code), with
+    ``R_goal = ||p - p_goal||`` and ``R_rotation = (1 / pi) arccos |r . r_goal|``, and for ``"release"``
+    also the authors' ``-50 ||qd_T||`` (the 7 joint velocities after the last step; 0 for ``"paper"``).
 
     :param box_pos: final box centre, (B, 3)
     :param box_quat: final box orientation, (B, 4)
+    :param qvel: final joint velocities qd_T, (B, 7)
     :param goal_pos: goal centre, (B, 3)
     :param goal_quat: goal orientation, (B, 4)
-    :return: ``reward_goal``, ``reward_rotation`` and the errors ``box_goal_distance`` (m) and
-        ``box_goal_rotation`` (rad, the rotation angle 2 arccos |r . r_goal|), each (B,)
+    :param variant: ``"release"`` (default) or ``"paper"``
+    :return: ``reward_goal``, ``reward_rotation``, ``reward_final_velocity`` and the errors
+        ``box_goal_distance`` (m) and ``box_goal_rotation`` (rad, the rotation angle 2 arccos |r . r_goal|),
+        each (B,)
     """
+    _check_variant(variant)
     distance = np.linalg.norm(box_pos - goal_pos, axis=-1)  # R_goal
     half_angle = quat_angle(box_quat, goal_quat)  # arccos |r . r_goal|
+    velocity_weight = FINAL_VELOCITY_WEIGHT if variant == "release" else 0.0
     return {
         "reward_goal": -GOAL_WEIGHT * distance,
         "reward_rotation": -ROTATION_WEIGHT * half_angle / np.pi,
+        "reward_final_velocity": -velocity_weight * np.linalg.norm(qvel, axis=-1),
         "box_goal_distance": distance,
         "box_goal_rotation": 2.0 * half_angle,
     }
@@ -167,6 +209,7 @@ def box_pushing_return(
     action_cost: np.ndarray,
     goal_pos: np.ndarray,
     goal_quat: np.ndarray,
+    variant: str = "release",
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Temporal-sparse BPO return: the step terms summed over the T control steps plus the final terms.
 
@@ -179,11 +222,13 @@ def box_pushing_return(
     :param action_cost: tau_t of each control step, (B, T)
     :param goal_pos: (B, 3)
     :param goal_quat: (B, 4)
+    :param variant: ``"release"`` (default) or ``"paper"``, see :func:`box_pushing_step_terms` and
+        :func:`box_pushing_final_terms`
     :return: returns (B,) and the summed terms (B,) with ``success``
     """
-    step = box_pushing_step_terms(box_pos, tip_pos, rod_quat, qpos, qvel, action_cost)
+    step = box_pushing_step_terms(box_pos, tip_pos, rod_quat, qpos, qvel, action_cost, variant)
     terms = {name: value.sum(axis=1) for name, value in step.items()}
-    terms.update(box_pushing_final_terms(box_pos[:, -1], box_quat[:, -1], goal_pos, goal_quat))
+    terms.update(box_pushing_final_terms(box_pos[:, -1], box_quat[:, -1], qvel[:, -1], goal_pos, goal_quat, variant))
     returns = sum(terms[name] for name in STEP_TERMS + FINAL_TERMS)
     terms["success"] = (terms["box_goal_distance"] < SUCCESS_DISTANCE) & (terms["box_goal_rotation"] < SUCCESS_ROTATION)
     return returns, terms
@@ -255,17 +300,25 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
     executed as they are.
 
     ## Rewards
-    Temporal sparse (paper appendix), from the state after every control step t:
-    ``-R_rod - R_rod_rotation - 0.02 tau_t - err(q, qd)`` with ``R_rod = clip(||p - h_pos||, 0.05, 10)``
-    (box centre to rod tip), ``R_rod_rotation = clip((2 / pi) arccos |h_rot . h_0|, 0.25, 2)`` with
-    ``h_0 = (0, 1, 0, 0)`` (rod pointing down), ``tau_t = sum_i (10 a_i)^2`` (the PD torque in Nm, as the
-    authors' reward sees it, averaged over the 10 physics steps of a control step) and ``err`` the summed
-    violation of Franka's joint position and velocity limits; at t = T additionally
-    ``-350 ||p - p_goal|| - 200 (1 / pi) arccos |r . r_goal|`` (quaternions). ``info`` holds each summed term
-    (``reward_rod``, ``reward_rod_rotation``, ``reward_ctrl``, ``reward_joint_bounds``, ``reward_goal``,
-    ``reward_rotation``) and the final errors ``box_goal_distance`` (m) and ``box_goal_rotation`` (rad).
-    No trajectory is rejected before simulation (as the authors': joint-limit excursions are penalised by
-    ``err`` instead; ``trajectory_violation`` is always 0).
+    Temporal sparse, by default the authors' released reward (their fancy_gym
+    ``BoxPushingObstacleTemporalSparse``, the env of their ``configs/box_pushing.yml``), from the state
+    after every control step t: ``-R_rod - R_rod_rotation - 0.02 tau_t - err(q, qd)`` with
+    ``R_rod = 2 clip(||p - h_pos||, 0.05, 100)`` (box centre to rod tip) and ``R_rod_rotation = alpha / pi``
+    if the rod's tilt ``alpha = 2 arccos |h_rot . h_0|`` (its rotation angle from ``h_0 = (0, 1, 0, 0)``, rod
+    pointing down) exceeds pi / 4, else 0; ``tau_t = sum_i (10 a_i)^2`` (the PD torque in Nm, as the authors'
+    reward sees it, averaged over the 10 physics steps of a control step) and ``err`` the summed violation
+    of Franka's joint position and velocity limits. At t = T additionally
+    ``-350 ||p - p_goal|| - 200 (1 / pi) arccos |r . r_goal| - 50 ||qd_T||`` (quaternions; qd_T the 7 joint
+    velocities after the last step).
+    ``variant="paper"`` gives the appendix's formula as printed: ``R_rod = clip(||p - h_pos||, 0.05, 10)``
+    (weight 1), ``R_rod_rotation = clip((2 / pi) arccos |h_rot . h_0|, 0.25, 2)`` (so at least 0.25 per
+    step, also for an upright rod) and no ``-50 ||qd_T||`` term.
+    ``info`` holds each summed term (``reward_rod``, ``reward_rod_rotation``, ``reward_ctrl``,
+    ``reward_joint_bounds``, ``reward_goal``, ``reward_rotation``, ``reward_final_velocity``) and the final
+    errors ``box_goal_distance`` (m) and ``box_goal_rotation`` (rad).
+    No trajectory is rejected for its joint limits (as the authors': excursions are penalised by ``err``
+    instead); only parameters so large that MuJoCo would not execute the controls (above about 1e9) are
+    rejected with ``executed=False`` and ``trajectory_violation`` > 0, which is 0 otherwise.
 
     ## Success
     At the end the box is less than 0.05 m from the goal and its rotation error (the angle of the rotation
@@ -275,9 +328,10 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
     After 100 control steps of 0.02 s (0.002 s x frame skip 10); ``terminated`` is always True.
 
     ## Differences from the paper and the authors' code
-    - The reward is the appendix's. The authors' code differs in: rod distance weight 2 instead of 1; the
-      rod-rotation penalty ``angle / pi`` only above pi / 4 (the appendix's clip adds a constant 0.25 below);
-      an extra ``-50 ||qd_T||`` at the end.
+    - The reward is the authors' code's by default; it differs from the appendix in: rod distance weight 2
+      instead of 1 (clipped at 100 m instead of 10 m, never reached); the rod-rotation penalty ``alpha / pi``
+      only above pi / 4 (the appendix's clip adds a constant 0.25 below); an extra ``-50 ||qd_T||`` at the
+      end. ``variant="paper"`` restores the appendix's reward.
     - Gravity compensation acts at every physics step and without the Coriolis part of MuJoCo's bias force
       that the authors add once per control step; the PD law also runs at every physics step.
     - The joint limits of the model are Franka's published ones (the authors' model has the older, wider
@@ -292,10 +346,14 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
     obstacle and the goal marker sit on joints so that they are part of the simulator state.
 
     ## Version history
-    - v0: first version.
+    - v0: first version. Changed within v0: the default reward became the authors' released one (rod weight
+      2, rod-rotation ``alpha / pi`` above pi / 4, ``-50 ||qd_T||`` at the end, ``reward_final_velocity`` in
+      ``info``); the earlier reward (the appendix's) is ``variant="paper"``.
 
     :param num_params: 35 (default, authors' runs) or 28 (paper text)
     :param context_distribution: ``"authors"`` (default) or ``"uniform"``, see Context space
+    :param variant: ``"release"`` (default, the authors' released reward) or ``"paper"`` (the appendix's
+        reward), see Rewards
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
     :param render_mode: ``None`` or ``"rgb_array"``
     :param width: width of rendered frames
@@ -315,6 +373,7 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
         self,
         num_params: int = 35,
         context_distribution: str = "authors",
+        variant: str = "release",
         num_threads: int | None = None,
         render_mode: str | None = None,
         width: int = 480,
@@ -325,6 +384,7 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
             self,
             num_params=num_params,
             context_distribution=context_distribution,
+            variant=variant,
             num_threads=num_threads,
             render_mode=render_mode,
             width=width,
@@ -335,7 +395,9 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
             raise ValueError(
                 f"context_distribution must be one of {CONTEXT_DISTRIBUTIONS}, got {context_distribution!r}"
             )
+        _check_variant(variant)
         self.context_distribution = context_distribution
+        self.variant = variant
         super().__init__(
             box_pushing_mp_config(num_params),
             param_bound=10.0,
@@ -395,6 +457,7 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
             action_cost,
             goal_pos,
             goal_quat,
+            self.variant,
         )
         terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
         return returns, terms
@@ -433,7 +496,8 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
 
     ## Rewards
     Every step ``-R_rod - R_rod_rotation - 0.02 tau_t - err(q, qd)`` from the state after the step, with
-    ``tau_t = sum_i (10 a_i)^2``; at the 100th step additionally ``-350 R_goal - 200 R_rotation`` (see
+    ``tau_t = sum_i (10 a_i)^2``; at the 100th step additionally ``-350 R_goal - 200 R_rotation - 50 ||qd_T||``
+    (the authors' released reward by default, ``variant="paper"`` for the appendix's; see
     :class:`BoxPushingObstacleEnv`). ``info`` holds the step's terms; the last step adds ``success`` and the
     final errors.
 
@@ -446,9 +510,11 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
     ``terminated`` after 100 steps (fixed horizon; the last reward depends on it).
 
     ## Version history
-    - v0: first version.
+    - v0: first version. Changed within v0: the default reward became the authors' released one, as in
+      :class:`BoxPushingObstacleEnv`; the earlier reward (the appendix's) is ``variant="paper"``.
 
     :param context_distribution: ``"authors"`` (default) or ``"uniform"``: where ``reset`` samples contexts
+    :param variant: ``"release"`` (default) or ``"paper"``: the reward, see :class:`BoxPushingObstacleEnv`
     :param render_mode: ``None``, ``"human"``, ``"rgb_array"``, ``"depth_array"`` or ``"rgbd_tuple"``
     :param width: width of rendered frames
     :param height: height of rendered frames
@@ -459,18 +525,26 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
     def __init__(
         self,
         context_distribution: str = "authors",
+        variant: str = "release",
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
     ) -> None:
         EzPickle.__init__(
-            self, context_distribution=context_distribution, render_mode=render_mode, width=width, height=height
+            self,
+            context_distribution=context_distribution,
+            variant=variant,
+            render_mode=render_mode,
+            width=width,
+            height=height,
         )
         if context_distribution not in CONTEXT_DISTRIBUTIONS:
             raise ValueError(
                 f"context_distribution must be one of {CONTEXT_DISTRIBUTIONS}, got {context_distribution!r}"
             )
+        _check_variant(variant)
         self.context_distribution = context_distribution
+        self.variant = variant
         path = resources.files("sb3_diskill_envs") / "assets" / MODEL_FILE
         obs_space = spaces.Box(-np.inf, np.inf, shape=(38,), dtype=np.float64)
         with resources.as_file(path) as p:
@@ -529,7 +603,7 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
         return self._get_obs()
 
     def step(self, action: np.ndarray):
-        action = np.asarray(action, dtype=np.float64)
+        action = as_real_array(action, "action")  # refuses strings and complex values
         if action.shape != (7,) or not np.all(np.isfinite(action)):
             raise ValueError(f"action must be a finite array of shape (7,), got {action}")
         a = np.clip(action, -1.0, 1.0)
@@ -543,13 +617,19 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
             self._sensor(*JOINT_POS_SENSORS),
             self._sensor(*JOINT_VEL_SENSORS),
             torque_cost(a),
+            self.variant,
         )
         info: dict[str, Any] = {name: float(value) for name, value in terms.items()}
         info.update({name: 0.0 for name in FINAL_TERMS})
         terminated = self._steps >= HORIZON
         if terminated:
             final = box_pushing_final_terms(
-                self._sensor("box_pos")[None], self._sensor("box_quat")[None], self._goal_pos, self._goal_quat
+                self._sensor("box_pos")[None],
+                self._sensor("box_quat")[None],
+                self._sensor(*JOINT_VEL_SENSORS)[None],
+                self._goal_pos,
+                self._goal_quat,
+                self.variant,
             )
             info.update({name: float(value[0]) for name, value in final.items()})
             info["success"] = bool(

@@ -29,9 +29,15 @@ GOAL_Y = -0.7  # the goal line (walls with a 0.056 m gap centred at the goal x)
 # margin beyond the -0.7 goal line guards against soft-contact wall penetration). "At least 0.75 m" in the
 # appendix refers to this threshold.
 PASS_Y = -0.75
-# Context: [ball x, obstacle x, obstacle y, goal x]
-CONTEXT_LOW = np.array([0.25, 0.3, -0.5, 0.25])
-CONTEXT_HIGH = np.array([0.6, 0.6, -0.1, 0.6])
+# Variants: "release" (default) follows the authors' released task (their fancy_gym mini_golf_env.py,
+# MiniGolfOneObsEnv, the env of configs/mini_golf.yml); "paper" follows the appendix as printed.
+VARIANTS = ("release", "paper")
+# Context: [ball x, obstacle x, obstacle y, goal x]; the release samples goal x in [0.18, 0.67]
+# (MIN_X_GOAL_POS, MAX_X_GOAL_POS), the paper states [0.25, 0.6].
+CONTEXT_LOW = np.array([0.25, 0.3, -0.5, 0.18])
+CONTEXT_HIGH = np.array([0.6, 0.6, -0.1, 0.67])
+PAPER_CONTEXT_LOW = np.array([0.25, 0.3, -0.5, 0.25])
+PAPER_CONTEXT_HIGH = np.array([0.6, 0.6, -0.1, 0.6])
 CTRL_WEIGHT = 0.0005
 PASS_BONUS = 6.0
 INVALID_WEIGHT = 20.0
@@ -100,17 +106,36 @@ def mini_golf_return(
 
 
 def invalid_return(joint_violation: np.ndarray, duration_violation: np.ndarray) -> np.ndarray:
-    """Return of a rejected trajectory: -20 (|r_traj| + |r_dur|) - 5 (paper appendix, MG).
+    """Return of a rejected trajectory: -20 (|r_traj| + |r_dur|) - 5 (paper appendix and the authors' code).
 
-    ``|r_traj| = sum_(i,j) (|tau_ij| - |q_j^b|)`` over the desired-trajectory entries outside the joint limits
-    and ``|r_dur| = 3 (max(0, t_d - 1.7) + max(0, 0.45 - t_d))``; the appendix's signs are inconsistent, this
-    is its intent: a penalty below -5 that grows with the violation.
+    ``|r_dur| = 3 (max(0, t_d - 1.7) + max(0, 0.45 - t_d))`` in both. ``|r_traj|`` is the joint-limit excess of
+    the desired trajectory (see :func:`joint_excess`): its mean over the T x 7 entries in the authors' code
+    (``MiniGolfEnv._get_traj_invalid_penalty``), the sum over the violating entries in the appendix; the
+    appendix's signs are inconsistent, this is its intent: a penalty below -5 that grows with the violation.
 
     :param joint_violation: |r_traj|, (B,) >= 0
     :param duration_violation: max(0, t_d - 1.7) + max(0, 0.45 - t_d), (B,) >= 0
     :return: (B,)
     """
     return -INVALID_WEIGHT * (joint_violation + DURATION_WEIGHT * duration_violation) - INVALID_OFFSET
+
+
+def joint_excess(joint_sum: np.ndarray, num_entries: int, variant: str = "release") -> np.ndarray:
+    """|r_traj| of a variant from the summed joint-limit excess of a desired trajectory.
+
+    :param joint_sum: sum over the (time, joint) entries of max(q - q_max, 0) + max(q_min - q, 0), (B,) >= 0
+    :param num_entries: T x 7, the entries of the desired trajectory (700 for the 100 control steps)
+    :param variant: ``"release"`` (default): the mean over the entries (the authors' ``np.mean`` of the
+        excess over the whole (T, 7) trajectory, violating or not); ``"paper"``: the sum
+    :return: (B,)
+    """
+    _check_variant(variant)
+    return joint_sum / num_entries if variant == "release" else joint_sum
+
+
+def _check_variant(variant: str) -> None:
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
 
 
 def mini_golf_mp_config() -> ProDMPConfig:
@@ -145,8 +170,11 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     gravity compensation, within the joint torque limits, as in the authors' fancy_gym setup).
 
     ## Context space
-    ``Box([0.25, 0.3, -0.5, 0.25], [0.6, 0.6, -0.1, 0.6], (4,), float64)``: ball start x (its y is 0.5),
-    varying obstacle x and y, goal x (the goal line is at y = -0.7). Every context in the Box is valid;
+    ``Box([0.25, 0.3, -0.5, 0.18], [0.6, 0.6, -0.1, 0.67], (4,), float64)``: ball start x (its y is 0.5),
+    varying obstacle x and y, goal x (the goal line is at y = -0.7). The goal range is the authors' released
+    one (``MIN_X_GOAL_POS``, ``MAX_X_GOAL_POS``); near its ends the gap lies against a lane wall (inner faces
+    at x = 0.155 and 0.695), so the ball has to roll along the wall. ``variant="paper"`` gives the paper's
+    goal x in [0.25, 0.6] (29% fewer goals, without the hardest ones). Every context in the Box is valid;
     ``sample_contexts`` draws uniformly.
 
     ## Parameter space
@@ -168,9 +196,12 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     line. A hit is a club-ball contact (MuJoCo contact sensor); the ball has passed when, after the first
     hit, its far edge gets beyond y = -0.75, 5 cm past the goal line (the authors' test).
     Validity (before simulation): a desired trajectory leaving Franka's joint limits or a duration outside
-    [0.45, 1.7] s is not executed and returns ``-20 (|r_traj| + |r_dur|) - 5`` with ``|r_traj|`` the summed
-    joint-limit excess over all (time, joint) entries and ``|r_dur| = 3 (max(0, t_d - 1.7) + max(0, 0.45 -
-    t_d))`` (``executed=False``; ``trajectory_violation`` reports ``|r_traj| + |r_dur|``).
+    [0.45, 1.7] s is not executed and returns ``-20 (|r_traj| + |r_dur|) - 5`` with
+    ``|r_dur| = 3 (max(0, t_d - 1.7) + max(0, 0.45 - t_d))`` and ``|r_traj|`` the joint-limit excess
+    ``max(q - q_max, 0) + max(q_min - q, 0)`` of the desired trajectory averaged over all its 100 x 7
+    (time, joint) entries, violating or not (the authors' code); ``variant="paper"`` sums it over the
+    entries instead (the appendix; 700 times larger). ``executed=False``; ``trajectory_violation`` reports
+    ``|r_traj| + |r_dur|`` of the variant.
     ``info`` holds ``reward_ctrl``, ``reward_task``, ``ball_hit`` (0/1), ``min_ball_tip_distance``,
     ``min_ball_goal_distance`` and ``min_ball_y``.
 
@@ -181,11 +212,11 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     After 100 control steps of 0.02 s (0.002 s x frame skip 10); ``terminated`` is always True.
 
     ## Differences from the paper and the authors' code
-    - cond. 3 follows the authors' code by default (see Rewards); the appendix's version is an option.
-    - ``|r_traj|`` is the appendix's sum over the violating entries; the authors' code averages the excess
-      over all entries (700 times smaller).
-    - Goal x in [0.25, 0.6] as in the paper (the authors' code samples [0.18, 0.67]); the authors' second,
-      red obstacle is removed in their version of the task (one static, one varying obstacle) as here.
+    - By default the task follows the authors' code where it differs from the paper: cond. 3 (see Rewards),
+      ``|r_traj|`` averaged over all entries (the appendix sums over the violating entries, 700 times larger)
+      and goal x in [0.18, 0.67] (the paper: [0.25, 0.6]). ``variant="paper"`` gives the paper's form of all
+      three. The authors' second, red obstacle is removed in their version of the task (one static, one
+      varying obstacle) as here.
     - Gravity compensation acts at every physics step and without the Coriolis part of MuJoCo's bias force
       that the authors add once per control step; the PD law also runs at every physics step.
 
@@ -196,9 +227,15 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     and the goal sit on slide joints so that they are part of the simulator state.
 
     ## Version history
-    - v0: first version.
+    - v0: first version. Changed within v0: the defaults became the authors' released goal range
+      [0.18, 0.67] and mean-based rejection penalty (before: the paper's [0.25, 0.6] and summed excess with
+      the authors' cond. 3, now ``variant="paper", cond3="authors"``); ``variant`` added, ``cond3`` now
+      defaults to the variant's.
 
-    :param cond3: ``"authors"`` (default) or ``"paper"``: the cond. 3 reward, see Rewards
+    :param variant: ``"release"`` (default: the authors' goal range, rejection penalty and cond. 3) or
+        ``"paper"`` (the paper's goal range, the appendix's penalty and cond. 3)
+    :param cond3: ``None`` (default: the variant's, ``"authors"`` for ``"release"``, ``"paper"`` for
+        ``"paper"``), ``"authors"`` or ``"paper"``: the cond. 3 reward alone, see Rewards
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
     :param render_mode: ``None`` or ``"rgb_array"``
     :param width: width of rendered frames
@@ -223,7 +260,8 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
 
     def __init__(
         self,
-        cond3: str = "authors",
+        variant: str = "release",
+        cond3: str | None = None,
         num_threads: int | None = None,
         render_mode: str | None = None,
         width: int = 480,
@@ -232,6 +270,7 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     ) -> None:
         EzPickle.__init__(
             self,
+            variant=variant,
             cond3=cond3,
             num_threads=num_threads,
             render_mode=render_mode,
@@ -239,9 +278,16 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
             height=height,
             camera=camera,
         )
+        _check_variant(variant)
+        if cond3 is None:
+            cond3 = "authors" if variant == "release" else "paper"
         if cond3 not in COND3_VARIANTS:
-            raise ValueError(f"cond3 must be one of {COND3_VARIANTS}, got {cond3!r}")
+            raise ValueError(f"cond3 must be None or one of {COND3_VARIANTS}, got {cond3!r}")
+        self.variant = variant
         self.cond3 = cond3
+        self._context_low, self._context_high = (
+            (CONTEXT_LOW, CONTEXT_HIGH) if variant == "release" else (PAPER_CONTEXT_LOW, PAPER_CONTEXT_HIGH)
+        )
         super().__init__(
             mini_golf_mp_config(),
             param_bound=10.0,
@@ -251,7 +297,7 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
             height=height,
             camera=camera,
         )
-        self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, dtype=np.float64)
+        self.observation_space = spaces.Box(self._context_low, self._context_high, dtype=np.float64)
         model = self.model
         state = self._template_state.copy()
         state[1 + np.array([model.jnt_qposadr[model.joint(j).id] for j in PANDA_JOINTS])] = INIT_QPOS
@@ -266,7 +312,7 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
         self._context_offset = np.array([0.0, obstacle[0], obstacle[1], goal[0]])
 
     def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(CONTEXT_LOW, CONTEXT_HIGH, size=(n, 4))
+        return rng.uniform(self._context_low, self._context_high, size=(n, 4))
 
     def initial_states(self, contexts: np.ndarray) -> np.ndarray:
         states = np.tile(self._start_state, (contexts.shape[0], 1))  # (B, nstate)
@@ -274,12 +320,22 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
         return states
 
     def _duration_violation(self, params: np.ndarray) -> np.ndarray:
-        # weighted by 3 so that the base's summed violation is |r_traj| + |r_dur| (see invalid_returns)
+        # |r_dur|: weighted by 3, so the base's violation is the summed joint excess + |r_dur| (see _execute)
         return DURATION_WEIGHT * super()._duration_violation(params)
 
-    def invalid_returns(self, violation: np.ndarray) -> np.ndarray:
-        # violation = |r_traj| + 3 (duration excess), see _duration_violation
-        return invalid_return(violation, np.zeros_like(violation))
+    def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        returns, infos = super()._execute(contexts, params)
+        rejected = ~infos["executed"]
+        if np.any(rejected):
+            # The base's trajectory_violation is the trajectory's excess summed over its (time, joint) entries
+            # (joint limits; also any servo control MuJoCo would not execute) + 3 x (duration excess): take the
+            # duration part off (exact when the rest is 0) and apply the variant's |r_traj| to the rest.
+            duration = super()._duration_violation(params[rejected])  # (R,) unweighted duration excess
+            joint_sum = np.maximum(infos["trajectory_violation"][rejected] - DURATION_WEIGHT * duration, 0.0)
+            joint = joint_excess(joint_sum, self.horizon * self.mp_config.num_dof, self.variant)  # |r_traj|
+            infos["trajectory_violation"][rejected] = joint + DURATION_WEIGHT * duration
+            returns[rejected] = invalid_return(joint, duration)
+        return returns, infos
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         # (B, T): tau_t averaged over the physics steps of each control step

@@ -12,12 +12,18 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.utils import EzPickle
 
 from sb3_diskill_envs.execution import EpisodeRecord
+from sb3_diskill_envs.mp.black_box import as_real_array
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
 
 GOAL_RADIUS = 0.5  # m: goals anywhere with norm <= 0.5 (all four quadrants)
 HORIZON = 200  # control steps of 0.01 s x frame skip 2 (4 s)
 FRAME_SKIP = 2
+# ProDMP tau (s): the release's VSLReacher5dSparseProDMP-v0 keeps the MP library's default 1.5 s (never set to the
+# 4 s episode), so the motion ends after 1.5 s and the arm holds still for the rest of the episode.
+MP_TAU = 1.5
+# m: joint-to-joint lengths of the five links and the fingertip 0.11 m past the last joint (the release's model)
+LINK_LENGTHS = (0.1, 0.1, 0.1, 0.1, 0.11)
 SUCCESS_DISTANCE = 0.05  # m: final tip distance below which an episode counts as a success (our choice)
 GOAL_WEIGHT = 200.0
 VELOCITY_WEIGHT = 10.0
@@ -62,7 +68,7 @@ def reacher_return(
 
 
 def reacher_mp_config(num_params: int = 30) -> ProDMPConfig:
-    """ProDMP of the authors' 5LR runs: 5 basis functions + goal per joint, relative goal (30 params).
+    """ProDMP of the authors' 5LR runs: 5 basis functions + goal per joint, relative goal (30 params), tau 1.5 s.
 
     :param num_params: 30 (authors' released setting, with goal) or 25 (the paper's text: no goal)
     """
@@ -70,7 +76,7 @@ def reacher_mp_config(num_params: int = 30) -> ProDMPConfig:
         raise ValueError(f"num_params must be 25 or 30, got {num_params}")
     return ProDMPConfig(
         num_dof=5,
-        duration=HORIZON * FRAME_SKIP * 0.01,
+        duration=MP_TAU,
         num_basis=5,
         basis_bandwidth_factor=3.0,
         alpha=10.0,
@@ -87,11 +93,13 @@ def reacher_mp_config(num_params: int = 30) -> ProDMPConfig:
 class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
     """
     ## Description
-    A planar arm of five 0.1 m links has to reach a goal with its tip (paper appendix, "Extended
-    5-Link Reacher Task"; Otto et al. 2023 restricted goals to y >= 0, here they cover all four
-    quadrants, which makes the task multi-modal). The arm starts straight along +x at rest. One
-    ``step`` executes a whole 4 s episode: the ProDMP desired joint trajectory is tracked by a PD
-    controller (Kp = 1, Kd = 0.1 on the normalised torque, clipped to [-1, 1], gear 200).
+    A planar arm of five 0.1 m links has to reach a goal with its tip, 0.11 m past the last joint
+    (paper appendix, "Extended 5-Link Reacher Task"; Otto et al. 2023 restricted goals to y >= 0, here
+    they cover all four quadrants, which makes the task multi-modal). The arm starts straight along +x
+    at rest. One ``step`` executes a whole 4 s episode: the ProDMP desired joint trajectory (tau 1.5 s,
+    then held at its end) is tracked by a PD controller (Kp = 1, Kd = 0.1 on the normalised torque,
+    clipped to [-1, 1], gear 200). Joints 1-4 are unlimited; joint 5 is limited to [-3, 3] rad by the
+    simulator (as in the authors' model).
 
     ## Context space
     ``Box(-0.5, 0.5, (2,), float64)``: the goal (x, y); valid contexts have norm <= 0.5 (a context
@@ -101,17 +109,16 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
     30 parameters by default: per joint 5 basis weights and the (relative) goal, joint-major as in
     mp_pytorch; ``num_params=25`` gives the paper's text variant without the goal parameter. ProDMP
     settings of the authors' runs: basis bandwidth factor 3, alpha 10, alpha_phase 3, auto-scaled
-    basis, weights and goal scale 0.3. The Box is ``[-10, 10]^P``; values outside are executed as
-    they are (nothing is clipped).
+    basis, weights and goal scale 0.3, tau = 1.5 s (the release's MP default; the episode lasts 4 s).
+    The Box is ``[-10, 10]^P``; values outside are executed as they are (nothing is clipped).
 
     ## Rewards
     Sparse in time: ``-tau_t`` every control step with ``tau_t = sum_i a_i^2`` (here the mean of
     ``a^2`` over the two physics steps of a control step, as the servo acts at every physics step),
     and at the end ``-200 * ||p_tip - p_goal|| - 10 * sum_i qd_i^2``. ``info`` holds
     ``reward_ctrl``, ``reward_goal``, ``reward_velocity`` and ``distance``.
-    A desired trajectory that leaves the joint limits (joints 2-5: [-3, 3] rad; joint 1 unlimited)
-    is rejected before simulation with the return ``r_traj = -sum (|q_d| - |q_b|)`` over the
-    violating entries (``executed=False``).
+    No desired trajectory is rejected (the paper gives no trajectory penalty for 5LR and the release
+    checks none): joint 5's limit acts in the simulation.
 
     ## Success
     Final tip distance below 0.05 m (the paper gives no criterion for 5LR; this is ours).
@@ -119,13 +126,17 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
     ## Episode end
     After 200 control steps of 0.02 s (0.01 s x frame skip 2); ``terminated`` is always True.
 
-    ## Differences from the paper
-    The PD law runs inside MuJoCo at every physics step (the authors hold the torque for the two
+    ## Differences from the paper and the release
+    The paper does not give tau, the fingertip offset or joint limits; they follow the release. The
+    PD law runs inside MuJoCo at every physics step (the authors hold the torque for the two
     physics steps of a control step); the goal and velocity terms use the state after the last
     step.
 
     ## Version history
-    - v0: first version.
+    - v0: first version. Changed in place (sb3-diskill 0.2) to match the authors' release: ProDMP tau
+      1.5 s (was the 4 s episode), no trajectory rejection (was ``-sum`` of the excess over [-3, 3] on
+      joints 2-5) and only joint 5 limited in the model (were joints 2-5), fingertip at 0.11 m (was
+      0.10). Results before and after are not comparable.
 
     :param num_params: 30 (default, authors' runs) or 25 (paper text)
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
@@ -163,6 +174,9 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
             height=height,
         )
         self.observation_space = spaces.Box(-GOAL_RADIUS, GOAL_RADIUS, shape=(2,), dtype=np.float64)
+        # no trajectory check (the release has none): joint 5's limit is left to the simulator
+        self.joint_low = np.full_like(self.joint_low, -np.inf)
+        self.joint_high = np.full_like(self.joint_high, np.inf)
         self._target_adr = (
             1
             + self.model.jnt_qposadr[
@@ -223,7 +237,8 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
     ``terminated`` after 200 steps (the task has a fixed horizon; its last reward depends on it).
 
     ## Version history
-    - v0: first version.
+    - v0: first version. Changed in place (sb3-diskill 0.2): the model of :class:`Reacher5LEnv` (fingertip
+      0.11 m, only joint 5 limited).
     """
 
     metadata = {"render_modes": ["human", "rgb_array", "depth_array", "rgbd_tuple"], "render_fps": 50}
@@ -276,7 +291,7 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
         return self._get_obs()
 
     def step(self, action: np.ndarray):
-        action = np.asarray(action, dtype=np.float64)
+        action = as_real_array(action, "action")  # refuses strings and complex values
         if action.shape != (5,) or not np.all(np.isfinite(action)):
             raise ValueError(f"action must be a finite array of shape (5,), got {action}")
         a = np.clip(action, -1.0, 1.0)

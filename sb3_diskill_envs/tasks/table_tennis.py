@@ -1,9 +1,16 @@
-"""Robot table tennis (TT) and table tennis hard (TT-H) of the paper's appendix, black-box."""
+"""Robot table tennis (TT) and table tennis hard (TT-H) of the paper's appendix, black-box.
+
+The defaults reproduce the authors' released environment (ALRhub/di-skill, its bundled fancy_gym:
+``envs/mujoco/table_tennis/table_tennis_env.py``, ``table_tennis_utils.py`` and the XML files beside them,
+``diskill/contextual_envs/gym_wrappers/contextual_table_tennis_wrapper.py``); ``variant="paper"`` gives the
+paper's literal reward, penalty and ranges, ``ball="regulation"`` an ITTF ball.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
+import mujoco
 import numpy as np
 import torch
 from gymnasium import spaces
@@ -20,26 +27,51 @@ TABLE_SURFACE_Z = 0.77  # m, playing surface
 TABLE_HALF_LENGTH = 1.37  # m (2.74 m table)
 TABLE_HALF_WIDTH = 0.7625  # m (1.525 m table)
 NET_TOP_Z = TABLE_SURFACE_Z + 0.1525  # m, 15.25 cm net
-BALL_RADIUS = 0.02  # m (40 mm ball)
 GRAVITY = 9.81  # m/s^2
-# The serve (authors' values): the ball starts at rest height 1.75 m above the context's (x, y) with velocity
-# (v_x, 0, 0.5); v_x = 2.5 m/s for TT, the context's v_x for TT-H.
-SERVE_Z = 1.75
+#: ball option -> MJCF in sb3_diskill_envs/assets (both include table_tennis_scene.xml)
+BALLS = {
+    "release": "table_tennis.xml",  # the authors' ball: 50 mm, 100 g, three slide joints
+    "regulation": "table_tennis_regulation.xml",  # ITTF: 40 mm, 2.7 g, free joint
+}
+BALL_RADIUS = 0.025  # m, the default (release) ball's; an env reads its own from the model (``ball_radius``)
+# The serve (the release's set_context): the ball starts 1.85 m high above the context's (x, y)
+# (its body sits at z = 0.1 and the slide joint tar_z is set to 1.75) with velocity (v_x, 0, 0.5);
+# v_x = 2.5 m/s for TT, the context's v_x for TT-H.
+SERVE_Z = 1.85
 SERVE_VEL_Z = 0.5
 SERVE_VEL_X = 2.5
-# A serve is valid if the ball clears the net and its first bounce is on the robot's half inside this x-range.
+# The release's valid serves (table_tennis_utils.py, is_init_state_valid_batch; for TT the same test with
+# v_x = 2.5, is_init_state_valid_only_rndm_pos_batch): start at x <= -0.2 with v_x >= 0, ball centre past
+# x = 0.05 when it has fallen to 0.1 m above the table, ball centre at x <= 1.1 when it has fallen to the
+# table's height, |y| <= 0.6 (the release computes the heights relative to the table, from 1.75 - 0.77 +
+# 0.1 = 1.85 - 0.77 m).
+RELEASE_SERVE_X_MAX = -0.2
+RELEASE_SERVE_NET = (0.1, 0.05)  # (height above the table, smallest x)
+RELEASE_SERVE_LAND = (0.0, 1.1)  # (height above the table, largest x)
+RELEASE_SERVE_Y_MAX = 0.6
+# The paper variant's valid serves (this project's physical reading): the ball clears the net and its first
+# bounce is on the robot's half inside this x-range.
 SERVE_LANDING_X = (0.05, 1.2)
 ROBOT_INIT_QPOS = np.array([0.0, 0.0, 0.0, 1.5, 0.0, 0.0, 1.5])  # authors' ready pose (rad)
 
-BALL_LOW, BALL_HIGH = np.array([-1.0, -0.65]), np.array([-0.2, 0.65])  # serve start x, y (opponent's half)
-GOAL_LOW, GOAL_HIGH = np.array([-1.0, -0.6]), np.array([-0.2, 0.6])  # desired landing x, y (opponent's half)
+# Context ranges: serve start (x, y) above the opponent's half, goal (x, y) on the opponent's half. The
+# release samples both from CONTEXT_BOUNDS_4DIMS / _5DIMS (goal y in [-0.65, 0.65]); the paper's goal y is
+# in [-0.6, 0.6].
+BALL_LOW, BALL_HIGH = np.array([-1.0, -0.65]), np.array([-0.2, 0.65])
+GOAL_LOW, GOAL_HIGH = np.array([-1.0, -0.65]), np.array([-0.2, 0.65])
+PAPER_GOAL_LOW, PAPER_GOAL_HIGH = np.array([-1.0, -0.6]), np.array([-0.2, 0.6])
 VEL_X_RANGE = (1.5, 4.0)  # TT-H: the ball's initial x-velocity (m/s)
+
+VARIANTS = ("release", "paper")
 
 # ------------------------------------------------------------------------------------------ time and MP
 HORIZON = 350  # control steps of 0.002 s x frame skip 4 (2.8 s)
 FRAME_SKIP = 4
 TAU_BOUND = (0.56, 1.5)  # s
 DELAY_BOUND = (0.05, 0.6)  # s
+# The release's rejection penalty (table_tennis_env.py, _get_traj_invalid_penalty): weight of the tau / delay
+# excess against the mean joint-limit excess.
+RELEASE_DURATION_WEIGHT = 3.0
 SUCCESS_DISTANCE = 0.2  # m
 REWARD_TERMS = ("reward_base", "reward_racket", "reward_landing")
 # Diagnostics in ``info`` besides the reward terms (0 / False for trajectories rejected before simulation).
@@ -56,38 +88,77 @@ DIAGNOSTICS = {
 }
 
 
+def _check_variant(variant: str, name: str = "variant") -> str:
+    if variant not in VARIANTS:
+        raise ValueError(f"{name} must be one of {VARIANTS}, got {variant!r}")
+    return variant
+
+
 # ------------------------------------------------------------------------------------------------ serve
-def serve_landing_points(ball_xy: np.ndarray, vel_x: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+def _fall_time(height: float, vel_z: float = SERVE_VEL_Z) -> float:
+    """Time at which a ball thrown up from ``SERVE_Z`` with ``vel_z`` has fallen to ``height`` (the later root
+    of SERVE_Z + vel_z t - g t^2 / 2 = height)."""
+    return vel_z / GRAVITY + np.sqrt(vel_z**2 / GRAVITY**2 + 2.0 * (SERVE_Z - height) / GRAVITY)
+
+
+def serve_landing_points(
+    ball_xy: np.ndarray, vel_x: np.ndarray | float, ball_radius: float = BALL_RADIUS
+) -> tuple[np.ndarray, np.ndarray]:
     """Analytic first bounce of the serve (projectile without drag): where and when the ball first touches the
     table plane (its centre one radius above the surface).
 
     :param ball_xy: serve start (x, y), (B, 2)
     :param vel_x: initial x-velocity, (B,) or a float
+    :param ball_radius: the ball's radius (m)
     :return: landing points (B, 2) and flight times (B,)
     """
-    drop = SERVE_Z - (TABLE_SURFACE_Z + BALL_RADIUS)
-    t_land = (SERVE_VEL_Z + np.sqrt(SERVE_VEL_Z**2 + 2.0 * GRAVITY * drop)) / GRAVITY  # scalar
+    t_land = _fall_time(TABLE_SURFACE_Z + ball_radius)  # scalar
     vel_x = np.broadcast_to(np.asarray(vel_x, dtype=np.float64), ball_xy.shape[:1])
     landing = np.stack([ball_xy[:, 0] + vel_x * t_land, ball_xy[:, 1]], axis=-1)  # (B, 2), v_y = 0
     return landing, np.full(ball_xy.shape[0], t_land)
 
 
-def serve_is_valid(ball_xy: np.ndarray, vel_x: np.ndarray | float) -> np.ndarray:
-    """Whether a serve clears the net (ball centre at least one radius above the net's top at x = 0) and first
-    bounces on the robot's half with ``SERVE_LANDING_X[0] <= x <= SERVE_LANDING_X[1]``.
+def release_serve_is_valid(ball_xy: np.ndarray, vel_x: np.ndarray | float) -> np.ndarray:
+    """The release's test of a serve (``is_init_state_valid_batch``; with v_x = 2.5 its TT form): the start is
+    at x <= -0.2 with v_x >= 0, the ball centre is past x = 0.05 when it has fallen to 0.1 m above the table,
+    it is at x <= 1.1 when it has fallen to the table's height, and |y| <= 0.6 (v_y = 0). Heights are those
+    of the ball's centre on the projectile from the 1.85 m start with v_z = 0.5 m/s.
+
+    :param ball_xy: serve start (x, y), (B, 2)
+    :param vel_x: initial x-velocity, (B,) or a float
+    :return: (B,) bool
+    """
+    x, y = ball_xy[:, 0], ball_xy[:, 1]
+    vel_x = np.broadcast_to(np.asarray(vel_x, dtype=np.float64), x.shape)
+    t_net = _fall_time(TABLE_SURFACE_Z + RELEASE_SERVE_NET[0])
+    t_land = _fall_time(TABLE_SURFACE_Z + RELEASE_SERVE_LAND[0])
+    return (
+        (x <= RELEASE_SERVE_X_MAX)
+        & (vel_x >= 0.0)
+        & (x + vel_x * t_net >= RELEASE_SERVE_NET[1])
+        & (x + vel_x * t_land <= RELEASE_SERVE_LAND[1])
+        & (np.abs(y) <= RELEASE_SERVE_Y_MAX)
+    )
+
+
+def serve_is_valid(ball_xy: np.ndarray, vel_x: np.ndarray | float, ball_radius: float = BALL_RADIUS) -> np.ndarray:
+    """The paper variant's test of a serve: it clears the net (ball centre at least one radius above the net's
+    top at x = 0) and first bounces on the robot's half with ``SERVE_LANDING_X[0] <= x <= SERVE_LANDING_X[1]``
+    and the ball inside the table's width.
 
     :param ball_xy: serve start (x, y), (B, 2), x < 0
     :param vel_x: initial x-velocity, (B,) or a float, > 0
+    :param ball_radius: the ball's radius (m)
     :return: (B,) bool
     """
     vel_x = np.broadcast_to(np.asarray(vel_x, dtype=np.float64), ball_xy.shape[:1])
-    landing, _ = serve_landing_points(ball_xy, vel_x)
+    landing, _ = serve_landing_points(ball_xy, vel_x, ball_radius)
     towards_robot = (vel_x > 0) & (ball_xy[:, 0] < 0)
     t_net = -ball_xy[:, 0] / np.where(towards_robot, vel_x, 1.0)  # (B,) time at which the ball is above the net
     z_net = SERVE_Z + SERVE_VEL_Z * t_net - 0.5 * GRAVITY * t_net**2
     on_half = (landing[:, 0] >= SERVE_LANDING_X[0]) & (landing[:, 0] <= SERVE_LANDING_X[1])
-    on_table = np.abs(landing[:, 1]) <= TABLE_HALF_WIDTH - BALL_RADIUS
-    return towards_robot & (z_net >= NET_TOP_Z + BALL_RADIUS) & on_half & on_table
+    on_table = np.abs(landing[:, 1]) <= TABLE_HALF_WIDTH - ball_radius
+    return towards_robot & (z_net >= NET_TOP_Z + ball_radius) & on_half & on_table
 
 
 # ------------------------------------------------------------------------------------------------ reward
@@ -102,8 +173,9 @@ def episode_events(
     """Hit, landing and end of each episode from the per-row contact flags (paper appendix, "The episode ends
     when ... the ball did land on the floor without hitting, or on the floor or table after hitting").
 
-    As in the authors' environment a hit is the first ball-racket contact before any floor contact; the
-    landing after a hit is the first ball-floor or ball-table contact from the hit on (floor checked first).
+    As in the authors' environment (``TableTennisEnv.step``) a hit is a ball-racket contact no later than the
+    first floor contact (the racket is checked first within a physics step); the landing after a hit is the
+    first ball-floor or ball-table contact from the hit on (floor checked first).
 
     :param racket_contact: ball touches the racket, (B, N + 1) bool
     :param table_contact: ball touches the table top, (B, N + 1) bool
@@ -115,7 +187,7 @@ def episode_events(
     rows = np.arange(n_rows)  # (N + 1,)
     hit_row = _first_row(racket_contact)  # (B,)
     floor_row = _first_row(floor_contact)  # (B,)
-    hit = hit_row < np.minimum(floor_row, n_rows)
+    hit = (hit_row < n_rows) & (hit_row <= floor_row)
     after_hit = rows >= hit_row[:, None]  # (B, N + 1)
     land_row = _first_row((table_contact | floor_contact) & after_hit & hit[:, None])  # (B,)
     landed = land_row < n_rows
@@ -141,20 +213,24 @@ def table_tennis_return(
     floor_contact: np.ndarray,
     goal: np.ndarray,
     ended: np.ndarray | None = None,
+    variant: str = "release",
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Table tennis return R_task (paper appendix, "Table Tennis Easy"), vectorised over episodes.
+    """Table tennis return R_task, vectorised over episodes.
 
-    With g = tanh(min_t ||p_r - p_b||^2) over the episode and h = tanh(||p_l - p_goal||^2) in the table plane:
+    With g = tanh(min_t ||p_r - p_b||^2) over the episode and h = tanh(||p_l - p_goal||^2) in the table plane
+    (the paper's conditions; "release" is ``TableTennisEnv._get_reward`` of the release):
 
     - cond. 1, the end of the episode is not reached: 0;
-    - cond. 2, the end is reached (no hit): f_2 = 0.2 - 0.2 g;
-    - cond. 3, the robot hit the ball (no landing on the table): f_3 = 3 - 2 g - h;
+    - cond. 2, the end is reached without a hit: f_2 = 0.2 - 0.2 g;
+    - cond. 3, a hit that does not land on the table: f_3 = 3 - 2 g - h; except, in the release, a hit that
+      lands on the floor: 6 - 2 g - 4 h, plus 1 if the floor landing is at x < 0 (the paper gives any cond. 3
+      the 3 - 2 g - h);
     - cond. 4, the returned ball lands on the table (robot's half): f_4 = 6 - 2 g - 4 h;
     - cond. 5, it lands on the opponent's half (x < 0): f_5 = 7 - 2 g - 4 h.
 
-    ``p_l`` is the landing point (the ball's position at the landing contact: table or, for cond. 3, floor);
-    for a hit ball that never lands within the horizon it is the ball's closest approach to the goal in the
-    table plane (the authors' choice for that case).
+    ``p_l`` is the landing point (the ball's position at the landing contact: table or floor); for a hit ball
+    that never lands within the horizon it is the ball's closest approach to the goal in the table plane (the
+    release's choice, for both variants).
 
     :param ball_pos: ball centre, (B, N + 1, 3)
     :param racket_pos: racket centre, (B, N + 1, 3)
@@ -164,11 +240,13 @@ def table_tennis_return(
     :param goal: desired landing point (x, y), (B, 2)
     :param ended: (B,) whether the episode's end is in the record (default: all; a full-horizon record always
         reaches the end, so cond. 1 only applies to records cut short)
+    :param variant: ``"release"`` (the authors' code) or ``"paper"`` (the appendix's f_3 for every cond. 3)
     :return: returns (B,) and the terms ``reward_base``, ``reward_racket``, ``reward_landing`` (their sum is the
-        return), ``reward_branch`` (1..5), ``hit_ball``, ``ball_landed``, ``landed_on_table``, ``returned`` (on
-        the opponent's half), ``landing_x``, ``landing_y``, ``landing_distance`` (||p_l - p_goal||),
-        ``min_racket_ball_distance``, ``end_row``
+        return), ``reward_branch`` (the paper's condition 1..5), ``hit_ball``, ``ball_landed``,
+        ``landed_on_table``, ``returned`` (on the opponent's half), ``landing_x``, ``landing_y``,
+        ``landing_distance`` (||p_l - p_goal||), ``min_racket_ball_distance``, ``end_row``
     """
+    _check_variant(variant)
     batch, n_rows = ball_pos.shape[:2]
     ended = np.ones(batch, dtype=bool) if ended is None else np.asarray(ended, dtype=bool)
     ev = episode_events(racket_contact, table_contact, floor_contact)
@@ -194,6 +272,10 @@ def table_tennis_return(
     base = np.array([0.0, 0.0, 0.2, 3.0, 6.0, 7.0])[branch]
     w_g = np.array([0.0, 0.0, 0.2, 2.0, 2.0, 2.0])[branch]
     w_h = np.array([0.0, 0.0, 0.0, 1.0, 4.0, 4.0])[branch]
+    if variant == "release":  # a hit that lands on the floor: 6 - 2 g - 4 h, +1 beyond the net
+        on_floor = (branch == 3) & ev["landed"]
+        base = np.where(on_floor, 6.0 + (landing[:, 0] < 0.0), base)
+        w_h = np.where(on_floor, 4.0, w_h)
     terms = {
         "reward_base": base,
         "reward_racket": -w_g * g,
@@ -211,6 +293,27 @@ def table_tennis_return(
     }
     returns = terms["reward_base"] + terms["reward_racket"] + terms["reward_landing"]
     return returns, terms
+
+
+def rejection_return(
+    joint_excess: np.ndarray, duration_excess: np.ndarray, num_entries: int, variant: str = "release"
+) -> np.ndarray:
+    """Return of a desired trajectory rejected before simulation.
+
+    - ``"release"`` (``TableTennisEnv._get_traj_invalid_penalty``): -(mean over the T x D desired entries of
+      the excess over the joint limits + 3 x the excess of tau and delay over their bounds);
+    - ``"paper"``: r_traj = -sum_(i, j) (|tau_ij| - |q_j^b|) over the violating entries, plus the tau / delay
+      excess (unweighted).
+
+    :param joint_excess: (B,) summed excess of the desired positions over the joint limits (all T x D entries)
+    :param duration_excess: (B,) summed excess of tau and delay over their bounds
+    :param num_entries: T x D, the number of desired entries (350 x 7)
+    :param variant: ``"release"`` or ``"paper"``
+    :return: (B,) <= 0
+    """
+    if _check_variant(variant) == "release":
+        return -(joint_excess / num_entries + RELEASE_DURATION_WEIGHT * duration_excess)
+    return -(joint_excess + duration_excess)
 
 
 def table_tennis_mp_config() -> ProDMPConfig:
@@ -249,15 +352,29 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
 
     Frame (the authors'): table centred at the origin, playing surface at z = 0.77 m, net on x = 0, robot
     base at (2.1, 0, 2.0) above the x > 0 end; the robot's half is x > 0, the opponent's half x < 0. The
-    ball starts 1.75 m high above the context's serve point on the opponent's half with velocity (2.5, 0,
-    0.5) m/s (TT-H: (v_x, 0, 0.5) with the context's v_x), first bounces on the robot's half (at
-    :func:`serve_landing_points`) and flies on towards the robot.
+    ball starts 1.85 m high (as in the release: its body sits at z = 0.1 and its joint tar_z is set to 1.75)
+    above the context's serve point on the opponent's half with velocity (2.5, 0, 0.5) m/s (TT-H: (v_x, 0,
+    0.5) with the context's v_x), first bounces on the robot's half (at :func:`serve_landing_points`) and
+    flies on towards the robot.
+
+    The default ball is the release's: 50 mm (radius 25 mm), 100 g, on three slide joints (it never spins),
+    with the release's contact settings on every ball contact (its geom has priority there): condim 4,
+    friction 0.1, solref (0.1, 0.03), solimp (0.9, 0.95, 0.001, 0.5, 2), no contact margin. These give a
+    vertical restitution of about 0.94 on the table and, off a racket held still, 1.25-1.35 (the ball
+    leaves faster than it came; a ball faster than about 10 m/s relative to the blade passes through it).
+    No air drag (as the release).
 
     ## Context space
-    ``Box([-1, -0.65, -1, -0.6], [-0.2, 0.65, -0.2, 0.6], (4,), float64)``: the serve start (x, y) above the
-    opponent's half and the goal (x, y) on the opponent's half. Every serve of the Box is valid (its first
-    bounce lies at x in [0.24, 1.04] on the robot's half). TT-H adds the ball's initial x-velocity, see
-    :class:`TableTennisHardEnv`.
+    ``Box([-1, -0.65, -1, -0.65], [-0.2, 0.65, -0.2, 0.65], (4,), float64)``: the serve start (x, y) above
+    the opponent's half and the goal (x, y) on the opponent's half (the release's ``CONTEXT_BOUNDS_4DIMS``).
+    Valid contexts are those whose serve passes the release's test (:func:`release_serve_is_valid` with
+    v_x = 2.5, the release's ``is_init_state_valid_only_rndm_pos_batch``): |y| <= 0.6 and x <= -0.2074 (a
+    serve from further forward would reach the table's height beyond x = 1.1); 91.5% of the serve Box (and
+    of the context Box). ``sample_contexts`` draws uniformly from the valid set (batched rejection, as the
+    release's resampling of the invalid serves); a context outside it raises ``ValueError``.
+    ``variant="paper"``: the goal's y in [-0.6, 0.6] and every serve of the Box valid (the paper gives no
+    test; with the 1.85 m start each of them bounces at x in [0.29, 1.10] on the robot's half).
+    TT-H adds the ball's initial x-velocity, see :class:`TableTennisHardEnv`.
 
     ## Parameter space
     23 parameters ``[tau, delay, w_1 (3), ..., w_7 (3)]``: the duration tau in [0.56, 1.5] s, the start delay
@@ -266,47 +383,70 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     the tau / delay bounds and ``[-5, 5]`` for the weights; weights outside are executed as they are.
 
     ## Rewards
-    R_task of the paper's appendix at the episode's end, see :func:`table_tennis_return`: 0.2 - 0.2 g without
-    a hit, 3 - 2 g - h after a hit that does not land on the table, 6 - 2 g - 4 h if it lands on the table and
-    7 - 2 g - 4 h if it lands on the opponent's half, with g = tanh(min ||p_racket - p_ball||^2) and h =
-    tanh(||p_landing - p_goal||^2). ``info`` holds ``reward_base``, ``reward_racket``, ``reward_landing``
-    (summing to the return), ``reward_branch`` (the paper's condition 2..5), ``hit_ball``, ``ball_landed``,
-    ``landed_on_table``, ``returned``, ``landing_x/y``, ``landing_distance``, ``min_racket_ball_distance``.
+    R_task at the episode's end, see :func:`table_tennis_return`, with g = tanh(min ||p_racket -
+    p_ball||^2) and h = tanh(||p_landing - p_goal||^2): 0.2 - 0.2 g without a hit; after a hit, 3 - 2 g - h if
+    the ball does not land within the horizon (h at its closest approach to the goal), 6 - 2 g - 4 h if it
+    lands on the floor (plus 1 if there at x < 0), 6 - 2 g - 4 h if it lands on the robot's half of the table
+    and 7 - 2 g - 4 h on the opponent's half (the release's ``_get_reward``). ``variant="paper"``: the
+    appendix's 3 - 2 g - h for a hit ball that lands on the floor too.
+
+    ``info`` holds ``reward_base``, ``reward_racket``, ``reward_landing`` (summing to the return),
+    ``reward_branch`` (the paper's condition 2..5; a floor landing after a hit is cond. 3), ``hit_ball``,
+    ``ball_landed``, ``landed_on_table``, ``returned``, ``landing_x/y``, ``landing_distance``,
+    ``min_racket_ball_distance``.
+
     A desired trajectory that leaves the WAM's joint limits, or a tau / delay outside its bounds, is rejected
-    before simulation with ``r_traj = -sum (excess over the limits)`` (``executed=False``).
+    before simulation (``executed=False``) with the release's return -(mean over the 350 x 7 desired entries
+    of their excess over the joint limits + 3 x the tau / delay excess), see :func:`rejection_return`
+    (typically a few thousandths: median -0.003 for weights drawn from N(0, 1); below any miss, whose return
+    is >= 0). ``variant="paper"``: the paper's r_traj = -sum (excess over the limits), plus the tau / delay
+    excess. ``trajectory_violation`` reports the summed excess (joints plus tau / delay) in both variants.
 
     ## Success
     The returned ball lands on the opponent's half of the table (x < 0) within 0.2 m of the goal.
 
     ## Episode end
     When the ball lands on the floor without a hit, when it lands on the floor or the table after a hit, or
-    after 350 control steps of 8 ms (2 ms x frame skip 4, 2.8 s). The simulation always runs the whole
-    horizon; the return only uses the rows up to the end, and ``trajectory_length`` is the number of physics
-    steps up to the end. Contacts are read from MuJoCo contact sensors at every physics step.
+    after 350 control steps of 8 ms (2 ms x frame skip 4): 2.8 s, as in the release (its black-box wrapper's
+    duration is the 350 steps x 8 ms). The simulation always runs the whole horizon; the return only uses the
+    rows up to the end, and ``trajectory_length`` is the number of physics steps up to the end. Contacts are
+    read from MuJoCo contact sensors at every physics step.
 
-    ## Differences from the paper
+    ## Arguments
+    - ``variant``: ``"release"`` (default) reproduces the authors' released environment; ``"paper"`` the
+      paper's appendix literally: cond. 3's 3 - 2 g - h for every hit without a table landing, the summed
+      r_traj, the goal's y in [-0.6, 0.6] and (TT-H) the physical serve test of :func:`serve_is_valid`.
+    - ``ball``: ``"release"`` (default), the authors' 50 mm / 100 g ball on three slide joints with their
+      contact settings (``table_tennis.xml``); ``"regulation"``, an ITTF ball, 40 mm / 2.7 g thin shell on a
+      free joint (it spins) with contacts tuned to ITTF bounces: restitution 0.87 on the table, about 0.8 on
+      the racket with a 2 cm contact margin against tunnelling (``table_tennis_regulation.xml``; a hit is
+      registered, and the ball turned, within 2 cm of the blade).
+    - ``num_threads``, ``render_mode``, ``width``, ``height``, ``camera``: see below.
+
+    ## Differences from the paper (default, ``variant="release"``)
     - The paper calls the first two context entries the incoming ball's "landing position ... on the robot's
-      table side" with x in [-1, -0.2]; in the authors' environment these are the serve's start (x, y) above
-      the opponent's half (x < 0), the robot stands at the x > 0 end, and the goal x in [-1, -0.2] is on the
-      opponent's half. We follow the authors' frame and semantics so that the ranges mean what they meant in
-      the experiments; :func:`serve_landing_points` gives the first bounce of each context.
-    - Conditions 3-5 follow the paper's text: a hit ball that lands on the floor takes cond. 3 (the authors'
-      code gives it 6 - 2 g - 4 h, plus 1 if x < 0).
-    - r_traj is the paper's sum of the excess over the joint limits (plus the excess of tau / delay over
-      their bounds); the authors' code uses the mean excess and 3 x the tau / delay excess.
-    - The goal's y-range is the paper's [-0.6, 0.6] (the authors' code samples [-0.65, 0.65]).
-    - The episode may last up to 2.8 s (the authors' black-box wrapper stops at its 2 s MP duration).
-    - The PD law runs at every physics step (the authors hold the torque for the 4 physics steps).
+      table side"; in the authors' environment (and here) they are the serve's start (x, y) above the
+      opponent's half (x < 0), the robot stands at the x > 0 end; :func:`serve_landing_points` gives the
+      first bounce of each context.
+    - Reward (a hit ball landing on the floor), rejection penalty and the goal's y-range as the release, see
+      above; ``variant="paper"`` restores the paper's.
+
+    ## Differences from the authors' release
+    - The PD law runs at every physics step (the release holds the torque for the 4 physics steps).
     - The WAM is built from Barrett's published kinematics, limits and inertias with primitive collision
-      geometry (the authors use meshes and lighter links); the ball is a real 40 mm / 2.7 g ball on a free
-      joint (the authors' is 50 mm / 100 g on three slide joints, without spin); restitution 0.87 on the
-      table and about 0.8 on the racket; no air drag (as the authors). The ball-racket contact acts from
-      2 cm before the blade's surface (contact margin, against tunnelling at dt = 2 ms), so a hit is
-      registered, and the ball turned, when it comes within 2 cm of the blade.
+      geometry (the release uses meshes and lighter links); our blade is 1.5 cm thick (the release's 1 cm).
+    - MuJoCo's ``implicitfast`` integrator; a simulation that becomes unstable is not given the release's -25.
 
     ## Version history
-    - v0: first version.
+    - v0 (this revision): the release's ball (50 mm / 100 g on three slide joints, was a 40 mm / 2.7 g free
+      ball) and contact settings (no racket margin), serve start at 1.85 m (was 1.75 m), serves with
+      |y| > 0.6 (and x > -0.2074) resampled, goal y in [-0.65, 0.65] (was [-0.6, 0.6]), the release's
+      rejection penalty (was the paper's sum) and floor-landing reward (was 3 - 2 g - h); the former
+      behaviour is ``variant="paper", ball="regulation"`` (up to the serve height).
+    - v0 (first version): the paper's reward, penalty and ranges with the regulation ball.
 
+    :param variant: ``"release"`` (default) or ``"paper"``, see Arguments
+    :param ball: ``"release"`` (default) or ``"regulation"``, see Arguments
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
     :param render_mode: ``None`` or ``"rgb_array"``
     :param width: width of rendered frames
@@ -315,7 +455,7 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     """
 
     render_camera = "side"
-    model_file = "table_tennis.xml"
+    model_file = BALLS["release"]  # the instance's follows its ``ball``
     frame_skip = FRAME_SKIP
     horizon = HORIZON
     p_gains = 0.5 * np.array([1.0, 4.0, 2.0, 4.0, 1.0, 4.0, 1.0])
@@ -326,15 +466,30 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
 
     def __init__(
         self,
+        variant: str = "release",
+        ball: str = "release",
         num_threads: int | None = None,
         render_mode: str | None = None,
         width: int = 640,
         height: int = 480,
         camera: str | None = None,
     ) -> None:
+        _check_variant(variant)
+        if ball not in BALLS:
+            raise ValueError(f"ball must be one of {tuple(BALLS)}, got {ball!r}")
         EzPickle.__init__(
-            self, num_threads=num_threads, render_mode=render_mode, width=width, height=height, camera=camera
+            self,
+            variant=variant,
+            ball=ball,
+            num_threads=num_threads,
+            render_mode=render_mode,
+            width=width,
+            height=height,
+            camera=camera,
         )
+        self.variant = variant
+        self.ball = ball
+        self.model_file = BALLS[ball]
         super().__init__(
             table_tennis_mp_config(),
             param_bound=5.0,
@@ -344,13 +499,27 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
             height=height,
             camera=camera,
         )
-        low = [*BALL_LOW, *([VEL_X_RANGE[0]] if self.random_velocity else []), *GOAL_LOW]
-        high = [*BALL_HIGH, *([VEL_X_RANGE[1]] if self.random_velocity else []), *GOAL_HIGH]
+        self.ball_radius = float(self.model.geom_size[self.model.geom("ball").id, 0])  # m
+        goal_low, goal_high = (GOAL_LOW, GOAL_HIGH) if variant == "release" else (PAPER_GOAL_LOW, PAPER_GOAL_HIGH)
+        low = [*BALL_LOW, *([VEL_X_RANGE[0]] if self.random_velocity else []), *goal_low]
+        high = [*BALL_HIGH, *([VEL_X_RANGE[1]] if self.random_velocity else []), *goal_high]
         self.observation_space = spaces.Box(np.array(low), np.array(high), dtype=np.float64)
-        ball_jnt, gx, gy = (self.model.joint(name).id for name in ("ball", "goal_x", "goal_y"))
-        self._ball_qpos = 1 + self.model.jnt_qposadr[ball_jnt] + np.arange(7)  # state indices: pos (3), quat (4)
-        self._ball_qvel = 1 + self.model.nq + self.model.jnt_dofadr[ball_jnt] + np.arange(6)
+        # The ball's position and linear velocity in the state: free joint (pos, quat) or slide joints x, y, z;
+        # both have qpos = the world position (the slide joints' ref is the body's position).
+        body = self.model.body("ball").id
+        jnt = self.model.body_jntadr[body] + np.arange(self.model.body_jntnum[body])
+        if self.model.jnt_type[jnt[0]] == mujoco.mjtJoint.mjJNT_FREE:
+            qpos, dof = self.model.jnt_qposadr[jnt[0]] + np.arange(3), self.model.jnt_dofadr[jnt[0]] + np.arange(3)
+        else:
+            qpos, dof = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]
+        self._ball_qpos = 1 + qpos  # state indices (the state starts with the time)
+        self._ball_qvel = 1 + self.model.nq + dof
+        gx, gy = (self.model.joint(name).id for name in ("goal_x", "goal_y"))
         self._goal_qpos = 1 + self.model.jnt_qposadr[[gx, gy]]
+        # valid fraction of the Box (sizes sample_contexts' draws); a fixed probe, so that sample_contexts(n, rng)
+        # depends on n and rng only
+        probe = np.random.default_rng(0).uniform(low, high, size=(4096, len(low)))
+        self._acceptance = max(float(self.contexts_valid(probe).mean()), 0.05)
 
     # -------------------------------------------------------------------------------------- contexts
     def _split(self, contexts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -359,28 +528,48 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
             return contexts[:, :2], contexts[:, 2], contexts[:, 3:5]
         return contexts[:, :2], np.full(contexts.shape[0], SERVE_VEL_X), contexts[:, 2:4]
 
+    def serves_valid(self, contexts: np.ndarray) -> np.ndarray:
+        """Whether each context's serve passes the variant's test (release: :func:`release_serve_is_valid`;
+        paper: TT every serve, TT-H :func:`serve_is_valid`); the Box is not checked.
+
+        :param contexts: (B, dc)
+        :return: (B,) bool
+        """
+        ball_xy, vel_x, _ = self._split(contexts)
+        if self.variant == "release":
+            return release_serve_is_valid(ball_xy, vel_x)
+        if not self.random_velocity:
+            return np.ones(contexts.shape[0], dtype=bool)
+        return serve_is_valid(ball_xy, vel_x, self.ball_radius)
+
     def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Uniform contexts on the valid set: draws from the Box, keeps the valid ones, draws again for the
+        missing ones (batched rejection, as the release resamples its invalid serves)."""
         low, high = self.observation_space.low, self.observation_space.high
-        out = np.empty((0, low.shape[0]))
-        while out.shape[0] < n:  # rejection sampling of the serves that cannot be played (TT-H)
-            draw = rng.uniform(low, high, size=(2 * (n - out.shape[0]) + 8, low.shape[0]))
-            out = np.concatenate([out, draw[self.contexts_valid(draw)]])
-        return out[:n]
+        chunks, have = [], 0
+        while have < n:
+            size = int(np.ceil(1.2 * (n - have) / self._acceptance)) + 16
+            draw = rng.uniform(low, high, size=(size, low.shape[0]))
+            valid = self.contexts_valid(draw)
+            chunks.append(draw[valid])
+            have += int(valid.sum())
+        return np.concatenate(chunks)[:n]
 
     def contexts_valid(self, contexts: np.ndarray) -> np.ndarray:
-        ball_xy, vel_x, _ = self._split(contexts)
-        return super().contexts_valid(contexts) & serve_is_valid(ball_xy, vel_x)
+        return super().contexts_valid(contexts) & self.serves_valid(contexts)
 
     def context_set_description(self) -> str:
         box = super().context_set_description()
+        if self.variant == "release":
+            return f"{box} with a serve that passes the release's test (release_serve_is_valid)"
         if not self.random_velocity:
             return box
-        return f"{box} with a serve that clears the net and bounces on the robot's half"
+        return f"{box} with a serve that clears the net and bounces on the robot's half (serve_is_valid)"
 
     # ---------------------------------------------------------------------------------------- states
     def initial_states(self, contexts: np.ndarray, arm_qpos: np.ndarray | None = None) -> np.ndarray:
         """Initial states: the arm at the ready pose (or ``arm_qpos``, (B, 7)) at rest, the ball at its serve
-        start with its serve velocity, the goal marker at the goal.
+        start with its serve velocity (and, on a free joint, no spin), the goal marker at the goal.
 
         :param contexts: (B, dc)
         :param arm_qpos: optional initial joint angles (B, 7) (analysis and tests; episodes use the ready pose)
@@ -388,15 +577,11 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
         """
         ball_xy, vel_x, goal = self._split(contexts)
         batch = contexts.shape[0]
-        states = np.tile(self._template_state, (batch, 1))  # (B, nstate)
+        states = np.tile(self._template_state, (batch, 1))  # (B, nstate); ball orientation / spin: identity, 0
         states[:, self._qpos_adr] = ROBOT_INIT_QPOS if arm_qpos is None else arm_qpos
         states[:, self._qvel_adr] = 0.0
-        states[:, self._ball_qpos] = np.column_stack(
-            [ball_xy, np.full(batch, SERVE_Z), np.ones(batch), np.zeros((batch, 3))]
-        )
-        states[:, self._ball_qvel] = np.column_stack(
-            [vel_x, np.zeros(batch), np.full(batch, SERVE_VEL_Z), np.zeros((batch, 3))]
-        )
+        states[:, self._ball_qpos] = np.column_stack([ball_xy, np.full(batch, SERVE_Z)])
+        states[:, self._ball_qvel] = np.column_stack([vel_x, np.zeros(batch), np.full(batch, SERVE_VEL_Z)])
         states[:, self._goal_qpos] = goal
         return states
 
@@ -427,6 +612,12 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     # --------------------------------------------------------------------------------------- returns
     def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         returns, infos = super()._execute(contexts, params)
+        rejected = ~infos["executed"]
+        if np.any(rejected):
+            # the base's trajectory_violation is the summed joint excess plus the tau / delay excess
+            duration = self._duration_violation(params[rejected])
+            joint = np.maximum(infos["trajectory_violation"][rejected] - duration, 0.0)
+            returns[rejected] = rejection_return(joint, duration, self.horizon * self.model.nu, self.variant)
         for key, dtype in DIAGNOSTICS.items():  # the same keys whether or not any trajectory was executed
             infos.setdefault(key, np.zeros(contexts.shape[0], dtype=dtype))
         return returns, infos
@@ -444,6 +635,7 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
             sensor("ball_table_contact")[..., 0] > 0,
             sensor("ball_floor_contact")[..., 0] > 0,
             goal,
+            variant=self.variant,
         )
         terms["success"] = terms["returned"] & (terms["landing_distance"] < SUCCESS_DISTANCE)
         terms["trajectory_length"] = terms.pop("end_row").astype(np.int64)  # physics steps up to the end
@@ -457,19 +649,26 @@ class TableTennisHardEnv(TableTennisEnv):
     ball's initial x-velocity as a fifth context entry, so the serve's speed and bounce point vary.
 
     ## Context space
-    ``Box([-1, -0.65, 1.5, -1, -0.6], [-0.2, 0.65, 4, -0.2, 0.6], (5,), float64)``: serve start (x, y), the
-    ball's initial x-velocity (m/s) and the goal (x, y) (the authors' order). Not every combination can be
-    served: valid contexts are those whose serve clears the net and first bounces on the robot's half at
-    0.05 <= x <= 1.2 (:func:`serve_is_valid`); ``sample_contexts`` resamples the others (uniform on the valid
-    set) and a context outside it raises ``ValueError``.
+    ``Box([-1, -0.65, 1.5, -1, -0.65], [-0.2, 0.65, 4, -0.2, 0.65], (5,), float64)``: serve start (x, y), the
+    ball's initial x-velocity (m/s) and the goal (x, y) (the release's ``CONTEXT_BOUNDS_5DIMS`` and order).
+    Not every combination can be served: valid contexts are those whose serve passes the release's
+    ``is_init_state_valid_batch`` (:func:`release_serve_is_valid`, with the 1.85 m start): x <= -0.2, the
+    ball centre past x = 0.05 when it has fallen to 0.1 m above the table (it has passed the net), at
+    x <= 1.1 when it has fallen to the table's height, and |y| <= 0.6. That is 60.5% of the context Box
+    (65.6% of the (x, v_x) rectangle times 12/13 of the y-range); slow serves from far back and fast serves
+    from near the net are not valid. ``sample_contexts`` draws uniformly from the valid set (batched
+    rejection) and a context outside it raises ``ValueError``. ``variant="paper"``: the goal's y in [-0.6,
+    0.6] and :func:`serve_is_valid` (the serve clears the net and first bounces at 0.05 <= x <= 1.2 on the
+    table), the test of this env's first version.
 
-    ## Parameter space, Rewards, Success, Episode end, Differences from the paper
-    As :class:`TableTennisEnv`. The authors' validity test differs slightly: it asks for a first bounce at
-    x >= 0.05 and a ball still above the table's x-range 0.1 m below the table's height (about x <= 1.05),
-    and for |y| <= 0.6, which also trims the y-range.
+    ## Parameter space, Rewards, Success, Episode end, Arguments, Differences
+    As :class:`TableTennisEnv`.
 
     ## Version history
-    - v0: first version.
+    - v0 (this revision): as :class:`TableTennisEnv`, and the release's serve test (was the physical test
+      of :func:`serve_is_valid` from 1.75 m, 23% of whose contexts lie outside the release's set: 15% bounce
+      deep near the robot, 8% have |y| > 0.6).
+    - v0 (first version): the paper's reward, penalty and ranges with the regulation ball.
     """
 
     random_velocity = True
