@@ -4,16 +4,24 @@ Each run trains for ``--budget`` episodes with the paper's hyperparameters for t
 reacher) and evaluates at every ``--eval-every`` episodes on ``--eval-contexts`` fresh contexts with the
 paper's protocol (expert sampled from the gating, its mean executed; BBRL: its mean). Runs execute in
 parallel processes (one simulation thread and one torch thread each). Prints one Markdown table per metric:
-IQM (interquartile mean over seeds) at each checkpoint, and the final tip distance on the reacher.
+IQM (interquartile mean over seeds) at each checkpoint, and the final tip distance on the reacher, and the
+training statistics of the last iteration (``train/context_entropy``, ``train/active_experts``, ...).
 
-Run: ``python benchmarks/learning.py --env diskill/Reacher5L-v0 --budget 40000 --seeds 3 --workers 2``
+Every finished run writes ``<out>/<algo>_seed<k>.json`` (its curve, final statistics and time) at once; a later
+call with the same ``--out`` skips the runs whose file exists, so a stopped benchmark resumes (an unfinished run
+starts again from its beginning: a run takes minutes) and ``--report`` prints the tables from the files alone.
+
+Run: ``python benchmarks/learning.py --env diskill/Reacher5L-v0 --budget 45000 --seeds 3 --workers 2``
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -80,7 +88,11 @@ def evaluate(model, env, n_contexts: int, seed: int) -> dict[str, float]:
     return out
 
 
-def run(algo: str, env_id: str, seed: int, budget: int, eval_every: int, eval_contexts: int) -> dict:
+# training statistics of the last iteration that the report prints (those an algorithm does not log are left out)
+FINAL_STATS = ("context_entropy", "active_experts", "expert_entropy")
+
+
+def run(algo: str, env_id: str, seed: int, budget: int, eval_every: int, eval_contexts: int, out: str) -> dict:
     import gymnasium as gym
     import torch as th
 
@@ -101,7 +113,44 @@ def run(algo: str, env_id: str, seed: int, budget: int, eval_every: int, eval_co
         # whole iterations: the checkpoint is the first iteration boundary at or after the target
         model.learn(target - model.num_timesteps, reset_num_timesteps=False)
         curve.append((model.num_timesteps, evaluate(model, base, eval_contexts, seed)))
-    return {"algo": algo, "seed": seed, "curve": curve, "seconds": time.perf_counter() - start}
+    final = {k: float(v) for k, v in model._train_stats.items() if k in FINAL_STATS}
+    result = {"algo": algo, "seed": seed, "curve": curve, "final_stats": final, "seconds": time.perf_counter() - start}
+    path = Path(out) / f"{algo}_seed{seed}.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, path)  # atomic: a stop never leaves half a result
+    return result
+
+
+def report(results: list[dict], algos: list[str], budget: int, eval_every: int, eval_contexts: int) -> None:
+    """Print the Markdown tables (IQM over seeds) of the given runs."""
+    for metric in ("return", "success", "distance"):
+        print(f"\nIQM evaluation {metric} ({eval_contexts} contexts; gating-sampled expert, mean parameters)")
+        print("columns: checkpoint targets in episodes (each run checkpoints at its first iteration boundary after)")
+        steps = list(range(0, budget + 1, eval_every))
+        print("| algo | " + " | ".join(str(t) for t in steps) + " | seconds/run |")
+        print("|---" * (len(steps) + 2) + "|")
+        for algo in algos:
+            runs = [r for r in results if r["algo"] == algo]
+            if not runs:
+                continue
+            cells = []
+            for i in range(len(steps)):
+                vals = [r["curve"][i][1].get(metric, np.nan) for r in runs if i < len(r["curve"])]
+                cells.append(f"{iqm(vals):.3f}" if metric != "return" else f"{iqm(vals):.1f}")
+            secs = np.mean([r["seconds"] for r in runs])
+            print(f"| {algo} | " + " | ".join(cells) + f" | {secs:.0f} |")
+    print(f"\nTraining statistics of the last iteration (IQM over seeds; train/<name> in TensorBoard), at {budget}")
+    print("| algo | seeds | " + " | ".join(FINAL_STATS) + " |")
+    print("|---" * (len(FINAL_STATS) + 2) + "|")
+    for algo in algos:
+        runs = [r for r in results if r["algo"] == algo]
+        if runs:
+            cells = [
+                f"{iqm([r['final_stats'][k] for r in runs]):.3f}" if k in runs[0].get("final_stats", {}) else "-"
+                for k in FINAL_STATS
+            ]
+            print(f"| {algo} | {len(runs)} | " + " | ".join(cells) + " |")
 
 
 def main() -> None:
@@ -113,32 +162,30 @@ def main() -> None:
     parser.add_argument("--eval-contexts", type=int, default=500)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default="benchmarks/results/learning", help="folder of the per-run result files")
+    parser.add_argument("--report", action="store_true", help="only print the tables of the runs in --out")
     args = parser.parse_args()
     if args.env != "diskill/Reacher5L-v0":
         raise SystemExit("only the reacher's hyperparameters are wired in here; use python -m sb3_diskill.evaluate")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    wanted = [(a, s) for a in args.algos for s in range(args.seeds)]
+    done = {(a, s): out / f"{a}_seed{s}.json" for a, s in wanted if (out / f"{a}_seed{s}.json").exists()}
     jobs = [
-        (a, args.env, s, args.budget, args.eval_every, args.eval_contexts)
-        for a in args.algos
-        for s in range(args.seeds)
+        (a, args.env, s, args.budget, args.eval_every, args.eval_contexts, str(out))
+        for a, s in wanted
+        if (a, s) not in done
     ]
     start = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        results = list(pool.map(run, *zip(*jobs, strict=True)))
+    if jobs and not args.report:
+        print(f"{len(jobs)} runs to do, {len(done)} already in {out}", flush=True)
+        with ProcessPoolExecutor(max_workers=args.workers) as pool:
+            list(pool.map(run, *zip(*jobs, strict=True)))
+    results = [
+        json.loads((out / f"{a}_seed{s}.json").read_text()) for a, s in wanted if (out / f"{a}_seed{s}.json").exists()
+    ]
     print(f"{args.env}: {args.seeds} seeds, budget {args.budget} episodes, wall {time.perf_counter() - start:.0f} s")
-    for metric in ("return", "success", "distance"):
-        print(f"\nIQM evaluation {metric} ({args.eval_contexts} contexts; gating-sampled expert, mean parameters)")
-        print("columns: checkpoint targets in episodes (each run checkpoints at its first iteration boundary after)")
-        steps = list(range(0, args.budget + 1, args.eval_every))
-        print("| algo | " + " | ".join(str(t) for t in steps) + " | seconds/run |")
-        print("|---" * (len(steps) + 2) + "|")
-        for algo in args.algos:
-            runs = [r for r in results if r["algo"] == algo]
-            cells = []
-            for i in range(len(steps)):
-                vals = [r["curve"][i][1].get(metric, np.nan) for r in runs if i < len(r["curve"])]
-                cells.append(f"{iqm(vals):.3f}" if metric != "return" else f"{iqm(vals):.1f}")
-            secs = np.mean([r["seconds"] for r in runs])
-            print(f"| {algo} | " + " | ".join(cells) + f" | {secs:.0f} |")
+    report(results, args.algos, args.budget, args.eval_every, args.eval_contexts)
 
 
 if __name__ == "__main__":

@@ -22,26 +22,31 @@ def mode_mass(model, env, contexts: np.ndarray) -> np.ndarray:
 
 
 def test_diskill_finds_both_modes_bbrl_one():
-    diskill = DiSkilL(
-        "MPPolicy",
-        BANDIT,
-        num_experts=4,
-        samples_per_expert=50,
-        context_batch_size=1000,
-        num_reference_contexts=1000,
-        alpha=5e-2,
-        beta=0.5,
-        **BANDIT_KWARGS,
-    )
-    env = diskill.get_env().envs[0].unwrapped
-    contexts = env.sample_contexts(300, np.random.default_rng(1))
-    diskill.learn(200)
-    first_return = float(np.mean(diskill._last_returns))
-    diskill.learn(11_800, reset_num_timesteps=False)
-    mass = mode_mass(diskill, env, contexts)
+    # The share of contexts with both optima covered varies between seeds (0.50-0.95 at this budget, before and
+    # after the release's defaults of issue 9), so the check is on the mean over two seeds.
+    shares = []
+    for seed in (0, 1):
+        diskill = DiSkilL(
+            "MPPolicy",
+            BANDIT,
+            num_experts=4,
+            samples_per_expert=50,
+            context_batch_size=1000,
+            num_reference_contexts=1000,
+            alpha=5e-2,
+            beta=0.5,
+            **{**BANDIT_KWARGS, "seed": seed},
+        )
+        env = diskill.get_env().envs[0].unwrapped
+        contexts = env.sample_contexts(300, np.random.default_rng(1))
+        diskill.learn(200)
+        first_return = float(np.mean(diskill._last_returns))
+        diskill.learn(11_800, reset_num_timesteps=False)
+        mass = mode_mass(diskill, env, contexts)
+        shares.append(np.mean(mass.min(axis=1) >= 0.1))
+        assert float(np.mean(diskill._last_returns)) > first_return + 0.5
     # Most contexts: at least 10% of the gating on experts at each optimum.
-    assert np.mean(mass.min(axis=1) >= 0.1) >= 0.5
-    assert float(np.mean(diskill._last_returns)) > first_return + 0.5
+    assert np.mean(shares) >= 0.5
 
     bbrl = BBRL("MPPolicy", BANDIT, samples_per_iteration=200, **BANDIT_KWARGS)
     bbrl.learn(12_000)

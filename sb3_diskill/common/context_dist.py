@@ -43,7 +43,9 @@ class EnergyContextDistribution(nn.Module):
     :param context_low: Lower bounds of the context space, shape ``(dc,)``, or ``None`` (no normalisation).
     :param context_high: Upper bounds of the context space, shape ``(dc,)``, or ``None`` (no normalisation).
     :param output_gain: Gain of the orthogonal initialisation of the energy output layer (smaller values give
-        initial distributions closer to uniform over the batch).
+        initial distributions closer to uniform over the batch). 0.01 as the authors' release
+        (``softmax.py`` ``ContextDistrNetwork``: output layer initialised with scale 0.01): every pi(c|o) starts
+        close to uniform over the batch (max/min probability ratio about 1.0; 2.9 with gain 1).
     """
 
     def __init__(
@@ -54,7 +56,7 @@ class EnergyContextDistribution(nn.Module):
         activation: type[nn.Module] | str = "tanh",
         context_low: np.ndarray | Sequence[float] | None = None,
         context_high: np.ndarray | Sequence[float] | None = None,
-        output_gain: float = 1.0,
+        output_gain: float = 0.01,
     ) -> None:
         super().__init__()
         self.num_experts = int(num_experts)

@@ -38,7 +38,8 @@ class ExpertObjective:
 
     ``loss = -sum_o mean_i[ratio_oi A_oi] - alpha sum_o H[pi~_o] + kappa K mean_oi KL(pi_oi || stop_grad(pi~_oi))``,
     with ``pi~`` the projection of the current experts onto the trust region around ``pi_old`` and
-    ``ratio = pi~(theta|c) / pi_old(theta|c)`` (no clipping).
+    ``ratio = pi~(theta|c) / pi_old(theta|c)`` (no clipping). With ``full_kl=False`` (the release's
+    ``contextual_std: 0``) the regression term keeps only the KL's mean part.
 
     :param projection: trust-region projection (type and bounds)
     :param mean_old: (K, n, d) means of pi_old at the samples' contexts
@@ -47,6 +48,7 @@ class ExpertObjective:
     :param advantages: (K, n) advantages
     :param alpha: entropy coefficient
     :param trust_region_coeff: kappa
+    :param full_kl: regression term with the full KL (True) or its mean part only (False)
     """
 
     def __init__(
@@ -58,6 +60,7 @@ class ExpertObjective:
         advantages: th.Tensor,
         alpha: float,
         trust_region_coeff: float,
+        full_kl: bool = True,
     ) -> None:
         if mean_old.ndim != 3 or params.shape != mean_old.shape:
             raise ValueError(
@@ -76,6 +79,7 @@ class ExpertObjective:
         self.mean_old, self.chol_old = mean_old.detach(), chol_old.detach()
         self.params, self.advantages = params.detach(), advantages.detach()
         self.alpha, self.kappa = float(alpha), float(trust_region_coeff)
+        self.full_kl = bool(full_kl)
         self.num_experts, self.dim = num_experts, d
         self.eye = th.eye(d, dtype=mean_old.dtype, device=mean_old.device)
         with th.no_grad():
@@ -98,7 +102,7 @@ class ExpertObjective:
             mean_proj, chol_proj = self.projection(mean, chol, self.mean_old, self.chol_old)
             log_prob = gaussian.log_prob(self.params, mean_proj, chol_proj[:, None])  # (K, n)
             entropy = gaussian.entropy(chol_proj)  # (K,)
-            tr_loss = trust_region_loss(mean, chol, mean_proj, chol_proj)
+            tr_loss = trust_region_loss(mean, chol, mean_proj, chol_proj, self.full_kl)
         ratio = th.exp(log_prob - self.log_prob_old)  # (K, n)
         surrogate = (ratio * self.advantages).mean(dim=1)  # (K,)
         loss = -surrogate.sum() - self.alpha * entropy.sum() + self.kappa * self.num_experts * tr_loss
@@ -171,6 +175,8 @@ class ExpertObjective:
         mean_part = (
             0.5 * ((u @ linv_d.mT).square().sum(-1) + eta_d_ * (w - w_proj.detach()).square().sum(-1)) / (1.0 + eta_d_)
         )  # (K, n)
+        if not self.full_kl:
+            return log_prob, entropy, mean_part.mean()
         trace_proj = ((linv_d @ chol).square().sum((-2, -1)) + eta_d * trace) / (1.0 + eta_d)  # tr(Sigma~^-1 Sigma)
         cov_part = 0.5 * (trace_proj - d + log_det_proj_d - log_det)  # (K,)
         tr_loss = (mean_part + cov_part.unsqueeze(-1)).mean()

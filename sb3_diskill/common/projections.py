@@ -614,19 +614,26 @@ class TrustRegionProjection:
 
 
 def trust_region_loss(
-    mean: torch.Tensor, chol: torch.Tensor, mean_proj: torch.Tensor, chol_proj: torch.Tensor
+    mean: torch.Tensor,
+    chol: torch.Tensor,
+    mean_proj: torch.Tensor,
+    chol_proj: torch.Tensor,
+    full_kl: bool = True,
 ) -> torch.Tensor:
     """Trust-region regression term ``mean_c KL(pi_raw(.|c) || stop_grad(pi_proj(.|c)))`` (Otto et al., 2021).
 
     It pulls the raw network output towards its projection, so that the unprojected policy stays close to the trust
-    region; the algorithm multiplies it by the trust-region coefficient.  Always the full KL (mean part + covariance
-    part), whatever the projection type.  The mean is over all context entries; the (context-independent)
+    region; the algorithm multiplies it by the trust-region coefficient.  With ``full_kl`` the full KL (mean part +
+    covariance part), otherwise its mean part only (what the authors' release runs: ``contextual_std: 0`` in every
+    config of ALRhub/di-skill drops the covariance term in ``base_projection_layer.get_trust_region_loss``); the KL
+    is used whatever the projection type.  The mean is over all context entries; the (context-independent)
     covariance part is broadcast over the contexts.
 
     :param mean: raw means (K, n, d)
     :param chol: raw Cholesky factors (K, d, d)
     :param mean_proj: projected means (K, n, d) (gradient is stopped)
     :param chol_proj: projected Cholesky factors (K, d, d) (gradient is stopped)
+    :param full_kl: include the covariance part of the KL
     :return: scalar loss
     """
     _check_mean(mean, "mean")
@@ -644,5 +651,7 @@ def trust_region_loss(
     chol_proj_a = _align_chol(chol_proj, mean).detach()
     _broadcast({"mean": mean.shape[:-1], "chol": chol_a.shape[:-2]})
     mean_part = kl_mean_part(mean, mean_proj.detach(), chol_proj_a)  # (K, n)
+    if not full_kl:
+        return mean_part.mean()
     cov_part = kl_cov_part(chol_a, chol_proj_a)  # (K, 1)
     return (mean_part + cov_part).mean()

@@ -39,6 +39,8 @@ class MPPolicy(ExpertsPolicy):
     :param critic_activation: activation of the critics
     :param context_hidden_sizes: hidden widths of each energy network phi_o
     :param context_activation: activation of the energy networks
+    :param context_output_gain: gain of the orthogonal init of the energy networks' output layer (0.01, the
+        release's scale: initial pi(c|o) near uniform over the batch)
     :param init_std: initial standard deviation of the experts
     :param min_std: floor of the experts' Cholesky diagonal
     :param critic_learning_rate: Adam learning rate of the critics
@@ -62,6 +64,7 @@ class MPPolicy(ExpertsPolicy):
         critic_activation: str | type[nn.Module] = "tanh",
         context_hidden_sizes: Sequence[int] = (16, 16),
         context_activation: str | type[nn.Module] = "tanh",
+        context_output_gain: float = 0.01,
         init_std: float = 1.0,
         min_std: float = 1e-5,
         critic_learning_rate: float = 3e-4,
@@ -87,13 +90,20 @@ class MPPolicy(ExpertsPolicy):
         self._constructor_kwargs.update(
             context_hidden_sizes=list(context_hidden_sizes),
             context_activation=context_activation,
+            context_output_gain=context_output_gain,
             context_learning_rate=context_learning_rate,
             num_reference_contexts=num_reference_contexts,
             context_dtype=context_dtype,
         )
         low, high = observation_space.low, observation_space.high
         self.context_dist = EnergyContextDistribution(
-            num_experts, self.context_dim, context_hidden_sizes, context_activation, context_low=low, context_high=high
+            num_experts,
+            self.context_dim,
+            context_hidden_sizes,
+            context_activation,
+            context_low=low,
+            context_high=high,
+            output_gain=context_output_gain,
         ).to(context_dtype)
         # (N_ref, dc) environment contexts that normalise pi(c|o) at inference; set by the algorithm
         # and saved with the policy (a buffer, so its shape is fixed for load_state_dict).

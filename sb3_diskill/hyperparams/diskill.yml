@@ -13,6 +13,7 @@
 #   mean bound / covariance bound / projection type / trust region coefficient
 #     -> mean_bound / cov_bound / projection_type / trust_region_coeff
 #   normalize advantages -> normalize_advantages
+#   Not in the tables, from the released configs: baseline_window (norm_buffer_size; 1 unless stated).
 #   Fixed in the code, not arguments: "batch size per component" = samples_per_expert (full-batch updates),
 #   covariance type full, initialization orthogonal, optimizers adam, discount factor 1 (episodic returns).
 #
@@ -137,6 +138,7 @@ diskill/HopperJump-v0:
   mean_bound: 0.05
   projection_type: kl
   trust_region_coeff: 100
+  baseline_window: 10  # released HJ config: norm_buffer_size 10 (context reward baseline over 10 iterations)
 
 # Table "Hyperparameters for Di-SkilL, BBRL, LinDi-SkilL, and PPO for Box Pushing Obstacle task (BPO)."
 # (tab:BoxP_bbrl_ours), column Di-SkilL. The released run agrees (DESIGN.md section 3).

@@ -82,6 +82,7 @@ diskill/HopperJump-v0:
   mean_bound: 0.05
   projection_type: kl
   trust_region_coeff: 100
+  baseline_window: 10  # released HJ config: norm_buffer_size 10 (context reward baseline over 10 iterations)
 
 # Table "Hyperparameters for Di-SkilL, BBRL, LinDi-SkilL, and PPO for Box Pushing Obstacle task (BPO)."
 # (tab:BoxP_bbrl_ours), column LinDi-SkilL.
