@@ -4,15 +4,18 @@ Every run trains one algorithm on one task with one seed for ``--budget`` episod
 every ``--eval-freq`` episodes with :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback`
 (contexts from p(c), expert sampled from the gating, the expert's mean executed). A run writes to
 ``<out>/<algo>/<env id>/seed_<k>/``: ``evaluations.npz`` (SB3's EvalCallback layout plus ``successes``),
-``tb/`` (TensorBoard events and ``progress.csv``; hyperparameters in the HPARAMS tab, analysis plots
-with ``--analysis-freq``), ``model.zip``, ``config.json`` (what was run) and ``summary.json`` (when it
-finished; a run with one is skipped unless ``--overwrite``).
+``tb/`` (TensorBoard events and ``progress.csv``; hyperparameters in the HPARAMS tab, per-expert scalars
+``experts/*``, the Figure 2 plots every ``--analysis-freq`` iterations), ``model.zip``, ``config.json``
+(what was run) and ``summary.json`` (when it finished; a run with one is skipped unless ``--overwrite``).
+Each run prints a progress line every 10% of its budget. ``--eval-freq`` is rounded to a multiple of the
+algorithm's episodes per iteration (evaluations happen at iteration ends), so checkpoints are evenly spaced.
 
 Runs are executed in parallel local processes (spawned, one run per process, one torch thread and one
 simulation thread each), or on a Ray cluster with ``--ray-address`` (``auto``, ``ray://host:port`` or
 ``local`` to start one here; Ray is the optional extra ``sb3-diskill[ray]``; the package must be
 importable on the cluster's nodes, and the run folders come back to this machine, so no shared file
-system is needed). ``--workers 0`` runs everything in this process, one after another.
+system is needed; ``auto`` needs a running cluster, ``ray start --head``). ``--workers 0`` runs everything in
+this process, one after another.
 
 Hyperparameters: the entry of the env id in ``sb3_diskill/hyperparams/<algo>.yml`` (rl-zoo3 format;
 the ``default`` entry otherwise; ``lindiskill`` falls back to ``diskill.yml`` with ``LinearMPPolicy``),
@@ -52,6 +55,9 @@ from typing import Any
 
 import numpy as np
 import yaml
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_diskill.common.safe_io import atomic_write_bytes, atomic_write_text, resolve_inside
 
 #: algorithm name -> (class "module:Name", policy; None: the YAML's or the class's first alias)
 ALGOS: dict[str, tuple[str, str | None]] = {
@@ -171,18 +177,66 @@ class RunSpec:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     hyperparams_source: str = ""
     tensorboard: bool = True
-    analysis_freq: int = 0
+    analysis_freq: int = 100
     threads: int = 1
     verbose: int = 0
 
 
 def run_dir_of(out: Path, algo: str, env_id: str, seed: int) -> Path:
-    return out / algo / env_id.replace(":", "_") / f"seed_{seed}"
+    """``<out>/<algo>/<env id>/seed_<k>``; a ValueError if that resolves outside ``out`` (``..``, an absolute id).
+
+    :param out: the output folder
+    :param algo: the algorithm's name
+    :param env_id: the env id (``:`` becomes ``_``)
+    :param seed: the seed
+    :return: the run folder
+    """
+    relative = Path(algo) / env_id.replace(":", "_") / f"seed_{seed}"
+    resolve_inside(out, relative, f"the run folder of {algo} on {env_id!r}")
+    return out / relative
+
+
+def check_env_id(env_id: str) -> None:
+    """Raise a ValueError unless ``env_id`` is a registered gymnasium id (after importing our envs).
+
+    :param env_id: env id given on the command line
+    """
+    import gymnasium as gym
+
+    import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
+
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as error:
+        ours = ", ".join(sorted(key for key in gym.registry if key.startswith("diskill/")))
+        raise ValueError(f"--envs {env_id}: {error}; the package's ids: {ours}") from error
+
+
+def episodes_per_iteration(cls: type, hyperparams: dict[str, Any]) -> int | None:
+    """Episodes of one iteration of ``cls`` with ``hyperparams`` (constructor defaults otherwise).
+
+    :param cls: the algorithm class
+    :param hyperparams: its constructor arguments from the YAML and the overrides
+    :return: K x n for DiSkilL, ``samples_per_iteration`` for BBRL; None where it varies (SVSL)
+    """
+    defaults = {
+        name: parameter.default
+        for name, parameter in inspect.signature(cls.__init__).parameters.items()
+        if parameter.default is not inspect.Parameter.empty
+    }
+    values = {**defaults, **hyperparams}
+    if "num_experts" in values and "samples_per_expert" in values:
+        return int(values["num_experts"]) * int(values["samples_per_expert"])
+    if "samples_per_iteration" in values:
+        return int(values["samples_per_iteration"])
+    return None
 
 
 def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[RunSpec]:
     """Resolve hyperparameters and check them against the constructors, before anything starts."""
     overrides = parse_overrides(args.hyperparams_overrides or [])
+    for env_id in args.envs:
+        check_env_id(env_id)
     classes = {algo: load_algo_class(algo) for algo in args.algos}
     unscoped = dict(overrides.get(None, {}))
     unused = set(unscoped)
@@ -220,6 +274,13 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                     f"{cls.__name__} accepts {sorted(valid)}"
                 )
             eval_freq = args.eval_freq if args.eval_freq is not None else max(int(budget) // 10, 1)
+            per_iteration = episodes_per_iteration(cls, hyperparams)
+            if per_iteration is not None and eval_freq > per_iteration and eval_freq % per_iteration:
+                # evaluations run at iteration ends: a multiple of the iteration keeps the checkpoints evenly spaced
+                # (at most one iteration apart, every iteration is evaluated anyway)
+                aligned = round(eval_freq / per_iteration) * per_iteration
+                log(f"{algo} on {env_id}: eval_freq {eval_freq} -> {aligned} (a multiple of {per_iteration} episodes)")
+                eval_freq = aligned
             for seed in range(args.seed_offset, args.seed_offset + args.seeds):
                 specs.append(
                     RunSpec(
@@ -252,17 +313,20 @@ def _limit_threads(threads: int) -> None:
 
 
 def _materialize(hyperparams: dict[str, Any]) -> dict[str, Any]:
-    """rl-zoo3 conventions: ``policy_kwargs`` given as a string is evaluated; ``"lin_<x>"`` is a linear schedule."""
-    import torch as th
-    from torch import nn
+    """rl-zoo3 conventions: ``policy_kwargs`` given as a string is read as a Python expression, but not ``eval``'d:
+    only literals, ``dict``/``list``/``tuple`` and torch's activation and optimiser classes are allowed
+    (:func:`~sb3_diskill.common.safe_io.eval_policy_kwargs`); ``"lin_<x>"`` is a linear schedule from x to 0 (SB3's
+    ``LinearSchedule``, which a saved model describes in plain data for ``load(safe=True)``)."""
+    from stable_baselines3.common.utils import LinearSchedule
+
+    from sb3_diskill.common.safe_io import eval_policy_kwargs
 
     kwargs = dict(hyperparams)
     if isinstance(kwargs.get("policy_kwargs"), str):
-        kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"dict": dict, "nn": nn, "th": th, "torch": th})
+        kwargs["policy_kwargs"] = eval_policy_kwargs(kwargs["policy_kwargs"])
     for key, value in kwargs.items():
         if isinstance(value, str) and value.startswith("lin_"):
-            initial = float(value[len("lin_") :])
-            kwargs[key] = lambda progress_remaining, initial=initial: progress_remaining * initial
+            kwargs[key] = LinearSchedule(float(value[len("lin_") :]), 0.0, 1.0)  # progress_remaining * x
     return kwargs
 
 
@@ -282,6 +346,46 @@ def make_env(env_id: str, env_kwargs: dict[str, Any], threads: int) -> Any:
     return gym.make(env_id, **kwargs)
 
 
+class RunProgress(BaseCallback):
+    """Print one line per ``every`` share of a run's budget (at iteration ends): episodes, return, time left.
+
+    :param label: the run's name in the lines (algorithm, task, seed)
+    :param budget: the run's episodes
+    :param every: share of the budget between two lines
+    """
+
+    def __init__(self, label: str, budget: int, every: float = 0.1) -> None:
+        super().__init__()
+        self.label = label
+        self.budget = int(budget)
+        self.step = max(int(self.budget * every), 1)
+        self._next = self.step
+        self._start = 0.0
+
+    def _on_training_start(self) -> None:
+        self._start = time.perf_counter()
+        self._next = self.model.num_timesteps + self.step
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        done = self.model.num_timesteps
+        if done < self._next:
+            return
+        self._next = (done // self.step + 1) * self.step
+        elapsed = time.perf_counter() - self._start
+        left = elapsed * max(self.budget - done, 0) / max(done, 1)
+        returns = [info["r"] for info in self.model.ep_info_buffer]
+        success = self.model.ep_success_buffer
+        print(
+            f"[{time.strftime('%H:%M:%S')}] {self.label}: {min(done / self.budget, 1):4.0%} ({done}/{self.budget} "
+            f"episodes), return {np.mean(returns) if returns else float('nan'):.4g}, success "
+            f"{np.mean(success) if success else float('nan'):.2f}, {elapsed:.0f} s, ~{left:.0f} s left",
+            flush=True,
+        )
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     """Train and evaluate one (algorithm, task, seed); returns the summary (also written to summary.json)."""
     _limit_threads(spec["threads"])
@@ -296,7 +400,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
 
     run_dir = Path(spec["run_dir"])
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(spec, indent=2, default=str))
+    atomic_write_text(run_dir / "config.json", json.dumps(spec, indent=2, default=str))
     (run_dir / "error.txt").unlink(missing_ok=True)
     summary: dict[str, Any] = {k: spec[k] for k in ("algo", "env_id", "seed", "budget", "policy")}
     start = time.perf_counter()
@@ -304,9 +408,10 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         cls = load_algo_class(spec["algo"])
         env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
         eval_env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
-        model = cls(
-            spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **_materialize(spec["hyperparams"])
-        )
+        kwargs = _materialize(spec["hyperparams"])
+        if "torch_threads" in constructor_keys(cls):
+            kwargs.setdefault("torch_threads", spec["threads"])  # --threads, unless the YAML or an override says
+        model = cls(spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **kwargs)
         formats = ["csv"] + (["tensorboard"] if spec["tensorboard"] else []) + (["stdout"] if spec["verbose"] else [])
         model.set_logger(configure(str(run_dir / "tb"), formats))
         eval_callback = BlackBoxEvalCallback(
@@ -317,7 +422,8 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
             seed=spec["seed"] + 1_000_003,
             verbose=spec["verbose"],
         )
-        callbacks = [eval_callback]
+        label = f"{spec['algo']} on {spec['env_id']} seed {spec['seed']}"
+        callbacks = [eval_callback, RunProgress(label, spec["budget"])]
         if spec["tensorboard"]:
             hparams = {"seed": spec["seed"], "budget": spec["budget"], "hyperparams_source": spec["hyperparams_source"]}
             callbacks.append(
@@ -338,7 +444,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         summary.update(status="error", error=f"{type(error).__name__}: {error}")
     summary["wall_s"] = round(time.perf_counter() - start, 2)
     if summary["status"] == "ok":
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))  # the "done" mark: whole or none
     return summary
 
 
@@ -353,15 +459,20 @@ def run_one_collect(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def _write_files(run_dir: Path, files: dict[str, bytes]) -> None:
+    """Write a Ray worker's files into ``run_dir``; every name must stay inside it (checked before any write).
+
+    :param run_dir: the run folder here
+    :param files: relative name -> content, from :func:`run_one_collect`
+    :raises ValueError: a name that is absolute or resolves outside ``run_dir``
+    """
+    paths = {rel: resolve_inside(run_dir, rel, "a file name sent back by a worker") for rel in files}
     for rel, content in files.items():
-        path = run_dir / rel
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(content)
+        atomic_write_bytes(paths[rel], content)
     config = run_dir / "config.json"
     if config.is_file():  # the worker's temporary folder -> the run folder here
         data = json.loads(config.read_text())
         data["run_dir"] = str(run_dir)
-        config.write_text(json.dumps(data, indent=2, default=str))
+        atomic_write_text(config, json.dumps(data, indent=2, default=str))
 
 
 def _init_worker(threads: int) -> None:
@@ -444,7 +555,13 @@ def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log
         if address == "local":
             ray.init(num_cpus=workers or None)
         else:
-            ray.init(address=address)
+            try:
+                ray.init(address=address)
+            except ConnectionError as error:
+                raise SystemExit(
+                    f"--ray-address {address}: no Ray cluster there ({error}). Start one with `ray start --head` "
+                    "(then --ray-address auto), or use --ray-address local to start one inside this command"
+                ) from error
     log(f"running {len(specs)} runs on Ray ({ray.cluster_resources().get('CPU', 0):g} CPUs)")
     task = ray.remote(num_cpus=1)(importlib.import_module("sb3_diskill.evaluate").run_one_collect)
     pending = {task.remote(spec): spec for spec in specs}
@@ -657,7 +774,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--hyperparams-overrides", nargs="+", metavar="KEY=VALUE", help="override hyperparameters (algo.key=value)"
     )
-    parser.add_argument("--analysis-freq", type=int, default=0, help="log analysis plots every N iterations (0: off)")
+    parser.add_argument(
+        "--analysis-freq", type=int, default=100, help="Figure 2 plots in TensorBoard every N iterations (0: off)"
+    )
     parser.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard events")
     parser.add_argument("--overwrite", action="store_true", help="rerun runs that have a summary.json")
     parser.add_argument("--aggregate-only", action="store_true", help="only aggregate the runs under --out")
@@ -704,7 +823,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         aggregate(out, args.reps, args.confidence, algos=args.algos, envs=args.envs, log=log, backend=args.bootstrap)
     except SystemExit as error:  # nothing to aggregate
-        log(f"error: {error}")
+        if failed:  # the runs' own errors (logged above) are the news, not the missing results
+            log(f"nothing to aggregate: every run failed (their tracebacks: <run folder>/error.txt under {out})")
+        else:
+            log(f"error: {error}")
         return 1
     return 1 if failed else 0
 

@@ -15,7 +15,7 @@ from torch import nn
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.bbrl.policies import BBRLPolicy
 from sb3_diskill.common import gaussian
-from sb3_diskill.common.black_box_algorithm import BlackBoxAlgorithm
+from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
 from sb3_diskill.common.projections import TrustRegionProjection
 from sb3_diskill.common.updates import critic_update, expert_update, normalize_per_expert
 
@@ -43,6 +43,10 @@ class BBRL(BlackBoxAlgorithm):
     :param cov_bound: trust-region bound on the covariance part
     :param projection_type: ``"kl"`` (default), ``"w2"`` or ``"frob"``
     :param trust_region_coeff: weight of the trust-region regression term
+    :param full_kl_regression: the regression term with the full KL (mean + covariance part); False (default)
+        keeps its mean part only, as the authors' runs do (``contextual_std: 0`` in every config of the release,
+        ``projections/base_projection_layer.py`` ``get_trust_region_loss``): the context-independent covariance
+        is overwritten with its projection after every update anyway
     :param normalize_advantages: standardise the advantages
     :param init_std: initial standard deviation of the expert
     :param stats_window_size: window of the rolling episode statistics
@@ -51,6 +55,9 @@ class BBRL(BlackBoxAlgorithm):
     :param verbose: 0 none, 1 training logs
     :param seed: random seed
     :param device: torch device
+    :param torch_threads: torch threads while ``learn`` runs (restored afterwards; None: the process's setting)
+    :param tensorboard_analysis_freq: with TensorBoard logging, the hyperparameters and every this many iterations
+        the Figure 2 plots are logged (0: off)
     :param _init_setup_model: build the networks on construction
     """
 
@@ -74,6 +81,7 @@ class BBRL(BlackBoxAlgorithm):
         cov_bound: float = 0.005,
         projection_type: str = "kl",
         trust_region_coeff: float = 25.0,
+        full_kl_regression: bool = False,
         normalize_advantages: bool = True,
         init_std: float = 1.0,
         stats_window_size: int = 100,
@@ -82,6 +90,8 @@ class BBRL(BlackBoxAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "cpu",
+        torch_threads: int | None = DEFAULT_TORCH_THREADS,
+        tensorboard_analysis_freq: int = DEFAULT_ANALYSIS_FREQ,
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -94,6 +104,8 @@ class BBRL(BlackBoxAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
+            torch_threads=torch_threads,
+            tensorboard_analysis_freq=tensorboard_analysis_freq,
         )
         self._check_integers(2, samples_per_iteration=samples_per_iteration)
         self._check_integers(0, expert_epochs=expert_epochs, critic_epochs=critic_epochs)
@@ -107,6 +119,7 @@ class BBRL(BlackBoxAlgorithm):
         self.mean_bound, self.cov_bound = mean_bound, cov_bound
         self.projection_type = projection_type
         self.trust_region_coeff = trust_region_coeff
+        self.full_kl_regression = bool(full_kl_regression)
         self.normalize_advantages = normalize_advantages
         self.init_std = init_std
         self._init_black_box_state(seed)
@@ -150,19 +163,25 @@ class BBRL(BlackBoxAlgorithm):
             advantages = returns - policy.critics(contexts)  # (1, n)
             if self.normalize_advantages:
                 advantages = normalize_per_expert(advantages)
-        stats = expert_update(
-            policy.experts,
-            policy.expert_optimizer,
-            self.projection,
-            contexts,
-            params,
-            advantages,
-            0.0,
-            self.trust_region_coeff,
-            self.expert_epochs,
-        )
+        # transactions (BlackBoxAlgorithm._update): an update with non-finite values is undone and skipped
+        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
+            update.stats = expert_update(
+                policy.experts,
+                policy.expert_optimizer,
+                self.projection,
+                contexts,
+                params,
+                advantages,
+                0.0,
+                self.trust_region_coeff,
+                self.expert_epochs,
+                self.full_kl_regression,
+            )
+        stats = update.stats
         start = self._time("expert_update", start)
-        stats.update(critic_update(policy.critics, policy.critic_optimizer, contexts, returns, self.critic_epochs))
+        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
+            update.stats = critic_update(policy.critics, policy.critic_optimizer, contexts, returns, self.critic_epochs)
+        stats.update(update.stats)
         self._time("critic_update", start)
         self._train_stats = stats
         return continue_training

@@ -7,20 +7,76 @@ One black-box ``step`` is one episode, so ``num_timesteps`` counts episodes; cal
 
 from __future__ import annotations
 
+import functools
+import importlib
+import io
+import json
+import os
 import time
-from typing import Any, TypeVar
+import warnings
+import zipfile
+from collections.abc import Callable, Iterable, Sequence
+from contextlib import AbstractContextManager
+from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.logger import TensorBoardOutputFormat
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import open_path, recursive_getattr
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecMonitor
+
+from sb3_diskill.common.safe_io import (
+    SPEC_KEY,
+    atomic_path,
+    describe_attributes,
+    read_model_data,
+    safe_custom_objects,
+    zip_target,
+)
+from sb3_diskill.common.updates import StateSnapshot, UpdateResult, transaction
 
 SelfBlackBoxAlgorithm = TypeVar("SelfBlackBoxAlgorithm", bound="BlackBoxAlgorithm")
+
+
+def _contains(callback: MaybeCallback, kind: type[BaseCallback]) -> bool:
+    """Whether ``callback`` is of type ``kind`` or a list or CallbackList holding one (at any depth)."""
+    if isinstance(callback, kind):
+        return True
+    if isinstance(callback, CallbackList):
+        callback = callback.callbacks
+    return isinstance(callback, list) and any(_contains(c, kind) for c in callback)
+
+
+#: torch threads of :meth:`BlackBoxAlgorithm.learn` unless ``torch_threads`` says otherwise (README, "Threads")
+DEFAULT_TORCH_THREADS = 1
+#: iterations between the Figure 2 plots in TensorBoard unless ``tensorboard_analysis_freq`` says otherwise
+DEFAULT_ANALYSIS_FREQ = 100
+
+
+def _in_torch_threads(learn: Callable[..., Any]) -> Callable[..., Any]:
+    """Run ``learn`` with the model's ``torch_threads`` torch threads and restore the caller's number afterwards."""
+
+    @functools.wraps(learn)
+    def wrapper(self: BlackBoxAlgorithm, *args: Any, **kwargs: Any) -> Any:
+        threads = getattr(self, "torch_threads", DEFAULT_TORCH_THREADS)  # files saved before the argument existed
+        previous = th.get_num_threads()
+        if threads is not None and threads != previous:
+            th.set_num_threads(threads)
+        try:
+            return learn(self, *args, **kwargs)
+        finally:
+            if th.get_num_threads() != previous:
+                th.set_num_threads(previous)
+
+    return wrapper
 
 
 class BlackBoxAlgorithm(BaseAlgorithm):
@@ -38,7 +94,21 @@ class BlackBoxAlgorithm(BaseAlgorithm):
     :param verbose: 0 none, 1 training logs
     :param device: torch device
     :param seed: random seed
+    :param torch_threads: torch intra-op threads while :meth:`learn` runs (restored afterwards); ``None`` leaves
+        the process's setting alone. Default :data:`DEFAULT_TORCH_THREADS` (1): the networks are small, and
+        torch's threads wait for each other at every operation, so a second one gains little on an idle machine
+        and collapses when another process takes a core (README, "Threads"; ``benchmarks/threads.py``)
+    :param tensorboard_analysis_freq: when the run logs to TensorBoard, :meth:`learn` adds a
+        :class:`~sb3_diskill.common.tb_callbacks.TensorBoardAnalysisCallback`: the hyperparameters at the start and
+        the paper's Figure 2 plots every ``tensorboard_analysis_freq`` iterations (``eval/context_regions``,
+        ``eval/active_experts``, ``eval/trajectories``); 0 adds none (a callback of that class passed to ``learn``
+        replaces it)
     """
+
+    #: methods the env must offer (on ``env.unwrapped``); checked at construction
+    required_env_methods: ClassVar[tuple[str, ...]] = ("sample_contexts", "execute")
+    #: policy class name -> default TensorBoard run name (:meth:`default_tb_log_name`)
+    tb_log_names: ClassVar[dict[str, str]] = {}
 
     def __init__(
         self,
@@ -52,9 +122,22 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         verbose: int,
         device: th.device | str,
         seed: int | None,
+        torch_threads: int | None = DEFAULT_TORCH_THREADS,
+        tensorboard_analysis_freq: int = DEFAULT_ANALYSIS_FREQ,
     ) -> None:
+        if torch_threads is not None and (
+            isinstance(torch_threads, bool) or int(torch_threads) != torch_threads or torch_threads < 1
+        ):
+            raise ValueError(f"torch_threads must be an integer >= 1 or None, got {torch_threads!r}")
+        self.torch_threads = None if torch_threads is None else int(torch_threads)
+        self._check_integers(0, tensorboard_analysis_freq=tensorboard_analysis_freq)
+        self.tensorboard_analysis_freq = int(tensorboard_analysis_freq)
+        # saved with the model, so that load() can say which class wrote a file
+        self._algorithm_class = f"{type(self).__module__}:{type(self).__qualname__}"
         if isinstance(env, str):
             env = gym.make(env)
+        if env is not None:
+            self._check_black_box_env(env)
         super().__init__(
             policy,
             env,
@@ -67,6 +150,43 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             seed=seed,
             supported_action_spaces=(spaces.Box,),
         )
+
+    @classmethod
+    def _check_black_box_env(cls, env: GymEnv) -> None:
+        """Raise a TypeError unless ``env`` offers :attr:`required_env_methods` (a black-box ``diskill/`` env).
+
+        :param env: a gymnasium env or a VecEnv
+        """
+        if isinstance(env, VecEnv):
+            missing = [name for name in cls.required_env_methods if not env.has_attr(name)]
+            spec = env.get_attr("spec", indices=[0])[0] if env.has_attr("spec") else None
+        else:
+            missing = [name for name in cls.required_env_methods if not callable(getattr(env.unwrapped, name, None))]
+            spec = env.spec
+        if not missing:
+            return
+        env_id = getattr(spec, "id", None) or type(env.unwrapped if isinstance(env, gym.Env) else env).__name__
+        black_box_ids = sorted(
+            key for key in gym.registry if key.startswith("diskill/") and "Step" not in key.split("/", 1)[1]
+        )
+        hint = (
+            f" {env_id} is step-based (one step = one control step): the ...Step-v0 envs are for PPO."
+            if "Step-v" in env_id
+            else ""
+        )
+        raise TypeError(
+            f"{cls.__name__} needs a black-box env with {'/'.join(cls.required_env_methods)} (one step = one "
+            f"episode), got {env_id}, which lacks {', '.join(missing)}.{hint} "
+            f"Black-box envs: {', '.join(black_box_ids)}"
+        )
+
+    def _get_policy_from_name(self, policy_name: str) -> type[BasePolicy]:
+        if policy_name not in self.policy_aliases:
+            raise ValueError(
+                f"{type(self).__name__} has no policy {policy_name!r}; valid aliases: "
+                f"{', '.join(map(repr, self.policy_aliases))} (or pass a policy class)"
+            )
+        return self.policy_aliases[policy_name]
 
     @staticmethod
     def _check_integers(minimum: int, **values: float) -> None:
@@ -88,7 +208,46 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         return self._black_box("sample_contexts", n, np.random.default_rng(self._rng.integers(2**63)))
 
     def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        return self._black_box("execute", contexts, params)
+        returns, infos = self._black_box("execute", contexts, params)
+        returns = np.asarray(returns, dtype=np.float64)
+        if returns.shape != (len(contexts),) or not np.all(np.isfinite(returns)):
+            bad = int(np.sum(~np.isfinite(returns))) if returns.shape == (len(contexts),) else "?"
+            raise ValueError(
+                f"the env's execute returned returns of shape {returns.shape} with {bad} non-finite values for "
+                f"{len(contexts)} episodes; returns must be finite (the env should return its rejection penalty)"
+            )
+        return returns, infos
+
+    def _update(
+        self,
+        name: str,
+        modules: Sequence[th.nn.Module],
+        optimizers: Sequence[th.optim.Optimizer] = (),
+        attributes: Sequence[str] = (),
+    ) -> AbstractContextManager[UpdateResult]:
+        """One update as a transaction (:func:`~sb3_diskill.common.updates.transaction`): a non-finite loss,
+        gradient or new parameter undoes it (``modules``, ``optimizers`` and the model's ``attributes``), counts it
+        in ``train/skipped_updates`` and training goes on.
+
+        :param name: the update's name (``"expert_update"``, ...)
+        :param modules: the networks it changes
+        :param optimizers: their optimisers
+        :param attributes: names of further attributes of the model it changes
+        :return: the context manager; its value takes the update's ``stats``
+        """
+        return transaction(name, self._on_skipped_update, modules, optimizers, [(self, a) for a in attributes])
+
+    def _on_skipped_update(self, name: str, reason: str) -> None:
+        self._skipped_updates += 1
+        if not self._warned_skipped_update:
+            self._warned_skipped_update = True
+            warnings.warn(
+                f"{type(self).__name__}: the {name} at episode {self.num_timesteps} was undone and skipped ({reason}; "
+                f"e.g. a huge return overflowed). Networks and optimiser states are as before it; later skips are "
+                f"counted in train/skipped_updates without a warning",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
     def _time(self, name: str, start: float) -> float:
         now = time.perf_counter()
@@ -105,6 +264,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self._sim_steps += int(np.sum(infos.get("trajectory_length", 0)))
         self.ep_info_buffer.extend({"r": float(r), "l": 1} for r in returns[-self._stats_window_size :])
         self.ep_success_buffer.extend(np.asarray(infos["success"], dtype=bool)[-self._stats_window_size :].tolist())
+        self._record_monitor_rows(returns, infos)
         continue_training = True
         for _ in range(len(returns)):
             self.num_timesteps += 1
@@ -113,6 +273,71 @@ class BlackBoxAlgorithm(BaseAlgorithm):
                 continue_training = False
         return continue_training
 
+    def _episode_monitor(self) -> Monitor | VecMonitor | None:
+        """The monitor that records this env's episodes: a ``VecMonitor`` around the VecEnv, else the ``Monitor``
+        around the first env of a ``DummyVecEnv`` (rl-zoo3's ``make_vec_env`` and SB3's ``_wrap_env`` put one
+        there). None when there is none or it lives in another process (``SubprocVecEnv``: warned about)."""
+        env = self.env
+        while isinstance(env, VecEnvWrapper):  # VecNormalize, VecMonitor, ... around the VecEnv
+            if isinstance(env, VecMonitor):
+                return env
+            env = env.venv
+        if not isinstance(env, DummyVecEnv):
+            if env is not None and any(env.env_is_wrapped(Monitor, indices=[0])):
+                warnings.warn(
+                    f"{type(self).__name__} writes monitor rows only through a Monitor in this process: the one in "
+                    f"{type(env).__name__} gets none (use a DummyVecEnv, rl-zoo3's default, or a VecMonitor)",
+                    UserWarning,
+                    stacklevel=2,
+                )
+            return None
+        wrapper = env.envs[0]
+        while isinstance(wrapper, gym.Wrapper):
+            if isinstance(wrapper, Monitor):
+                return wrapper
+            wrapper = wrapper.env
+        return None
+
+    def _record_monitor_rows(self, returns: np.ndarray, infos: dict[str, np.ndarray]) -> None:
+        """Record a batch of episodes in the env's monitor, one row each, as ``Monitor.step`` does at an episode end.
+
+        The row is SB3's: ``r`` (return, rounded to 6 digits), ``l`` (length: simulator steps, ``trajectory_length``;
+        0 for episodes rejected or punished before simulation, and on the bandit), ``t`` (seconds since the
+        monitor was made; one time for the whole batch) and the monitor's ``info_keywords`` (``is_success`` reads
+        ``success``). The monitor file (``<n>.monitor.csv``, rl-zoo3's ``0.monitor.csv``) gets the batch through
+        SB3's ``ResultsWriter`` in one write and one flush, so ``rl_zoo3.plots.plot_train`` and SB3's
+        ``load_results`` read it. A ``Monitor``'s in-memory lists (``get_episode_rewards`` ...) are left alone: runs
+        have millions of episodes; a ``VecMonitor`` counts them (``episode_count``).
+
+        :param returns: (M,) episode returns
+        :param infos: name -> (M,) per-episode arrays
+        """
+        monitor = self._episode_monitor()
+        if monitor is None:
+            return
+        num = len(returns)
+        lengths = np.asarray(infos.get("trajectory_length", np.zeros(num)), dtype=np.int64).reshape(num)  # (M,)
+        elapsed = round(time.time() - monitor.t_start, 6)
+        if isinstance(monitor, VecMonitor):
+            monitor.episode_count += num
+        writer = monitor.results_writer
+        if writer is None:  # a Monitor without a file (SB3 wraps a plain env in one)
+            return
+        columns: dict[str, list[Any]] = {
+            "r": [round(value, 6) for value in np.asarray(returns, dtype=np.float64).tolist()],
+            "l": lengths.tolist(),
+            "t": [elapsed] * num,
+        }
+        for key in writer.logger.fieldnames[3:]:  # the monitor's info_keywords
+            source = "success" if key == "is_success" and key not in infos else key
+            if source not in infos:
+                raise KeyError(f"the monitor records info keyword {key!r}; the episodes' infos have {sorted(infos)}")
+            columns[key] = np.asarray(infos[source]).tolist()
+        names = list(columns)
+        writer.logger.writerows(dict(zip(names, row, strict=True)) for row in zip(*columns.values(), strict=True))
+        writer.file_handler.flush()
+
+    @_in_torch_threads
     def learn(
         self: SelfBlackBoxAlgorithm,
         total_timesteps: int,
@@ -127,12 +352,13 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :param total_timesteps: number of episodes to execute (whole iterations are run)
         :param callback: SB3 callback(s), called once per episode and at the iteration boundaries
         :param log_interval: log every ``log_interval`` iterations (None: never)
-        :param tb_log_name: name of the TensorBoard run (default: the algorithm's class name)
+        :param tb_log_name: name of the TensorBoard run (default: :meth:`default_tb_log_name`, e.g. ``DiSkilL`` or
+            ``LinDiSkilL``)
         :param reset_num_timesteps: start the episode count (and the TensorBoard run) anew
         :param progress_bar: show a progress bar (needs tqdm and rich)
         :return: the trained model
         """
-        tb_log_name = tb_log_name or type(self).__name__
+        tb_log_name = tb_log_name or self.default_tb_log_name()
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
@@ -142,11 +368,18 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             callback.on_rollout_start()
             self._timings = {}
             start = time.perf_counter()
-            continue_training = self._iteration(callback)
+            checkpoint = self._iteration_checkpoint()
+            try:
+                continue_training = self._iteration(callback)
+            except BaseException:  # KeyboardInterrupt, a callback's error: as if the iteration had not started
+                checkpoint.restore()
+                raise
             self._timings["iteration"] = time.perf_counter() - start
             callback.on_rollout_end()
             iteration += 1
             self._n_updates += 1
+            if iteration == 1:
+                self._warn_budget_below_iteration(total_timesteps)
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             if log_interval is not None and iteration % log_interval == 0:
                 self._dump_logs(iteration)
@@ -154,6 +387,74 @@ class BlackBoxAlgorithm(BaseAlgorithm):
                 break
         callback.on_training_end()
         return self
+
+    #: attributes an interrupted iteration puts back (:meth:`_iteration_checkpoint`); subclasses add theirs. (The
+    #: logged ``_last_returns``/``_last_infos``/``_train_stats`` are replaced by the next whole iteration anyway.)
+    rollback_attributes: ClassVar[tuple[str, ...]] = (
+        "num_timesteps",
+        "_sim_steps",
+        "ep_info_buffer",
+        "ep_success_buffer",
+        "_skipped_updates",
+    )
+
+    def _iteration_checkpoint(self) -> StateSnapshot:
+        """The state before an iteration, to put back if it is interrupted (KeyboardInterrupt, a callback's error).
+
+        The networks and optimisers (what :meth:`_get_torch_save_params` names), the saved torch variables
+        and :attr:`rollback_attributes`: the episodes of an interrupted iteration are not counted (no update used
+        them) and no update of it stays. A few milliseconds for the 5LR model (README, "Reliability").
+        """
+        state_dicts, torch_variables = self._get_torch_save_params()
+        objects = [recursive_getattr(self, name) for name in state_dicts]
+        names = [*torch_variables, *self.rollback_attributes]
+        return StateSnapshot(
+            [o for o in objects if isinstance(o, th.nn.Module)],
+            [o for o in objects if isinstance(o, th.optim.Optimizer)],
+            [(self, name) for name in names if hasattr(self, name)],
+        )
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        """SB3's callback set-up, plus the default TensorBoard analysis callback (``tensorboard_analysis_freq``)."""
+        from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback  # it imports plotting lazily
+
+        freq = getattr(self, "tensorboard_analysis_freq", DEFAULT_ANALYSIS_FREQ)  # older files lack it
+        logs_tensorboard = any(isinstance(f, TensorBoardOutputFormat) for f in self.logger.output_formats)
+        if freq > 0 and logs_tensorboard and not _contains(callback, TensorBoardAnalysisCallback):
+            if callback is not None and not isinstance(callback, (list, BaseCallback)):
+                callback = ConvertCallback(callback)  # a plain function
+            callbacks = callback if isinstance(callback, list) else [] if callback is None else [callback]
+            callback = [*callbacks, TensorBoardAnalysisCallback(plot_freq=freq)]
+        return super()._init_callback(callback, progress_bar)
+
+    def _record_expert_stats(self, **per_expert: th.Tensor) -> None:
+        """Log per-expert statistics as ``experts/<name>/<o>`` (TensorBoard and CSV, not the stdout table).
+
+        :param per_expert: name -> (K,) values, one per expert
+        """
+        for name, values in per_expert.items():
+            for expert, value in enumerate(values.tolist()):
+                self.logger.record(f"experts/{name}/{expert}", value, exclude="stdout")
+
+    def _warn_budget_below_iteration(self, total_timesteps: int) -> None:
+        """Warn (once per process) when one whole iteration ran more episodes than the call asked for."""
+        episodes = self.num_timesteps - self._num_timesteps_at_start
+        asked = total_timesteps - self._num_timesteps_at_start
+        if episodes > asked:
+            warnings.warn(
+                f"{type(self).__name__}.learn runs whole iterations: asked for {asked} episodes, one iteration is "
+                f"{episodes}; it ran {episodes}",
+                UserWarning,
+                stacklevel=4,  # the caller of learn (through the thread wrapper)
+            )
+
+    def default_tb_log_name(self) -> str:
+        """The TensorBoard run name of :meth:`learn` without ``tb_log_name``: :attr:`tb_log_names` of the policy
+        class (e.g. ``LinDiSkilL`` for DiSkilL's ``LinearMPPolicy``), else the class name."""
+        for policy_class in self.policy_class.__mro__:
+            if policy_class.__name__ in self.tb_log_names:
+                return self.tb_log_names[policy_class.__name__]
+        return type(self).__name__
 
     def _dump_logs(self, iteration: int) -> None:
         elapsed = max(time.time_ns() - self.start_time, 1) / 1e9
@@ -166,6 +467,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         for key, value in self._train_stats.items():
             self.logger.record(f"train/{key}", value)
         self.logger.record("train/n_updates", self._n_updates)
+        self.logger.record("train/skipped_updates", self._skipped_updates)
         self.logger.record("time/iterations", iteration, exclude="tensorboard")
         self.logger.record("time/fps", int((self.num_timesteps - self._num_timesteps_at_start) / elapsed))
         self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
@@ -183,9 +485,140 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self._train_stats: dict[str, float] = {}
         self._last_returns = np.zeros(1)
         self._last_infos: dict[str, np.ndarray] = {"success": np.zeros(1), "executed": np.zeros(1)}
+        self._skipped_updates = 0  # updates undone for non-finite values (train/skipped_updates)
+        self._warned_skipped_update = False
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfBlackBoxAlgorithm],
+        path: str | os.PathLike | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        safe: bool = False,
+        **kwargs: Any,
+    ) -> SelfBlackBoxAlgorithm:
+        """SB3's ``load``, after checking that the file was saved by this class (or a subclass).
+
+        Loading a model file runs code: SB3 unpickles (cloudpickle) every ``":serialized:"`` entry of its
+        ``data``, and a crafted file can name any code there, whatever ``custom_objects`` holds for other keys.
+        ``safe=True`` unpickles nothing: every such entry comes from ``custom_objects`` or is rebuilt from the
+        plain description that our ``save`` writes next to it (spaces, schedules, the policy alias, generator
+        states, deques, ...; :func:`~sb3_diskill.common.safe_io.safe_custom_objects`); an entry that has none is
+        refused with a ValueError naming it (e.g. a lambda learning rate, or any file written by another
+        program). The networks' tensors are read with ``torch.load(weights_only=True)`` either way.
+
+        :param path: the zip file (or a file-like object)
+        :param env: env of the loaded model (None: none; set one before ``learn``)
+        :param device: torch device
+        :param custom_objects: saved attributes to replace (SB3)
+        :param print_system_info: print the saving and the current system's versions
+        :param force_reset: reset the env before training
+        :param safe: unpickle nothing (see above); for files this process did not write
+        :param kwargs: attributes to set on the loaded model
+        :return: the loaded model
+        :raises TypeError: when another algorithm class saved the file
+        :raises ValueError: ``safe=True`` and the file holds a pickled entry without a plain description
+        """
+        if safe:
+            saved = read_model_data(path).get("_algorithm_class")
+            if saved is not None and not (isinstance(saved, str) and saved.startswith("sb3_diskill.")):
+                raise ValueError(
+                    f"safe load of {path}: _algorithm_class must name a class of sb3_diskill, got {saved!r}"
+                )
+            custom_objects = safe_custom_objects(path, cls.policy_aliases, custom_objects)
+        cls._check_saved_class(path)
+        model = super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+        model.__dict__.pop(SPEC_KEY, None)  # written by save for the next safe load; no attribute of the model
+        return model
+
+    def save(
+        self,
+        path: str | os.PathLike | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """SB3's ``save``, atomic, and with a plain description of every pickled entry (for ``load(safe=True)``).
+
+        A path is written to a temporary file in its folder, synced and moved over the target (``os.replace``),
+        so that a process killed during the save leaves the previous file intact. The target is SB3's: the path,
+        with ``.zip`` added when it has no suffix.
+
+        :param path: the file (or a writable binary stream)
+        :param exclude: attributes not to save (SB3)
+        :param include: attributes to save that are excluded by default (SB3)
+        """
+        data = {key: value for key, value in self.__dict__.items() if key not in self._excluded_save_params()}
+        self.__dict__[SPEC_KEY] = describe_attributes(data, self.policy_aliases)
+        try:
+            if isinstance(path, io.BufferedIOBase):
+                super().save(path, exclude=exclude, include=include)
+            else:
+                with atomic_path(zip_target(path)) as tmp:
+                    super().save(tmp, exclude=exclude, include=include)
+        finally:
+            self.__dict__.pop(SPEC_KEY, None)
+
+    @classmethod
+    def _check_saved_class(cls, path: str | os.PathLike | io.BufferedIOBase) -> None:
+        """Raise a TypeError when the file's ``data`` names an algorithm that is not ``cls`` or a subclass."""
+        file = open_path(path, "r", verbose=0, suffix="zip")
+        position = file.tell()
+        try:
+            with zipfile.ZipFile(file) as archive:
+                if "data" not in archive.namelist():
+                    return  # not ours to judge: SB3 reports a malformed file
+                data = json.loads(archive.read("data").decode())
+        except zipfile.BadZipFile:
+            return
+        finally:
+            if isinstance(path, io.BufferedIOBase):
+                file.seek(position)  # SB3 reads the same object next
+            else:
+                file.close()
+        saved = data.get("_algorithm_class")
+        if isinstance(saved, str):
+            module_name, _, qualname = saved.partition(":")
+            saved_class = None
+            if module_name.startswith("sb3_diskill."):  # import nothing else a file names
+                try:
+                    saved_class = getattr(importlib.import_module(module_name), qualname)
+                except (ImportError, AttributeError):
+                    saved_class = None
+            if saved_class is None or not issubclass(saved_class, cls):
+                raise TypeError(
+                    f"{path} was saved by {qualname} ({module_name}), not by {cls.__name__}: load it with "
+                    f"{qualname}.load(...)"
+                )
+            return
+        # files saved before the class was recorded: judge by the policy's module and class
+        policy = data.get("policy_class")
+        policy_module = policy.get("__module__") if isinstance(policy, dict) else None
+        known = {alias.__module__ for alias in cls.policy_aliases.values()}
+        if policy_module is not None and policy_module not in known:
+            raise TypeError(
+                f"{path} holds a policy from {policy_module}, which is not one of {cls.__name__}'s "
+                f"({', '.join(sorted(known))}): it was saved by another algorithm"
+            )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_last_infos", "_last_returns", "_timings"]
+        return [
+            *super()._excluded_save_params(),
+            "_last_infos",
+            "_last_returns",
+            "_timings",
+            "_warned_skipped_update",
+        ]
 
     @staticmethod
     def _as_tensor(array: np.ndarray, like: th.Tensor) -> th.Tensor:

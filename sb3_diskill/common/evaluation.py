@@ -36,6 +36,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_diskill.common.safe_io import atomic_path
+
 __all__ = [
     "BlackBoxEvalCallback",
     "EvalResult",
@@ -292,14 +294,16 @@ class BlackBoxEvalCallback(BaseCallback):
         self.evaluations_results.append(result.returns)
         self.evaluations_successes.append(result.successes)
         self.evaluations_length.append(result.lengths)
-        if self.log_path is not None:
-            np.savez(
-                self.log_path,
-                timesteps=np.asarray(self.evaluations_timesteps, dtype=np.int64),
-                results=np.stack(self.evaluations_results),
-                successes=np.stack(self.evaluations_successes),
-                ep_lengths=np.stack(self.evaluations_length),
-            )
+        if self.log_path is not None:  # atomic: a run killed here keeps the previous evaluations.npz
+            target = self.log_path if self.log_path.suffix == ".npz" else Path(f"{self.log_path}.npz")
+            with atomic_path(target) as tmp, open(tmp, "wb") as file:  # a file object: np.savez adds no suffix
+                np.savez(
+                    file,
+                    timesteps=np.asarray(self.evaluations_timesteps, dtype=np.int64),
+                    results=np.stack(self.evaluations_results),
+                    successes=np.stack(self.evaluations_successes),
+                    ep_lengths=np.stack(self.evaluations_length),
+                )
         if self.verbose >= 1:
             print(
                 f"Eval num_timesteps={self.num_timesteps}, episode_reward={result.mean_reward:.2f} "

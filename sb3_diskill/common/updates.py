@@ -1,11 +1,19 @@
-"""Update steps shared by DiSkilL, LinDi-SkilL and BBRL: trust-region expert update and critic regression."""
+"""Update steps shared by DiSkilL, LinDi-SkilL and BBRL: trust-region expert update and critic regression.
+
+Also the transactions that every update of DiSkilL, BBRL and SVSL runs in (:func:`transaction`): an update whose
+loss, gradients or new parameters are not finite is undone, networks and optimiser states alike.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import copy
+import math
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import torch as th
+from torch import nn
 
 from sb3_diskill.common import gaussian
 from sb3_diskill.common.critics import ExpertCritics
@@ -50,15 +58,16 @@ def expert_update(
     alpha: float,
     trust_region_coeff: float,
     epochs: int,
+    full_kl_regression: bool = False,
 ) -> dict[str, float]:
     """Trust-region update of the experts (paper Eq. 7; Otto et al. 2021 trust-region layers).
 
     Each expert o maximises mean_i[ratio_i A_i] + alpha H[pi(theta|c,o)] subject to
     KL(pi || pi_old) <= eps for every context, enforced by projecting the Gaussian onto the trust
-    region before the loss, plus the regression term kappa * KL(raw || stop_grad(projected)) that
-    keeps the unprojected network near the region. The ratio uses the projected density; no
-    ratio clipping. After the epochs the Cholesky parameter is overwritten with the projected one.
-    The epochs run on one torch thread (:func:`torch_threads`).
+    region before the loss, plus the regression term kappa * KL(raw || stop_grad(projected)) (by default its
+    mean part only, the release's setting) that keeps the unprojected network near the region. The ratio
+    uses the projected density; no ratio clipping. After the epochs the Cholesky parameter is overwritten
+    with the projected one. The epochs run on one torch thread (:func:`torch_threads`).
     The per-expert losses are summed: experts share no weights, so each gets its own gradient. The loss is
     :class:`~sb3_diskill.common.expert_objective.ExpertObjective` (pi_old factorised once per update).
 
@@ -71,23 +80,37 @@ def expert_update(
     :param alpha: entropy coefficient (0 for BBRL)
     :param trust_region_coeff: kappa
     :param epochs: full-batch Adam steps
+    :param full_kl_regression: the regression term with the full KL; False (default) keeps its mean part only, as
+        the authors' release runs (``contextual_std: 0``)
     :return: statistics for the logger
+    :raises NonFiniteUpdateError: non-finite advantages, losses, parameters or projections (run it in a
+        :func:`transaction`, which undoes the update)
     """
     with th.no_grad():
         inputs = experts.normalizer(contexts)  # (K, n, dc), fixed during the update
         mean_old, chol_old = experts.mean_net(inputs), experts.cholesky()  # (K, n, dtheta), (K, dtheta, dtheta)
-    objective = ExpertObjective(projection, mean_old, chol_old, params, advantages, alpha, trust_region_coeff)
+        if not bool(all_finite([advantages, mean_old, chol_old])):
+            raise NonFiniteUpdateError("expert update: non-finite advantages or experts before the update")
+    objective = ExpertObjective(
+        projection, mean_old, chol_old, params, advantages, alpha, trust_region_coeff, full_kl_regression
+    )
     loss, parts = th.zeros(()), {}
+    finite = th.ones((), dtype=th.bool)  # every epoch's loss finite (read once, after the loop: no sync per step)
     with torch_threads(1):
         for _ in range(epochs):
             loss, parts = objective(experts.mean_net(inputs), experts.cholesky())
+            finite &= th.isfinite(loss.detach())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
 
     with th.no_grad():
         mean, chol = experts(contexts)
+        if not bool(finite & all_finite([mean, chol])):
+            raise NonFiniteUpdateError("expert update: non-finite loss or expert parameters")
         mean_proj, chol_proj = projection(mean, chol, mean_old, chol_old)
+        if not bool(all_finite([mean_proj, chol_proj])):
+            raise NonFiniteUpdateError("expert update: non-finite projection")
         experts.cholesky.set_cholesky(chol_proj)
         stats = {
             "expert_loss": loss.item(),
@@ -113,14 +136,19 @@ def critic_update(
     :param returns: (K, n)
     :param epochs: full-batch Adam steps
     :return: statistics for the logger
+    :raises NonFiniteUpdateError: a non-finite loss (run it in a :func:`transaction`, which undoes the update)
     """
     loss = th.zeros(())
+    finite = th.ones((), dtype=th.bool)  # every epoch's loss finite (read once, after the loop)
     with torch_threads(1):
         for _ in range(epochs):
             loss = critics.loss(contexts, returns)
+            finite &= th.isfinite(loss.detach())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+    if not bool(finite):
+        raise NonFiniteUpdateError("critic update: non-finite loss")
     return {"critic_loss": loss.item()}
 
 
@@ -142,3 +170,112 @@ def clip_grad_norm_per_member(parameters: list[th.Tensor], max_norm: float) -> t
     for g in grads:
         g.mul_(scale.reshape(-1, *([1] * (g.ndim - 1))))
     return norms
+
+
+# ------------------------------------------------------------------------------------------ transactional updates
+class NonFiniteUpdateError(ArithmeticError):
+    """An update met a non-finite loss, gradient or parameter (raised inside an update; :func:`transaction` undoes
+    the update and goes on)."""
+
+
+def all_finite(tensors: Iterable[th.Tensor]) -> th.Tensor:
+    """Whether every entry of every tensor is finite, as a 0-dim bool tensor (no host sync: read it once, later).
+
+    :param tensors: floating-point tensors (others are skipped: they cannot hold NaN or inf)
+    :return: () bool
+    """
+    flags = [th.isfinite(t).all() for t in tensors if t.is_floating_point()]
+    return th.stack(flags).all() if flags else th.ones((), dtype=th.bool)
+
+
+def _optimizer_tensors(optimizer: th.optim.Optimizer) -> list[th.Tensor]:
+    return [value for state in optimizer.state.values() for value in state.values() if isinstance(value, th.Tensor)]
+
+
+class StateSnapshot:
+    """Clones of modules' state_dicts, optimisers' states and attributes of objects, to put back with :meth:`restore`.
+
+    :param modules: modules whose ``state_dict`` (parameters and buffers) is cloned
+    :param optimizers: optimisers whose ``state_dict`` (e.g. Adam's moments and step counts) is deep-copied
+    :param attributes: (object, attribute name) pairs whose values are deep-copied (e.g. a return history)
+    """
+
+    def __init__(
+        self,
+        modules: Sequence[nn.Module] = (),
+        optimizers: Sequence[th.optim.Optimizer] = (),
+        attributes: Sequence[tuple[object, str]] = (),
+    ) -> None:
+        self._modules = [(m, {k: v.detach().clone() for k, v in m.state_dict().items()}) for m in modules]
+        self._optimizers = [(o, copy.deepcopy(o.state_dict())) for o in optimizers]
+        self._attributes = [(obj, name, copy.deepcopy(getattr(obj, name))) for obj, name in attributes]
+
+    def restore(self) -> None:
+        """Put the saved state back (parameters are copied in place, so optimisers keep pointing at them)."""
+        for module, state in self._modules:
+            module.load_state_dict(state)
+        for optimizer, state in self._optimizers:
+            optimizer.load_state_dict(copy.deepcopy(state))
+        for obj, name, value in self._attributes:
+            setattr(obj, name, copy.deepcopy(value))
+
+
+@dataclass
+class UpdateResult:
+    """What a guarded update leaves: its statistics (empty when it was skipped) and whether it was skipped."""
+
+    stats: dict[str, float] = field(default_factory=dict)
+    skipped: bool = False
+
+
+@contextmanager
+def transaction(
+    name: str,
+    on_skip: Callable[[str, str], None],
+    modules: Sequence[nn.Module],
+    optimizers: Sequence[th.optim.Optimizer] = (),
+    attributes: Sequence[tuple[object, str]] = (),
+) -> Iterator[UpdateResult]:
+    """Run one update as a transaction: undone (and skipped) when it is not finite, undone (and re-raised) on error.
+
+    ``with transaction("context_update", on_skip, [net], [optimizer]) as update: update.stats = step(...)``
+    snapshots ``modules``, ``optimizers`` and ``attributes`` before the block (:class:`StateSnapshot`: clones,
+    a few milliseconds for the 5LR policy). The update is undone and skipped when the block raises
+    :class:`NonFiniteUpdateError`, when one of ``update.stats`` is NaN or inf, or when a floating-point entry of
+    the modules' state or of the optimisers' states is NaN or inf afterwards; then ``update.stats`` is emptied,
+    ``update.skipped`` set and ``on_skip(name, reason)`` called. Checking the optimiser state once at the end
+    covers the gradients of every step without a host sync per step: Adam's second moment
+    v <- beta2 v + (1 - beta2) g^2 keeps an inf or NaN gradient of any step (and so does the parameter it moves).
+    Any other exception (KeyboardInterrupt included) undoes the update and propagates.
+
+    :param name: the update's name (for ``on_skip``)
+    :param on_skip: called as ``on_skip(name, reason)`` for a skipped update (count, warn)
+    :param modules: the networks the update changes
+    :param optimizers: their optimisers
+    :param attributes: further state the update changes, as (object, attribute name)
+    :return: the :class:`UpdateResult` to fill in
+    """
+    snapshot = StateSnapshot(modules, optimizers, attributes)
+    result = UpdateResult()
+    try:
+        yield result
+    except NonFiniteUpdateError as error:
+        reason = str(error)
+    except BaseException:
+        snapshot.restore()
+        raise
+    else:
+        reason = ""
+        bad_stats = sorted(key for key, value in result.stats.items() if not math.isfinite(value))
+        if bad_stats:
+            reason = f"non-finite statistics {bad_stats}"
+        else:
+            tensors: list[th.Tensor] = [t for m in modules for t in m.state_dict().values()]
+            tensors += [t for o in optimizers for t in _optimizer_tensors(o)]
+            if not bool(all_finite(tensors)):
+                reason = "non-finite parameters or optimiser state after the update"
+        if not reason:
+            return
+    snapshot.restore()
+    result.stats, result.skipped = {}, True
+    on_skip(name, reason)

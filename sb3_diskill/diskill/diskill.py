@@ -9,19 +9,34 @@ from typing import Any, ClassVar, TypeVar
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.common import gaussian
-from sb3_diskill.common.black_box_algorithm import BlackBoxAlgorithm
+from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
 from sb3_diskill.common.mixture import active_experts, log_gating, log_responsibilities
 from sb3_diskill.common.projections import TrustRegionProjection
 from sb3_diskill.common.updates import clip_grad_norm_per_member, critic_update, expert_update, normalize_per_expert
 from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
 
 SelfDiSkilL = TypeVar("SelfDiSkilL", bound="DiSkilL")
+
+# Normalising batches of pi(c|o): the iteration's env contexts (paper) or each expert's own n samples (release).
+_NORMALIZATIONS = ("env_batch", "expert_samples")
+
+
+def sampled_log_context_probs(log_ctx: th.Tensor, idx: th.Tensor, normalization: str) -> th.Tensor:
+    """log pi(c|o) of every expert's sampled contexts, normalised as the context update's ratio needs it.
+
+    :param log_ctx: (K, N) log pi(c|o) normalised over the env batch (Eq. 6)
+    :param idx: (K, n) env-batch indices of each expert's sampled contexts
+    :param normalization: ``"env_batch"`` (the entries as they are) or ``"expert_samples"`` (a log-softmax over the
+        expert's own n samples, duplicates counted each time; the env-batch normaliser cancels in it)
+    :return: (K, n)
+    """
+    log_p = log_ctx.gather(1, idx)  # (K, n)
+    return log_p.log_softmax(dim=1) if normalization == "expert_samples" else log_p
 
 
 class DiSkilL(BlackBoxAlgorithm):
@@ -34,9 +49,11 @@ class DiSkilL(BlackBoxAlgorithm):
     projections (Eq. 7), the critics regress the returns, and the context distributions are
     updated with PPO (Eq. 8). ``num_timesteps`` counts episodes.
 
-    The gating pi_old(o|c) in both updates normalises every pi(c|o) over the iteration's env
-    context batch, the paper's approximation of the normaliser (Sec. 4.1). (The authors' release
-    normalises over the expert's own n samples for the expert update.)
+    By default the gating pi_old(o|c) inside the responsibilities normalises every pi(c|o) over the
+    iteration's env context batch, the paper's approximation of the normaliser (Sec. 4.1);
+    ``gating_normalization="expert_samples"`` normalises over each expert's own n sampled contexts, as the
+    authors' release does. The context update's reward subtracts each expert's own mean return over its
+    last ``baseline_window`` iterations (the release's per-expert baseline).
 
     Equation numbers follow the compiled paper: Eq. 2 the MoE by Bayes, Eq. 3 the objective, Eq. 6 the
     energy-based pi(c|o), Eq. 7 the trust-region expert update, Eq. 8 the context update.
@@ -64,10 +81,23 @@ class DiSkilL(BlackBoxAlgorithm):
     :param cov_bound: trust-region bound on the covariance part (eps_Sigma)
     :param projection_type: ``"kl"`` (default), ``"w2"`` or ``"frob"``
     :param trust_region_coeff: kappa, weight of the trust-region regression term
+    :param full_kl_regression: the regression term with the full KL (mean + covariance part); False (default)
+        keeps its mean part only, as the authors' runs do (``contextual_std: 0`` in every config of the release,
+        ``projections/base_projection_layer.py`` ``get_trust_region_loss``): the context-independent covariance
+        is overwritten with its projection after every update anyway
     :param normalize_advantages: standardise the experts' advantages per expert
     :param context_clip_range: PPO clip range of the context update
     :param context_max_grad_norm: gradient-norm clip of the context update (per expert)
     :param init_std: initial standard deviation of the experts
+    :param baseline_window: iterations of each expert's own returns whose mean is the baseline of its
+        context reward (the release's ``norm_buffer_size``: 1 = this iteration's n samples; 10 for HJ)
+    :param context_ratio_normalization: normalising batch of log pi(c|o) in the context update's PPO ratio:
+        ``"env_batch"`` (default, the paper's Eq. 6 normaliser) or ``"expert_samples"`` (a log-softmax over the
+        expert's own n sampled contexts, the release's ``pg_individual_context_softmax_updater.policy_step``)
+    :param gating_normalization: normalising batch of each pi(c|o') inside the gating pi_old(o|c) of the
+        responsibilities pi_old(o|c,theta) (expert and context rewards): ``"env_batch"`` (default, the paper's
+        Sec. 4.1) or ``"expert_samples"`` (each expert's own n contexts, the release's
+        ``non_lin_ctxt_moe.log_responsibilities``)
     :param curriculum: False gives the ablations Di-SkilL V2/V3: log pi~(o|c) = 0 in Eq. 8 (use with
         a large ``beta``, 2000 in the paper)
     :param num_reference_contexts: size of the reference context batch for the gating at inference
@@ -77,10 +107,14 @@ class DiSkilL(BlackBoxAlgorithm):
     :param verbose: 0 none, 1 training logs
     :param seed: random seed
     :param device: torch device (CPU is the right place for these small networks)
+    :param torch_threads: torch threads while ``learn`` runs (restored afterwards; None: the process's setting)
+    :param tensorboard_analysis_freq: with TensorBoard logging, the hyperparameters and every this many iterations
+        the Figure 2 plots are logged (0: off)
     :param _init_setup_model: build the networks on construction
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPPolicy": MPPolicy, "LinearMPPolicy": LinearMPPolicy}
+    tb_log_names: ClassVar[dict[str, str]] = {"LinearMPPolicy": "LinDiSkilL"}  # LinDi-SkilL runs apart in TensorBoard
     policy: MPPolicy
 
     def __init__(
@@ -108,10 +142,14 @@ class DiSkilL(BlackBoxAlgorithm):
         cov_bound: float = 0.005,
         projection_type: str = "kl",
         trust_region_coeff: float = 100.0,
+        full_kl_regression: bool = False,
         normalize_advantages: bool = True,
         context_clip_range: float = 0.2,
         context_max_grad_norm: float = 0.5,
         init_std: float = 1.0,
+        baseline_window: int = 1,
+        context_ratio_normalization: str = "env_batch",
+        gating_normalization: str = "env_batch",
         curriculum: bool = True,
         num_reference_contexts: int = 5000,
         stats_window_size: int = 100,
@@ -120,6 +158,8 @@ class DiSkilL(BlackBoxAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "cpu",
+        torch_threads: int | None = DEFAULT_TORCH_THREADS,
+        tensorboard_analysis_freq: int = DEFAULT_ANALYSIS_FREQ,
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -132,6 +172,8 @@ class DiSkilL(BlackBoxAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
+            torch_threads=torch_threads,
+            tensorboard_analysis_freq=tensorboard_analysis_freq,
         )
         self._check_integers(
             1,
@@ -139,6 +181,7 @@ class DiSkilL(BlackBoxAlgorithm):
             samples_per_expert=samples_per_expert,
             context_batch_size=context_batch_size,
             num_reference_contexts=num_reference_contexts,
+            baseline_window=baseline_window,
         )
         self._check_integers(0, expert_epochs=expert_epochs, critic_epochs=critic_epochs, context_epochs=context_epochs)
         if alpha < 0 or beta < 0:
@@ -159,10 +202,20 @@ class DiSkilL(BlackBoxAlgorithm):
         self.mean_bound, self.cov_bound = mean_bound, cov_bound
         self.projection_type = projection_type
         self.trust_region_coeff = trust_region_coeff
+        self.full_kl_regression = bool(full_kl_regression)
         self.normalize_advantages = normalize_advantages
         self.context_clip_range = context_clip_range
         self.context_max_grad_norm = context_max_grad_norm
         self.init_std = init_std
+        for name, value in (
+            ("context_ratio_normalization", context_ratio_normalization),
+            ("gating_normalization", gating_normalization),
+        ):
+            if value not in _NORMALIZATIONS:
+                raise ValueError(f"{name} must be one of {_NORMALIZATIONS}, got {value!r}")
+        self.baseline_window = int(baseline_window)
+        self.context_ratio_normalization = context_ratio_normalization
+        self.gating_normalization = gating_normalization
         self.curriculum = curriculum
         self.num_reference_contexts = int(num_reference_contexts)
         self._init_black_box_state(seed)
@@ -196,12 +249,19 @@ class DiSkilL(BlackBoxAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, **self._policy_kwargs()
         )
         self.policy = self.policy.to(self.device)
-        self.return_rms = RunningMeanStd(shape=())
+        # Files saved before the per-expert baseline carry an all-time running mean of all returns (the old,
+        # wrong baseline); it is dropped on load and the window starts empty.
+        self.__dict__.pop("return_rms", None)
+        # (W, K, n) each expert's returns of its last W iterations (NaN: not yet filled), newest at index 0
+        self.return_history = th.full(
+            (self.baseline_window, self.num_experts, self.samples_per_expert), float("nan"), dtype=th.float64
+        )
         if self.env is not None:
             self.policy.set_reference_contexts(self._sample_contexts(self.num_reference_contexts))
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return ["policy", "policy.expert_optimizer", "policy.critic_optimizer", "policy.context_optimizer"], []
+        state_dicts = ["policy", "policy.expert_optimizer", "policy.critic_optimizer", "policy.context_optimizer"]
+        return state_dicts, ["return_history"]
 
     # ------------------------------------------------------------------------------ one iteration
     def _iteration(self, callback: BaseCallback) -> bool:
@@ -227,35 +287,88 @@ class DiSkilL(BlackBoxAlgorithm):
         returns = self._as_tensor(returns_np, params).reshape(num_experts, n)  # (K, n)
 
         # Expert update, Eq. 7: r = (R - V_old(c)) + alpha log pi_old(o|c,theta).
-        sample_idx = idx.reshape(-1)  # (K*n,) env-batch index of every sample
         with th.no_grad():
-            log_resp_old = self._own_log_responsibilities(contexts, params, log_gating_old[:, sample_idx])
+            log_gating_samples = self._sample_log_gating(log_ctx_old, log_gating_old, idx)  # (K, K*n)
+            log_resp_old = self._own_log_responsibilities(contexts, params, log_gating_samples)
             advantages = returns - policy.critics(contexts) + self.alpha * log_resp_old  # (K, n)
             if self.normalize_advantages:
                 advantages = normalize_per_expert(advantages)
-        stats = expert_update(
-            policy.experts,
-            policy.expert_optimizer,
-            self.projection,
-            contexts,
-            params,
-            advantages,
-            self.alpha,
-            self.trust_region_coeff,
-            self.expert_epochs,
-        )
+        # Every update is a transaction (BlackBoxAlgorithm._update): one with a non-finite loss, gradient or new
+        # parameter (e.g. a return of 1e39 overflows the float32 context update) is undone and skipped.
+        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
+            update.stats = expert_update(
+                policy.experts,
+                policy.expert_optimizer,
+                self.projection,
+                contexts,
+                params,
+                advantages,
+                self.alpha,
+                self.trust_region_coeff,
+                self.expert_epochs,
+                self.full_kl_regression,
+            )
+        stats = update.stats
         start = self._time("expert_update", start)
-        stats.update(critic_update(policy.critics, policy.critic_optimizer, contexts, returns, self.critic_epochs))
+        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
+            update.stats = critic_update(policy.critics, policy.critic_optimizer, contexts, returns, self.critic_epochs)
+        stats.update(update.stats)
         start = self._time("critic_update", start)
-        stats.update(self._context_update(env_contexts, idx, contexts, params, returns, log_ctx_old, log_gating_old))
+        with self._update(
+            "context_update", [policy.context_dist], [policy.context_optimizer], attributes=["return_history"]
+        ) as update:  # the return window too: a skipped update leaves no return in the baseline
+            update.stats = self._context_update(
+                env_contexts, idx, contexts, params, returns, log_ctx_old, log_gating_old, log_gating_samples
+            )
+        stats.update(update.stats)
         self._time("context_update", start)
 
         with th.no_grad():
-            stats["active_experts"] = (
-                active_experts(log_gating(policy.batch_log_context_probs(env_contexts))).float().mean().item()
+            log_ctx_new = policy.batch_log_context_probs(env_contexts)  # (K, N) pi(c|o) after the update
+            log_gating_new = log_gating(log_ctx_new)  # (K, N) pi(o|c)
+            stats["active_experts"] = active_experts(log_gating_new).float().mean().item()
+            self._record_expert_stats(
+                gating_mass=log_gating_new.exp().mean(dim=1),  # (K,) share of the env's contexts
+                context_entropy=-(log_ctx_new.exp() * log_ctx_new).sum(dim=1),  # (K,) H(pi(.|o)) over the batch
+                expert_entropy=gaussian.entropy(policy.experts.cholesky()),  # (K,) H(pi(theta|c,o))
+                mean_return=returns.mean(dim=1),  # (K,) of the iteration's samples
             )
         self._train_stats = stats
         return continue_training
+
+    def _sample_log_gating(self, log_ctx_old: th.Tensor, log_gating_old: th.Tensor, idx: th.Tensor) -> th.Tensor:
+        """log pi_old(o'|c) of every sample under every expert o', for the responsibilities.
+
+        ``"env_batch"``: every pi(c|o') normalised over the env batch (paper Sec. 4.1), read off at the samples.
+        ``"expert_samples"``: for the samples of expert o, every pi(c|o') normalised over o's own n contexts (the
+        release's ``log_responsibilities`` on an expert's batch; a context drawn twice counts twice).
+
+        :param log_ctx_old: (K, N) log pi_old(c|o') over the env batch
+        :param log_gating_old: (K, N) log pi_old(o'|c) over the env batch
+        :param idx: (K, n) env-batch indices of every expert's samples
+        :return: (K, K*n); column o*n + i is sample i of expert o
+        """
+        if self.gating_normalization == "env_batch":
+            return log_gating_old[:, idx.reshape(-1)]  # (K, K*n)
+        own = log_ctx_old[:, idx].log_softmax(dim=-1)  # (K', K, n): pi(c|o') over expert o's n contexts
+        return log_gating(own.reshape(self.num_experts, -1))  # (K, K*n)
+
+    def _context_baseline(self, returns: th.Tensor) -> th.Tensor:
+        """Push this iteration's returns into the window and return each expert's own baseline b_o.
+
+        b_o is the mean of expert o's returns over its last ``baseline_window`` iterations, this one included (the
+        release's per-expert deque of ``norm_buffer_size`` x n returns, ``replay_buffer.py``
+        ``PerCmpPGModReplayBufferSingle.add``). With the default window of 1 it is the mean of this iteration's n
+        returns, so a constant offset of the returns cancels in the context reward and one expert's returns never
+        enter another expert's reward.
+
+        :param returns: (K, n) this iteration's returns
+        :return: (K, 1) baselines
+        """
+        history = self.return_history.to(returns.device)
+        history = th.cat([returns.detach().to(history.dtype)[None], history[:-1]])  # (W, K, n), newest first
+        self.return_history = history
+        return history.nanmean(dim=(0, 2)).to(returns.dtype)[:, None]  # (K, 1)
 
     def _own_log_responsibilities(
         self, contexts: th.Tensor, params: th.Tensor, log_gating_samples: th.Tensor
@@ -285,31 +398,36 @@ class DiSkilL(BlackBoxAlgorithm):
         returns: th.Tensor,
         log_ctx_old: th.Tensor,
         log_gating_old: th.Tensor,
+        log_gating_samples: th.Tensor,
     ) -> dict[str, float]:
         """PPO update of the energy-based pi(c|o) (paper Eq. 8).
 
-        Reward of a sampled context: L_c = (R - running mean of R) + alpha log pi(o|c,theta) +
-        alpha H[pi(theta|c,o)], with the experts already updated. Loss: -PPO-clip surrogate on the
-        sampled contexts - beta H(pi(.|o)) - (beta - alpha) sum_c pi(c|o) log pi_old(o|c), the last
-        two in closed form over the env batch.
+        Reward of a sampled context: L_c = (R - b_o) + alpha log pi(o|c,theta) + alpha H[pi(theta|c,o)], with
+        the experts already updated and b_o expert o's own recent mean return (:meth:`_context_baseline`).
+        Loss: -PPO-clip surrogate on the sampled contexts - beta H(pi(.|o)) - (beta - alpha) sum_c pi(c|o)
+        log pi_old(o|c), the last two in closed form over the env batch. The ratio's pi(c|o) is normalised over
+        the env batch or the expert's own samples (``context_ratio_normalization``).
+
+        :param log_gating_samples: (K, K*n) log pi_old(o'|c) of every sample (:meth:`_sample_log_gating`)
         """
         policy = self.policy
-        self.return_rms.update(returns.reshape(-1).cpu().numpy())
         with th.no_grad():
-            log_resp = self._own_log_responsibilities(contexts, params, log_gating_old[:, idx.reshape(-1)])
+            log_resp = self._own_log_responsibilities(contexts, params, log_gating_samples)  # (K, n)
             expert_entropy = gaussian.entropy(policy.experts.cholesky())  # (K,)
-            reward = returns - float(self.return_rms.mean) + self.alpha * (log_resp + expert_entropy[:, None])  # (K, n)
+            baseline = self._context_baseline(returns)  # (K, 1)
+            reward = returns - baseline + self.alpha * (log_resp + expert_entropy[:, None])  # (K, n)
             # the loop runs in the energy networks' dtype (float32 by default: half the memory traffic on (K, N))
             ctx_dtype = next(policy.context_dist.parameters()).dtype
             inputs = env_contexts.to(ctx_dtype)  # (N, dc)
             reward = reward.to(ctx_dtype)
-            log_p_old = log_ctx_old.gather(1, idx).to(ctx_dtype)  # (K, n)
+            ratio_norm = self.context_ratio_normalization
+            log_p_old = sampled_log_context_probs(log_ctx_old.to(ctx_dtype), idx, ratio_norm)  # (K, n)
             gating_term = (log_gating_old if self.curriculum else th.zeros_like(log_gating_old)).to(ctx_dtype)
         parameters = list(policy.context_dist.parameters())
         clip = self.context_clip_range
         for _ in range(self.context_epochs):
             log_ctx = policy.context_dist.log_probs(inputs)  # (K, N) normalised over the env batch, Eq. 6
-            ratio = th.exp(log_ctx.gather(1, idx) - log_p_old)  # (K, n)
+            ratio = th.exp(sampled_log_context_probs(log_ctx, idx, ratio_norm) - log_p_old)  # (K, n)
             surrogate = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward).mean(dim=1)  # (K,)
             probs = log_ctx.exp()
             entropy = -(probs * log_ctx).sum(dim=1)  # (K,) H(pi(.|o)) over the env batch
@@ -327,4 +445,5 @@ class DiSkilL(BlackBoxAlgorithm):
             "context_entropy": entropy.mean().item() if self.context_epochs else 0.0,
             "context_kl": kl,
             "context_reward_mean": reward.mean().item(),
+            "context_baseline_mean": baseline.mean().item(),
         }

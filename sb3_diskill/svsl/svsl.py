@@ -20,9 +20,10 @@ from stable_baselines3.common.type_aliases import GymEnv
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.common import gaussian
-from sb3_diskill.common.black_box_algorithm import BlackBoxAlgorithm
+from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
 from sb3_diskill.common.mixture import active_experts, log_gating, log_responsibilities
-from sb3_diskill.svsl.more import more_linear_gaussian_update
+from sb3_diskill.common.updates import all_finite
+from sb3_diskill.svsl.more import MOREResult, more_linear_gaussian_update
 from sb3_diskill.svsl.policies import SVSLPolicy
 from sb3_diskill.svsl.punishment import BallDistancePunishment, BoxDistancePunishment, NearestValidPunishment
 
@@ -112,10 +113,19 @@ class SVSL(BlackBoxAlgorithm):
     :param verbose: 0 none, 1 training logs
     :param seed: random seed
     :param device: torch device (CPU is the right place for these small models)
+    :param torch_threads: torch threads while ``learn`` runs (restored afterwards; None: the process's setting)
+    :param tensorboard_analysis_freq: with TensorBoard logging, the hyperparameters and every this many iterations
+        the Figure 2 plots are logged (0: off)
     :param _init_setup_model: build the model on construction
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPPolicy": SVSLPolicy, "SVSLPolicy": SVSLPolicy}
+    rollback_attributes: ClassVar[tuple[str, ...]] = (
+        *BlackBoxAlgorithm.rollback_attributes,
+        "_svsl_iteration",
+        "_newest_start",
+    )
+    required_env_methods: ClassVar[tuple[str, ...]] = ("sample_contexts", "execute", "contexts_valid")
     policy: SVSLPolicy
 
     def __init__(
@@ -147,6 +157,8 @@ class SVSL(BlackBoxAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "cpu",
+        torch_threads: int | None = DEFAULT_TORCH_THREADS,
+        tensorboard_analysis_freq: int = DEFAULT_ANALYSIS_FREQ,
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -159,6 +171,8 @@ class SVSL(BlackBoxAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
+            torch_threads=torch_threads,
+            tensorboard_analysis_freq=tensorboard_analysis_freq,
         )
         self._check_integers(
             1,
@@ -285,12 +299,23 @@ class SVSL(BlackBoxAlgorithm):
         return self.env.get_attr(name, indices=[0])[0] if self.env.has_attr(name) else None
 
     # ------------------------------------------------------------------------------ the schedule
+    def _scheduled_components(self, iteration: int) -> int:
+        """Components the schedule has after the additions of ``iteration``: the initial ones plus
+        ``num_components_add`` per multiple of ``add_component_every`` up to it, at most ``max_components``."""
+        added = self.num_components_add * (iteration // self.add_component_every)
+        return min(self.max_components, self.num_initial_components + added)
+
     def _maybe_add_components(self) -> int:
-        """Add ``num_components_add`` components every ``add_component_every`` iterations; returns how many."""
+        """Add ``num_components_add`` components every ``add_component_every`` iterations; returns how many.
+
+        Idempotent: it adds only what :meth:`_scheduled_components` says is missing, so an iteration that was
+        interrupted after its addition and is run again on resume adds nothing twice.
+        """
         t, policy = self._svsl_iteration, self.policy
-        if t == 0 or t % self.add_component_every != 0 or policy.num_components >= self.max_components:
+        missing = self._scheduled_components(t) - policy.num_components
+        if t == 0 or t % self.add_component_every != 0 or missing <= 0:
             return 0
-        num_new = min(self.num_components_add, self.max_components - policy.num_components)
+        num_new = min(self.num_components_add, missing)
         means = self._as_tensor(self._sample_contexts(num_new), policy.expert_bias)  # (J, dc) env contexts
         self._newest_start = policy.num_components
         policy.add_components(means, self._box_chol(num_new, self.new_context_std_scale))
@@ -338,11 +363,14 @@ class SVSL(BlackBoxAlgorithm):
             mask = executed.to(target.dtype)
             if self.normalize_expert_rewards:
                 target = _standardize(target, mask)
-            expert = more_linear_gaussian_update(
+            expert = self._closed_form_update("expert_update", lambda: more_linear_gaussian_update(
                 weight, bias, chol, contexts, params, target, mask,
                 self.expert_kl_bound, self.alpha, self.surrogate_ridge, ctx_mean, ctx_chol,
-            )  # fmt: skip
+            ))  # fmt: skip
             enough = executed.sum(dim=1) >= self.min_executed_samples  # (J,)
+            if expert is None:  # skipped: every expert keeps its parameters
+                enough = th.zeros_like(enough)
+                expert = MOREResult(weight, bias, chol, *(ctx_mean.new_zeros(num_updated),) * 3)
             new_weight = th.where(enough[:, None, None], expert.weight, weight)
             new_bias = th.where(enough[:, None], expert.bias, bias)
             new_chol = th.where(enough[:, None, None], expert.chol, chol)
@@ -353,10 +381,13 @@ class SVSL(BlackBoxAlgorithm):
             expert_entropy = gaussian.entropy(new_chol)  # (J,)
             target_c = returns + self.alpha * (own_resp + expert_entropy[:, None]) + (self.beta - self.alpha) * own_gate
             no_input = contexts.new_zeros(num_updated, n, 0)
-            context = more_linear_gaussian_update(
+            context = self._closed_form_update("context_update", lambda: more_linear_gaussian_update(
                 contexts.new_zeros(num_updated, dc, 0), ctx_mean, ctx_chol, no_input, contexts, target_c,
                 th.ones_like(target_c), self.context_kl_bound, self.beta, self.surrogate_ridge,
-            )  # fmt: skip
+            ))  # fmt: skip
+            if context is None:  # skipped: every context distribution keeps its parameters
+                zeros = ctx_mean.new_zeros(num_updated)
+                context = MOREResult(ctx_mean.new_zeros(num_updated, dc, 0), ctx_mean, ctx_chol, zeros, zeros, zeros)
             policy.set_components(updated, new_weight, new_bias, new_chol, context.bias, context.chol)
             self._time("context_update", start)
 
@@ -378,6 +409,28 @@ class SVSL(BlackBoxAlgorithm):
         self._train_stats = stats
         self._svsl_iteration += 1
         return continue_training
+
+    def _closed_form_update(self, name: str, update: Callable[[], MOREResult]) -> MOREResult | None:
+        """Run one batched MORE update as a transaction: None (nothing is applied) when it fails numerically.
+
+        The updates are closed form and change nothing in place, so undoing one is not applying it. It is skipped
+        (counted in ``train/skipped_updates``, warned about once, :meth:`BlackBoxAlgorithm._on_skipped_update`)
+        when a new parameter, its KL or its multiplier is not finite, or when a factorisation fails (a huge return
+        makes the surrogate's quadratic term numerically indefinite).
+
+        :param name: ``"expert_update"`` or ``"context_update"``
+        :param update: computes the update
+        :return: the update, or None when it was skipped
+        """
+        try:
+            result = update()
+        except th.linalg.LinAlgError as error:
+            self._on_skipped_update(name, f"a factorisation failed: {str(error).splitlines()[0]}")
+            return None
+        if not bool(all_finite([result.weight, result.bias, result.chol, result.eta, result.kl])):
+            self._on_skipped_update(name, "non-finite new parameters")
+            return None
+        return result
 
     def _run_episodes(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Execute the valid contexts in one batch, punish the others; infos cover all (M,) samples.
