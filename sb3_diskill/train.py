@@ -13,8 +13,14 @@ train with the paper's settings. Outputs land where rl-zoo3 puts them: ``logs/<a
 (``<env>`` = the id with ``/`` replaced by ``-``, e.g. ``diskill-TableTennis-v0``) holds the final
 model ``<env>.zip``, ``evaluations.npz`` and ``best_model.zip`` (``--eval-freq``), checkpoints
 (``--save-freq``) and ``<env>/`` with ``config.yml``, ``args.yml``, ``command.txt``; TensorBoard runs
-go to ``<tensorboard-log>/<env>/``. For our algorithms ``-n``, ``--eval-freq`` and ``--save-freq``
-count episodes.
+go to ``<tensorboard-log>/<env>/``; ``0.monitor.csv`` holds one row per episode. For our algorithms ``-n``,
+``--eval-freq``, ``--save-freq`` and ``--n-evaluations`` count episodes.
+
+``-optimize`` runs rl-zoo3's Optuna search with our samplers (:mod:`sb3_diskill.hyperparams_opt`)::
+
+    python -m sb3_diskill.train --algo diskill --env diskill/Reacher5L-v0 -optimize --n-trials 50 -n 100000
+
+and writes the study to ``logs/<algo>/report_<env>_<n>-trials-<n_timesteps>-<sampler>-<pruner>_<time>.{csv,pkl}``.
 """
 
 from __future__ import annotations

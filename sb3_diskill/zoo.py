@@ -19,6 +19,9 @@ command line (``--conf-file`` = our YAML, ``--gym-packages sb3_diskill_envs``, .
 anything the user wrote; ``python -m sb3_diskill.train`` and ``python -m sb3_diskill.enjoy`` are then
 rl-zoo3's own ``train()`` and ``enjoy()``.
 
+The Optuna search (``-optimize``) has samplers for our algorithms (:mod:`sb3_diskill.hyperparams_opt`), which
+:func:`register_algorithms` adds to rl-zoo3's ``HYPERPARAMS_SAMPLER`` the same way.
+
 The black-box algorithms count *episodes*: ``n_timesteps``, ``-n``, ``--eval-freq`` and
 ``--save-freq`` are numbers of episodes for them (one black-box ``step`` is one episode).
 """
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -122,11 +126,14 @@ def register_algorithms() -> dict[str, Any]:
     """Add our algorithms to rl-zoo3's algorithm table (``rl_zoo3.ALGOS``) and register our env ids.
 
     Idempotent. Importable algorithms are registered as their classes, the others (e.g. ``svsl`` while
-    ``sb3_diskill.svsl`` cannot be imported) as a :class:`LazyAlgorithm`.
+    ``sb3_diskill.svsl`` cannot be imported) as a :class:`LazyAlgorithm`. Their Optuna samplers (``-optimize``)
+    are registered as well (:func:`sb3_diskill.hyperparams_opt.register_samplers`).
 
     :return: rl-zoo3's (updated) algorithm table
     """
     import rl_zoo3.utils
+
+    from sb3_diskill.hyperparams_opt import register_samplers
 
     importlib.import_module(ENV_PACKAGE)
     algos = rl_zoo3.utils.ALGOS  # the one dict that train, enjoy and exp_manager read
@@ -136,6 +143,7 @@ def register_algorithms() -> dict[str, Any]:
             algos[name] = lazy.resolve()
         except ImportError:
             algos[name] = lazy
+    register_samplers()
     return algos
 
 
@@ -165,6 +173,28 @@ def _uses_our_config(algo: str, env_id: str) -> bool:
     if algo in BLACK_BOX_ALGORITHMS or env_id.startswith(ENV_NAMESPACE):
         return True
     return env_id in load_hyperparams(algo)
+
+
+def warn_missing_entry(algo: str, env_id: str) -> bool:
+    """Print a loud warning when our YAML of ``algo`` has no entry for ``env_id`` (rl-zoo3 then uses ``default``).
+
+    :param algo: rl-zoo3 algorithm name
+    :param env_id: env id
+    :return: True when the warning was printed
+    """
+    table = load_hyperparams(algo) if hyperparams_path(algo).is_file() else {}
+    if env_id in table:
+        return False
+    tasks = ", ".join(key for key in table if key != "default")
+    fallback = "its 'default' entry (not the paper's settings for this task)" if "default" in table else "nothing"
+    print(
+        f"\n{'!' * 100}\nWARNING: {hyperparams_path(algo)} has no entry for {env_id}: rl-zoo3 uses {fallback}.\n"
+        f"Entries for --algo {algo}: {tasks}. Give your own settings with -params or --conf-file.\n"
+        f"{'!' * 100}\n",
+        file=sys.stderr,
+        flush=True,
+    )
+    return True
 
 
 def _renders_for_humans(env_id: str) -> bool:
@@ -219,6 +249,7 @@ def zoo_argv(argv: Sequence[str], script: str = "train") -> list[str]:
     extra: list[str] = []
     if script == "train" and known.conf_file is None and _uses_our_config(known.algo, known.env):
         extra += ["--conf-file", str(hyperparams_path(known.algo))]
+        warn_missing_entry(known.algo, known.env)
     if script == "enjoy" and known.folder is None:
         extra += ["--folder", "logs"]
     if script == "enjoy" and "--no-render" not in argv and not _renders_for_humans(known.env):

@@ -229,10 +229,13 @@ def test_zoo_argv_defaults() -> None:
         zoo.zoo_argv([], "plot")
 
 
-def _check_run(folder: Path, algo: str, env_id: str, tb_name: str, eval_steps: list[int]) -> Path:
+def _check_run(
+    folder: Path, algo: str, env_id: str, tb_name: str, eval_steps: list[int], episodes: int | None = None
+) -> Path:
     """The files rl-zoo3 writes: logs/<algo>/<env>_1/{<env>.zip, evaluations.npz, best_model.zip, <env>/...}.
 
     TensorBoard: runs/<env>/<tb_name>_1/ (``tb_name`` "*": any run name, e.g. the algorithm's ``tb_log_name``).
+    ``episodes``: the number of rows of the run's monitor file ``0.monitor.csv`` (one per episode).
     """
     env_name = env_id.replace("/", "-")
     run = folder / "logs" / algo / f"{env_name}_1"
@@ -244,6 +247,10 @@ def _check_run(folder: Path, algo: str, env_id: str, tb_name: str, eval_steps: l
     assert evaluations["timesteps"].tolist() == eval_steps
     events = list((folder / "runs" / env_name).glob(f"{tb_name}_1/events.out.tfevents.*"))
     assert len(events) == 1 and events[0].stat().st_size > 0
+    if episodes is not None:
+        from stable_baselines3.common.monitor import load_results
+
+        assert len(load_results(str(run))) == episodes
     return run
 
 
@@ -257,7 +264,7 @@ def test_train_and_enjoy_commands(tmp_path: Path) -> None:
     result = subprocess.run(train, cwd=tmp_path, env=environment, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     # 3 iterations of 2 x 8 episodes; --eval-freq 16 counts episodes.
-    _check_run(tmp_path, "diskill", env_id, "*", [16, 32, 48])
+    _check_run(tmp_path, "diskill", env_id, "*", [16, 32, 48], episodes=48)
     enjoy = [sys.executable, "-m", "sb3_diskill.enjoy", "--algo", "diskill", "--env", env_id, "-n", "3"]
     result = subprocess.run(enjoy, cwd=tmp_path, env=environment, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -279,7 +286,7 @@ def test_train_and_enjoy_black_box(algo: str, params: list[str], tmp_path: Path,
     env_id = "diskill/MultimodalBandit-v0"
     monkeypatch.chdir(tmp_path)
     train.main(["--algo", algo, "--env", env_id, "-f", "logs", "-tb", "runs", *TINY_TRAIN, "-params", *params])
-    run = _check_run(tmp_path, algo, env_id, "*", [16, 32, 48])
+    run = _check_run(tmp_path, algo, env_id, "*", [16, 32, 48], episodes=48)
     capsys.readouterr()
     enjoy.main(["--algo", algo, "--env", env_id, "-n", "3", "--load-best"])
     assert "3 Episodes" in capsys.readouterr().out

@@ -1,0 +1,202 @@
+"""``python -m sb3_diskill.record_video``: rl-zoo3's ``record_video`` for our algorithms, one whole episode per step.
+
+rl-zoo3's script (``python -m rl_zoo3.record_video``) records ``-n`` env steps with ``VecVideoRecorder``, one
+frame per step. A black-box step is a whole episode, so it would show one frame per episode. For our algorithms
+(``diskill``, ``lindiskill``, ``bbrl``, ``svsl``) this command takes the same flags, loads the model the same way
+(``-f logs``, ``--exp-id``, ``--load-best``, ``--load-checkpoint``, ``--load-last-checkpoint``, the run's
+``env_kwargs`` from ``args.yml``, then ``--env-kwargs``), and writes ``-n`` whole episodes, each replayed frame by
+frame by the env's ``render_episode`` (the controls of ``execute``, about ``render_fps`` frames per simulated
+second), one after the other into one file::
+
+    MUJOCO_GL=egl python -m sb3_diskill.record_video --algo diskill --env diskill/Reacher5L-v0 -n 5
+
+writes ``logs/diskill/diskill-Reacher5L-v0_<n>/videos/final-model-diskill-diskill-Reacher5L-v0-episode-0-to-
+episode-5.mp4`` (``-o`` sets the folder; ``--format gif`` writes a GIF, which needs only Pillow). Contexts come
+from the env's ``reset`` (seeded with ``--seed``), parameters from ``model.predict`` (deterministic unless
+``--stochastic``: for Di-SkilL the expert drawn from the gating, its mean). For other algorithms (e.g. ``ppo`` on
+the step-based ``...Step-v0`` tasks) it runs rl-zoo3's own script, with our algorithms and env ids registered.
+Headless machines need an offscreen GL: ``MUJOCO_GL=egl`` (or ``osmesa``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import runpy
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import yaml
+
+from sb3_diskill.zoo import BLACK_BOX_ALGORITHMS, ENV_PACKAGE, register_algorithms
+
+#: ``-n`` of our algorithms when it is not given (episodes; rl-zoo3's default of 1000 counts frames)
+DEFAULT_EPISODES = 5
+
+
+def _parser(algos: Sequence[str]) -> argparse.ArgumentParser:
+    """rl-zoo3's ``record_video`` options (same names and defaults), ``--device`` and ``--format``."""
+    from huggingface_sb3 import EnvironmentName
+    from rl_zoo3.utils import StoreDict
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", help="Environment ID", type=EnvironmentName, default="CartPole-v1")
+    parser.add_argument("-f", "--folder", help="Log folder", type=str, default="logs")
+    parser.add_argument("-o", "--output-folder", help="Output folder (default: <run folder>/videos)", type=str)
+    parser.add_argument("--algo", help="RL Algorithm", default="ppo", type=str, choices=list(algos))
+    parser.add_argument(
+        "-n", "--n-timesteps", type=int, default=None,
+        help=f"Number of steps: episodes for our algorithms (default {DEFAULT_EPISODES}), frames for rl-zoo3's (1000)",
+    )  # fmt: skip
+    parser.add_argument("--n-envs", help="Number of environments (rl-zoo3's algorithms only)", default=1, type=int)
+    parser.add_argument("--deterministic", action="store_true", default=False, help="Use deterministic actions")
+    parser.add_argument("--stochastic", action="store_true", default=False, help="Use stochastic actions")
+    parser.add_argument("--seed", help="Random generator seed", type=int, default=0)
+    parser.add_argument("--no-render", action="store_true", default=False, help="Do not render (rl-zoo3's only)")
+    parser.add_argument("--exp-id", help="Experiment ID (default: 0: latest, -1: no exp folder)", default=0, type=int)
+    parser.add_argument("--load-best", action="store_true", default=False, help="Load best model instead of last")
+    parser.add_argument("--load-checkpoint", type=int, help="Load the checkpoint of this number of timesteps")
+    parser.add_argument("--load-last-checkpoint", action="store_true", default=False, help="Load the last checkpoint")
+    parser.add_argument(
+        "--env-kwargs", type=str, nargs="+", action=StoreDict, help="Keyword arguments of the env constructor"
+    )
+    parser.add_argument("--custom-objects", action="store_true", default=False, help="Use custom objects to load")
+    parser.add_argument("--device", default="cpu", help="torch device of our algorithms (default: cpu)")
+    parser.add_argument("--format", choices=("mp4", "gif"), default="mp4", help="video file type (our algorithms)")
+    parser.add_argument(
+        "--frame-every", type=int, default=None,
+        help="physics steps between frames (our algorithms; default: the env's render_fps in simulated time)",
+    )  # fmt: skip
+    return parser
+
+
+def record_episodes(
+    model: object,
+    env: gym.Env,
+    path: str | Path,
+    n_episodes: int,
+    seed: int = 0,
+    deterministic: bool = True,
+    every: int | None = None,
+) -> tuple[int, np.ndarray]:
+    """Write ``n_episodes`` whole episodes of a black-box env, one after the other, into one video or GIF.
+
+    :param model: anything with SB3's ``predict(observation, deterministic=...)`` (e.g. a loaded DiSkilL)
+    :param env: a MuJoCo black-box env made with ``render_mode="rgb_array"``
+    :param path: output file; ``.gif`` needs only Pillow, other suffixes (``.mp4``) imageio-ffmpeg
+    :param n_episodes: number of episodes (>= 1)
+    :param seed: seed of the first ``reset`` (the contexts)
+    :param deterministic: passed to ``model.predict``
+    :param every: physics steps between frames (default: about ``render_fps`` frames per simulated second); the
+        file plays in real time either way
+    :return: number of frames written and the episode returns (n_episodes,)
+    :raises ValueError: for ``n_episodes < 1``, ``every < 1`` or an env that does not render episodes
+    """
+    import imageio.v3 as iio
+
+    if int(n_episodes) != n_episodes or n_episodes < 1:
+        raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes}")
+    if every is not None and (int(every) != every or every < 1):
+        raise ValueError(f"every must be an integer >= 1 or None, got {every}")
+    base = env.unwrapped
+    if getattr(base, "render_mode", None) != "rgb_array" or not callable(getattr(base, "render_episode", None)):
+        env_id = env.spec.id if env.spec is not None else type(base).__name__
+        raise ValueError(
+            f"env must be a black-box env that renders episodes (render_mode='rgb_array' and render_episode), "
+            f"got {env_id} with render_mode={getattr(base, 'render_mode', None)!r}"
+        )
+    frames: list[np.ndarray] = []
+    returns = np.zeros(int(n_episodes))  # (n_episodes,)
+    context, _ = env.reset(seed=seed)
+    for episode in range(int(n_episodes)):
+        if episode > 0:
+            context, _ = env.reset()
+        params, _ = model.predict(context[None], deterministic=deterministic)  # (1, P)
+        params = np.asarray(params, dtype=np.float64).reshape(-1)  # (P,)
+        _, returns[episode], _, _, _ = env.step(params)
+        frames.extend(base.render_episode(context, params, every=every))  # (F, H, W, 3) of this episode
+    fps = base.metadata.get("render_fps", 25) if every is None else 1.0 / (every * base.model.opt.timestep)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".gif":
+        iio.imwrite(path, np.stack(frames), duration=1000.0 / fps, loop=0)
+    else:
+        iio.imwrite(path, np.stack(frames), fps=fps)
+    return len(frames), returns
+
+
+def _record_black_box(args: argparse.Namespace) -> Path:
+    from rl_zoo3.utils import ALGOS, get_model_path
+
+    env_name = args.env
+    name_prefix, model_path, log_path = get_model_path(
+        args.exp_id, args.folder, args.algo, env_name, args.load_best, args.load_checkpoint, args.load_last_checkpoint
+    )
+    env_kwargs: dict = {}
+    args_path = os.path.join(log_path, env_name, "args.yml")
+    if os.path.isfile(args_path):  # the run's env_kwargs, as rl-zoo3's record_video reads them
+        with open(args_path) as file:
+            loaded = yaml.load(file, Loader=yaml.UnsafeLoader)
+        env_kwargs.update(loaded.get("env_kwargs") or {})
+    env_kwargs.update(args.env_kwargs or {})
+    env_kwargs.update(render_mode="rgb_array")
+    custom_objects = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0} if args.custom_objects else {}
+    print(f"Loading {model_path}")
+    model = ALGOS[args.algo].load(model_path, device=args.device, custom_objects=custom_objects)
+    n_episodes = DEFAULT_EPISODES if args.n_timesteps is None else args.n_timesteps
+    folder = Path(args.output_folder or os.path.join(log_path, "videos"))
+    path = folder / f"{name_prefix}-episode-0-to-episode-{n_episodes}.{args.format}"
+    env = gym.make(env_name.gym_id, **env_kwargs)
+    try:
+        frames, returns = record_episodes(
+            model, env, path, n_episodes, args.seed, deterministic=not args.stochastic, every=args.frame_every
+        )
+    finally:
+        env.close()
+    print(f"Episode returns: {np.array2string(returns, precision=3)}")
+    print(f"Saved {n_episodes} episodes ({frames} frames) to {path}")
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> Path | None:
+    """Record a video of a trained agent (the command line by default); see the module docstring.
+
+    :param argv: command-line arguments without the program name
+    :return: the video file written for our algorithms (None for rl-zoo3's, whose script names its file)
+    """
+    import importlib
+
+    algos = register_algorithms()
+    importlib.import_module(ENV_PACKAGE)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _parser(algos).parse_args(argv)
+    if args.algo in BLACK_BOX_ALGORITHMS:
+        return _record_black_box(args)
+    # rl-zoo3's own script, with our registrations in place; it knows neither --device nor --format.
+    ours = {"--device": 1, "--format": 1}
+    passed: list[str] = []
+    skip = 0
+    for item in argv:
+        if skip:
+            skip -= 1
+            continue
+        if item.split("=")[0] in ours:
+            skip = 0 if "=" in item else ours[item]
+            continue
+        passed.append(item)
+    if "-f" not in passed and "--folder" not in passed:
+        passed += ["--folder", "logs"]  # rl-zoo3's default, rl-trained-agents, holds no agents of ours
+    program, saved = sys.argv[0], sys.argv
+    sys.argv = [program, *passed]
+    try:
+        runpy.run_module("rl_zoo3.record_video", run_name="__main__", alter_sys=False)
+    finally:
+        sys.argv = saved
+    return None
+
+
+if __name__ == "__main__":
+    main()
