@@ -5,13 +5,23 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install demo test test-all lint bench clean
 
+# torch first, as its CPU build: pip's default index would pull a CUDA build (GBs) that these small networks do not
+# use. Elsewhere pick another, e.g. `make install TORCH="torch --index-url https://download.pytorch.org/whl/cpu"`.
+TORCH ?= torch==2.13.0
+
 $(STAMP): pyproject.toml
+	@echo "== creating $(VENV) (python3 -m venv)"
 	python3 -m venv $(VENV)
+	@echo "== upgrading pip"
 	$(PY) -m pip install --quiet --upgrade pip
-	# torch first: the CPU build 2.13.0 lies on this disk; a bare `torch` would pull a CUDA build.
-	$(PY) -m pip install --quiet "torch==2.13.0"
+	@echo "== installing $(TORCH) (CPU build first; override with TORCH=...)"
+	$(PY) -m pip install --quiet $(TORCH)
+	@echo "== installing sb3-diskill (editable) with its test extra: stable-baselines3, sb3-contrib, rl-zoo3,"
+	@echo "   gymnasium, mujoco, tensorboard, matplotlib, rliable, pytest, ruff, ray, mp-pytorch (a few minutes)"
 	$(PY) -m pip install --quiet -e ".[tests]"
 	touch $(STAMP)
+	@echo "== installed: $$($(PY) -c 'import torch, stable_baselines3, mujoco; print("torch", torch.__version__, \
+		"| stable-baselines3", stable_baselines3.__version__, "| mujoco", mujoco.__version__)')"
 
 install: $(STAMP)
 

@@ -1,8 +1,9 @@
 """The README's main command: train Di-SkilL on the 5-link reacher with a small budget.
 
-``python -m sb3_diskill.demo [--episodes 6000] [--experts 5] [--tensorboard-log runs]`` trains, writes
-TensorBoard logs (``tensorboard --logdir runs``), saves the model, and evaluates it on fresh goals
-(expert sampled from the gating, its mean executed, as in the paper's evaluation).
+``python -m sb3_diskill.demo [--episodes 6000] [--experts 5] [--tensorboard-log runs]`` trains with a progress
+bar, writes TensorBoard logs (``tensorboard --logdir runs``: scalars, per-expert scalars, the Figure 2 plots and
+the hyperparameters), saves the model, evaluates it on fresh goals (expert sampled from the gating, its mean
+executed, as in the paper's evaluation) and prints the result beside what to expect at the default budget.
 """
 
 from __future__ import annotations
@@ -15,18 +16,26 @@ import torch as th
 
 from sb3_diskill import DiSkilL
 
+#: iterations between the Figure 2 plots in TensorBoard (the default budget has 48 iterations: 3 sets of plots)
+ANALYSIS_FREQ = 16
+DEFAULT_EPISODES = 6000
+#: the demo's evaluation at its defaults (6000 episodes, seed 0), measured on the 2-core development machine with
+#: torch 2.13 (CPU); another machine's floating point may shift it a little
+REFERENCE = {"return": -77.1, "distance": 0.385, "success": 0.07}
+
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="diskill/Reacher5L-v0")
-    parser.add_argument("--episodes", type=int, default=6000, help="training budget in episodes")
+    parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="training budget in episodes")
     parser.add_argument("--experts", type=int, default=5)
     parser.add_argument("--samples-per-expert", type=int, default=25)
     parser.add_argument("--tensorboard-log", default="runs")
     parser.add_argument("--save", default="runs/diskill_reacher.zip")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--verbose", type=int, default=0, help="1: SB3's table after every iteration")
+    parser.add_argument("--no-progress-bar", action="store_true", help="no progress bar (e.g. in a log file)")
     args = parser.parse_args(argv)
-    th.set_num_threads(1)  # tiny networks: one thread is fastest; the simulator uses every core
 
     # The paper's 5LR table (tab:Reacher_bbrl_ours), with fewer experts and a smaller context batch.
     model = DiSkilL(
@@ -43,11 +52,18 @@ def main(argv: list[str] | None = None) -> None:
         cov_bound=1e-3,
         mean_bound=0.05,
         tensorboard_log=args.tensorboard_log,
-        verbose=1,
+        tensorboard_analysis_freq=ANALYSIS_FREQ,
+        verbose=args.verbose,
         seed=args.seed,
     )
+    iterations = -(-args.episodes // (args.experts * args.samples_per_expert))
+    print(
+        f"training Di-SkilL on {args.env}: {args.episodes} episodes ({iterations} iterations of {args.experts} "
+        f"experts x {args.samples_per_expert}); TensorBoard: {args.tensorboard_log}/diskill_reacher_<n>",
+        flush=True,
+    )
     start = time.perf_counter()
-    model.learn(args.episodes, tb_log_name="diskill_reacher")
+    model.learn(args.episodes, tb_log_name="diskill_reacher", progress_bar=not args.no_progress_bar)
     elapsed = time.perf_counter() - start
     model.save(args.save)
 
@@ -65,6 +81,13 @@ def main(argv: list[str] | None = None) -> None:
         f"success (< 5 cm) {infos['success'].mean():.0%}"
         f"\nexperts used: {np.bincount(experts.numpy(), minlength=args.experts).tolist()}"
         f"\nmodel saved to {args.save}; TensorBoard: tensorboard --logdir {args.tensorboard_log}"
+    )
+    at_defaults = args.episodes == DEFAULT_EPISODES and args.seed == 0 and args.experts == 5
+    print(
+        f"to expect {'here' if at_defaults else f'at the defaults ({DEFAULT_EPISODES} episodes, seed 0, 5 experts)'}: "
+        f"mean return about {REFERENCE['return']:.0f}, tip distance about {REFERENCE['distance']:.2f} m, success about "
+        f"{REFERENCE['success']:.0%}. This budget is 0.5% of the paper's 5LR runs (1.1M episodes): the experts have "
+        "only begun to reach; `--episodes` buys more."
     )
 
 

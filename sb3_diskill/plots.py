@@ -376,16 +376,16 @@ def planar_arm_fk(joint_angles: np.ndarray, link_lengths: Sequence[float] | np.n
 
 
 def reacher_tip_paths(env: Any, contexts: np.ndarray, params: np.ndarray) -> TaskPaths:
-    """5-link reacher: tip path of the desired ProDMP joint trajectory (forward kinematics, links 0.1 m).
+    """5-link reacher: tip path of the desired ProDMP joint trajectory (forward kinematics of ``LINK_LENGTHS``).
 
     The path starts at the straight initial arm; the pose is the arm at the end of the desired
     trajectory. (The executed path differs from the desired one by the PD tracking error.)
     """
-    from sb3_diskill_envs.tasks.reacher import GOAL_RADIUS
+    from sb3_diskill_envs.tasks.reacher import GOAL_RADIUS, LINK_LENGTHS
 
     pos, _ = env.desired_trajectories(contexts, params)  # (B, T, 5)
     pos = np.concatenate([np.zeros_like(pos[:, :1]), pos], axis=1)  # (B, T + 1, 5) from the initial state
-    joints = planar_arm_fk(pos, np.full(pos.shape[-1], 0.1))  # (B, T + 1, 6, 2)
+    joints = planar_arm_fk(pos, LINK_LENGTHS)  # (B, T + 1, 6, 2)
     phi = np.linspace(0, 2 * np.pi, 200)
     reach = GOAL_RADIUS + 0.05
     return TaskPaths(
@@ -544,6 +544,16 @@ def plot_analysis(
 
 
 # ---------------------------------------------------------------------------- learning curves
+def _rate_limits(ax: Axes) -> tuple[float, float]:
+    """y limits of a rate panel: from 0 to just above the highest value (at most 1), so small rates stay visible.
+
+    :param ax: the panel, with its curves and CI bands drawn (they set its data limits)
+    :return: (bottom, top)
+    """
+    top = min(max(float(ax.dataLim.y1), 0.05), 1.0)  # at least 5%: a flat zero curve keeps a readable axis
+    return -0.03 * top, 1.05 * top
+
+
 def plot_learning_curves(
     curves: dict[str, dict[str, dict[str, np.ndarray]]],
     metrics: Sequence[tuple[str, str]] = (("return", "IQM return"), ("success", "IQM success rate")),
@@ -584,7 +594,7 @@ def plot_learning_curves(
             if row == 0:
                 ax.set_title(env_id)
             if key == "success":
-                ax.set_ylim(-0.02, 1.02)
+                ax.set_ylim(*_rate_limits(ax))
     handles, labels = axes[0, 0].get_legend_handles_labels()
     if handles:
         fig.legend(handles, labels, loc="outside lower center", ncols=len(labels))

@@ -17,6 +17,7 @@ from stable_baselines3.common.logger import Figure, HParam, TensorBoardOutputFor
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_diskill.common.evaluation import black_box_env
+from sb3_diskill.common.safe_io import atomic_path
 
 __all__ = ["ANALYSIS_PLOTS", "TensorBoardAnalysisCallback", "model_hparams"]
 
@@ -194,7 +195,8 @@ class TensorBoardAnalysisCallback(BaseCallback):
             return
         for name, fig in self.make_figures().items():
             if self.save_path is not None:
-                fig.savefig(self.save_path / f"{name}_{self.num_timesteps}.png", dpi=100)
+                with atomic_path(self.save_path / f"{name}_{self.num_timesteps}.png") as tmp:  # whole or none
+                    fig.savefig(tmp, dpi=100, format="png")
             self.logger.record(f"eval/{name}", Figure(fig, close=True), exclude=_EXCLUDE_TEXT)
             self.logged.append((self.num_timesteps, name))
         self.logger.dump(self.num_timesteps)
