@@ -26,6 +26,7 @@ iterations). :func:`register_samplers` installs it as rl-zoo3's ``TrialEvalCallb
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import optuna
@@ -38,11 +39,9 @@ __all__ = [
     "SEARCH_SPACES",
     "BlackBoxTrialEvalCallback",
     "convert_params",
+    "SAMPLERS",
+    "make_sampler",
     "register_samplers",
-    "sample_bbrl_params",
-    "sample_diskill_params",
-    "sample_lindiskill_params",
-    "sample_svsl_params",
 ]
 
 #: Names of the network sizes a trial may pick -> hidden layer sizes (optuna's categorical values are scalars).
@@ -137,68 +136,27 @@ def _sample(algo: str, trial: optuna.Trial) -> dict[str, Any]:
     return convert_params({name: _suggest(trial, name, space) for name, space in SEARCH_SPACES[algo].items()})
 
 
-def sample_diskill_params(
-    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
-) -> dict[str, Any]:
-    """Sample Di-SkilL hyperparameters (:data:`SEARCH_SPACES` ``["diskill"]``); rl-zoo3's sampler signature.
+def make_sampler(algo: str) -> Callable[[optuna.Trial, int, int, dict[str, Any]], dict[str, Any]]:
+    """rl-zoo3's sampler for ``algo``: ``sampler(trial, n_actions, n_envs, additional_args)`` draws the
+    constructor arguments of :data:`SEARCH_SPACES` ``[algo]`` (the other three arguments are unused: the
+    algorithms batch their episodes themselves and the parameter space needs no sizing).
 
-    :param trial: the optuna trial
-    :param n_actions: size of the action (parameter) space (unused)
-    :param n_envs: number of envs (unused: the algorithm batches its episodes itself)
-    :param additional_args: rl-zoo3's extra arguments (unused)
-    :return: constructor arguments
+    :param algo: a key of :data:`SEARCH_SPACES`
+    :return: the sampler
     """
-    return _sample("diskill", trial)
+    if algo not in SEARCH_SPACES:
+        raise ValueError(f"algo must be one of {sorted(SEARCH_SPACES)}, got {algo!r}")
+
+    def sampler(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]) -> dict[str, Any]:
+        return _sample(algo, trial)
+
+    sampler.__name__ = sampler.__qualname__ = f"sample_{algo}_params"
+    sampler.__doc__ = f"Sample {algo} hyperparameters (``SEARCH_SPACES[{algo!r}]``); rl-zoo3's sampler signature."
+    return sampler
 
 
-def sample_lindiskill_params(
-    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
-) -> dict[str, Any]:
-    """Sample LinDi-SkilL hyperparameters: Di-SkilL's without the expert network (``SEARCH_SPACES["lindiskill"]``).
-
-    :param trial: the optuna trial
-    :param n_actions: size of the action (parameter) space (unused)
-    :param n_envs: number of envs (unused)
-    :param additional_args: rl-zoo3's extra arguments (unused)
-    :return: constructor arguments
-    """
-    return _sample("lindiskill", trial)
-
-
-def sample_bbrl_params(
-    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
-) -> dict[str, Any]:
-    """Sample BBRL hyperparameters (``SEARCH_SPACES["bbrl"]``).
-
-    :param trial: the optuna trial
-    :param n_actions: size of the action (parameter) space (unused)
-    :param n_envs: number of envs (unused)
-    :param additional_args: rl-zoo3's extra arguments (unused)
-    :return: constructor arguments
-    """
-    return _sample("bbrl", trial)
-
-
-def sample_svsl_params(
-    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
-) -> dict[str, Any]:
-    """Sample SVSL hyperparameters (``SEARCH_SPACES["svsl"]``).
-
-    :param trial: the optuna trial
-    :param n_actions: size of the action (parameter) space (unused)
-    :param n_envs: number of envs (unused)
-    :param additional_args: rl-zoo3's extra arguments (unused)
-    :return: constructor arguments
-    """
-    return _sample("svsl", trial)
-
-
-SAMPLERS = {
-    "diskill": sample_diskill_params,
-    "lindiskill": sample_lindiskill_params,
-    "bbrl": sample_bbrl_params,
-    "svsl": sample_svsl_params,
-}
+#: rl-zoo3 name -> sampler (registered into rl-zoo3's ``HYPERPARAMS_SAMPLER`` by :func:`register_samplers`)
+SAMPLERS = {algo: make_sampler(algo) for algo in ("diskill", "lindiskill", "bbrl", "svsl")}
 
 
 class BlackBoxTrialEvalCallback(TrialEvalCallback):

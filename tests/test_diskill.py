@@ -12,20 +12,9 @@ from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import configure
 
 from sb3_diskill import BBRL, DiSkilL
+from tests.sizes import TINY
 
 BANDIT = "diskill/MultimodalBandit-v0"
-TINY = dict(
-    num_experts=3,
-    samples_per_expert=8,
-    context_batch_size=64,
-    num_reference_contexts=64,
-    expert_hidden_sizes=[16],
-    critic_hidden_sizes=[8],
-    context_hidden_sizes=[8],
-    expert_epochs=5,
-    critic_epochs=5,
-    context_epochs=5,
-)
 
 
 def tiny_diskill(policy="MPPolicy", env=BANDIT, seed=0, **kwargs):

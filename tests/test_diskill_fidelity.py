@@ -17,20 +17,9 @@ from sb3_diskill.common.expert_objective import ExpertObjective
 from sb3_diskill.common.mixture import log_gating
 from sb3_diskill.common.projections import TrustRegionProjection, kl_mean_part, trust_region_loss
 from sb3_diskill.diskill.diskill import sampled_log_context_probs
+from tests.sizes import TINY
 
 BANDIT = "diskill/MultimodalBandit-v0"
-TINY = dict(
-    num_experts=3,
-    samples_per_expert=8,
-    context_batch_size=64,
-    num_reference_contexts=64,
-    expert_hidden_sizes=[16],
-    critic_hidden_sizes=[8],
-    context_hidden_sizes=[8],
-    expert_epochs=5,
-    critic_epochs=5,
-    context_epochs=5,
-)
 F64 = th.float64
 
 

@@ -25,20 +25,9 @@ from sb3_diskill.common.evaluation import (
     iqm,
     iqm_interval_estimates,
 )
+from tests.sizes import TINY
 
 BANDIT = "diskill/MultimodalBandit-v0"
-TINY = dict(
-    num_experts=3,
-    samples_per_expert=8,
-    context_batch_size=64,
-    num_reference_contexts=64,
-    expert_hidden_sizes=[16],
-    critic_hidden_sizes=[8],
-    context_hidden_sizes=[8],
-    expert_epochs=5,
-    critic_epochs=5,
-    context_epochs=5,
-)
 TINY_BBRL = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
 
 

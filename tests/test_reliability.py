@@ -30,20 +30,9 @@ from sb3_diskill.common.safe_io import (
     safe_custom_objects,
 )
 from sb3_diskill.common.updates import NonFiniteUpdateError, StateSnapshot, transaction
+from tests.sizes import TINY
 
 BANDIT = "diskill/MultimodalBandit-v0"
-TINY = dict(
-    num_experts=3,
-    samples_per_expert=8,
-    context_batch_size=64,
-    num_reference_contexts=64,
-    expert_hidden_sizes=[16],
-    critic_hidden_sizes=[8],
-    context_hidden_sizes=[8],
-    expert_epochs=5,
-    critic_epochs=5,
-    context_epochs=5,
-)
 PER_ITERATION = 24  # 3 experts x 8 samples
 
 
