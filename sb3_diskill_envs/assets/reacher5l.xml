@@ -13,17 +13,17 @@
   </default>
   <visual>
     <global offwidth="480" offheight="480"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
+    <headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3" specular="0 0 0"/>
   </visual>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.82 0.84 0.86" rgb2="0.74 0.76 0.79" width="256" height="256"/>
     <material name="floor" texture="grid" texrepeat="7 7" reflectance="0"/>
   </asset>
   <worldbody>
-    <light pos="0 0 2" dir="0 0 -1" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
-    <geom name="ground" type="plane" pos="0 0 0" size="0.7 0.7 10" material="floor"/>
+    <light pos="0 0 2" dir="0 0 -1" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
+    <geom name="ground" type="plane" pos="0 0 0" size="0.7 0.7 10" material="floor" rgba="1 1 1 1"/>
     <!-- the context space: goals on the disk of radius 0.5 (visual only) -->
-    <geom name="workspace" type="cylinder" pos="0 0 0.001" size="0.5 0.0005" rgba="0.97 0.97 0.94 1"/>
+    <geom name="workspace" type="cylinder" pos="0 0 0.001" size="0.5 0.0005" rgba="0.72 0.78 0.84 1"/>
     <geom name="root" type="cylinder" fromto="0 0 0 0 0 0.02" size=".011" rgba="0.9 0.4 0.6 1"/>
     <camera name="top" pos="0 0 1.3" xyaxes="1 0 0 0 1 0"/>
     <body name="link0" pos="0 0 .01">
