@@ -15,21 +15,12 @@ from sb3_diskill.common.mixture import active_experts
 from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback, model_hparams
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
 from sb3_diskill_envs.tasks.reacher import LINK_LENGTHS
+from tests import sizes
 
 REACHER = "diskill/Reacher5L-v0"
 BANDIT = "diskill/MultimodalBandit-v0"
-TINY = dict(
-    num_experts=3,
-    samples_per_expert=10,
-    context_batch_size=200,
-    num_reference_contexts=200,
-    expert_hidden_sizes=[16],
-    critic_hidden_sizes=[8],
-    context_hidden_sizes=[8],
-    expert_epochs=5,
-    critic_epochs=5,
-    context_epochs=5,
-)
+# the shared tiny sizes with a larger context batch, so that the analysis plots have contexts to draw
+TINY = {**sizes.TINY, "samples_per_expert": 10, "context_batch_size": 200, "num_reference_contexts": 200}
 GOALS = np.array([[-0.3, 0.1], [0.2, 0.3]])
 
 
