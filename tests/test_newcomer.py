@@ -78,7 +78,7 @@ def test_evaluate_gives_its_threads_to_the_model(tmp_path, monkeypatch):
             seen.update(kwargs, torch_threads=torch_threads)
             raise RuntimeError("constructed: enough")
 
-    monkeypatch.setattr(evaluate, "load_algo_class", lambda algo: Probe)
+    monkeypatch.setattr(evaluate.runs, "load_algo_class", lambda algo: Probe)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         monkeypatch.setenv(var, "1")
     spec = evaluate.RunSpec("diskill", BANDIT, 0, 10, 10, 8, str(tmp_path / "run"), "MPPolicy", threads=2)

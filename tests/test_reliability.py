@@ -432,6 +432,7 @@ def test_resolve_inside_refuses_escapes(tmp_path):
 
 def test_evaluate_writes_nothing_outside_out(tmp_path):
     from sb3_diskill import evaluate
+    from sb3_diskill.evaluate import runs
 
     out = tmp_path / "deep" / "out"
     for env_id in ("../../x", str(tmp_path / "abs")):
@@ -446,9 +447,9 @@ def test_evaluate_writes_nothing_outside_out(tmp_path):
     run_dir = out / "bbrl" / "env" / "seed_0"
     for name in ("../../escape.txt", "/tmp/escape.txt"):
         with pytest.raises(ValueError):
-            evaluate._write_files(run_dir, {"model.zip": b"ok", name: b"x"})
+            runs._write_files(run_dir, {"model.zip": b"ok", name: b"x"})
     assert not (out / "bbrl" / "escape.txt").exists() and not run_dir.exists()  # refused before any write
-    evaluate._write_files(run_dir, {"tb/progress.csv": b"a,b\n"})
+    runs._write_files(run_dir, {"tb/progress.csv": b"a,b\n"})
     assert (run_dir / "tb" / "progress.csv").read_bytes() == b"a,b\n"
 
 
@@ -471,7 +472,7 @@ def test_policy_kwargs_are_evaluated_without_builtins(tmp_path):
         with pytest.raises(ValueError):
             eval_policy_kwargs(bad)
     assert not marker.exists()
-    from sb3_diskill.evaluate import _materialize
+    from sb3_diskill.evaluate.runs import _materialize
 
     kwargs = _materialize({"policy_kwargs": "dict(dtype=None)", "learning_rate": "lin_0.001"})
     assert kwargs["policy_kwargs"] == {"dtype": None} and kwargs["learning_rate"](0.5) == pytest.approx(5e-4)

@@ -1,0 +1,85 @@
+"""``python -m sb3_diskill.evaluate``: N seeds x algorithms x tasks, evaluated with the paper's protocol and aggregated.
+
+Every run trains one algorithm on one task with one seed for ``--budget`` episodes and evaluates it
+every ``--eval-freq`` episodes with :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback`
+(contexts from p(c), expert sampled from the gating, the expert's mean executed). A run writes to
+``<out>/<algo>/<env id>/seed_<k>/``: ``evaluations.npz`` (SB3's EvalCallback layout plus ``successes``),
+``tb/`` (TensorBoard events and ``progress.csv``; hyperparameters in the HPARAMS tab, per-expert scalars
+``experts/*``, the Figure 2 plots every ``--analysis-freq`` iterations), ``model.zip``, ``config.json``
+(what was run) and ``summary.json`` (when it finished; a run with one is skipped unless ``--overwrite``).
+Each run prints a progress line every 10% of its budget. ``--eval-freq`` is rounded to a multiple of the
+algorithm's episodes per iteration (evaluations happen at iteration ends), so checkpoints are evenly spaced.
+
+Runs are executed in parallel local processes (spawned, one run per process, one torch thread and one
+simulation thread each), or on a Ray cluster with ``--ray-address`` (``auto``, ``ray://host:port`` or
+``local`` to start one here; Ray is the optional extra ``sb3-diskill[ray]``; the package must be
+importable on the cluster's nodes, and the run folders come back to this machine, so no shared file
+system is needed; ``auto`` needs a running cluster, ``ray start --head``). ``--workers 0`` runs everything in
+this process, one after another.
+
+Hyperparameters: the entry of the env id in ``sb3_diskill/hyperparams/<algo>.yml`` (rl-zoo3 format;
+the ``default`` entry otherwise; ``lindiskill`` falls back to ``diskill.yml`` with ``LinearMPPolicy``),
+then ``--budget`` (replaces ``n_timesteps``) and ``--hyperparams-overrides key=value`` (or rl-zoo3's
+``key:value``; ``algo.key=value`` for one algorithm only). Without a YAML the algorithm's constructor
+defaults are used, and the log says so.
+
+Aggregation (also alone with ``--aggregate-only``): IQM over seeds with 95% stratified bootstrap
+confidence intervals (rliable) per (algorithm, task, checkpoint), written to ``<out>/results.md``
+(final checkpoint, then every checkpoint), ``<out>/results.csv`` and ``<out>/learning_curves.png``.
+
+Example::
+
+    python -m sb3_diskill.evaluate --algos diskill bbrl --envs diskill/Reacher5L-v0 --seeds 3 \\
+        --budget 200000 --eval-freq 10000 --out results/reacher
+"""
+
+from sb3_diskill.evaluate.aggregate import aggregate, collect_runs
+from sb3_diskill.evaluate.cli import RunLog, main, parse_args
+from sb3_diskill.evaluate.runs import (
+    RunProgress,
+    make_env,
+    run_experiments,
+    run_one,
+    run_one_collect,
+)
+from sb3_diskill.evaluate.specs import (
+    ALGOS,
+    DEFAULT_HYPERPARAMS_DIR,
+    HYPERPARAM_FILES,
+    RunSpec,
+    build_specs,
+    check_env_id,
+    constructor_keys,
+    episodes_per_iteration,
+    load_algo_class,
+    parse_overrides,
+    parse_value,
+    read_hyperparams,
+    run_dir_of,
+)
+
+__all__ = [
+    "ALGOS",
+    "DEFAULT_HYPERPARAMS_DIR",
+    "HYPERPARAM_FILES",
+    "RunLog",
+    "RunProgress",
+    "RunSpec",
+    "aggregate",
+    "build_specs",
+    "check_env_id",
+    "collect_runs",
+    "constructor_keys",
+    "episodes_per_iteration",
+    "load_algo_class",
+    "main",
+    "make_env",
+    "parse_args",
+    "parse_overrides",
+    "parse_value",
+    "read_hyperparams",
+    "run_dir_of",
+    "run_experiments",
+    "run_one",
+    "run_one_collect",
+]

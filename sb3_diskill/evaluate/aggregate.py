@@ -1,0 +1,183 @@
+"""Aggregating runs: IQM over seeds with stratified bootstrap CIs per (algorithm, task, checkpoint); tables, curves."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_diskill.evaluate.specs import ALGOS
+
+
+def collect_runs(out: Path) -> dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]]:
+    """Every run's evaluations under ``out``: (algo, env id) -> [(seed, load_evaluations(...))] by seed."""
+    from sb3_diskill.common.evaluation import load_evaluations
+
+    runs: dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]] = {}
+    for npz in sorted(out.rglob("evaluations.npz")):
+        run_dir = npz.parent
+        config = run_dir / "config.json"
+        if config.is_file():
+            data = json.loads(config.read_text())
+            algo, env_id, seed = data["algo"], data["env_id"], int(data["seed"])
+        else:  # <out>/<algo>/<env id...>/seed_<k>/evaluations.npz
+            parts = run_dir.relative_to(out).parts
+            if len(parts) < 3 or not parts[-1].startswith("seed_"):
+                continue
+            algo, env_id, seed = parts[0], "/".join(parts[1:-1]), int(parts[-1][len("seed_") :])
+        runs.setdefault((algo, env_id), []).append((seed, load_evaluations(npz)))
+    for value in runs.values():
+        value.sort(key=lambda item: item[0])
+    return runs
+
+
+def aggregate(
+    out: Path,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    algos: Sequence[str] | None = None,
+    envs: Sequence[str] | None = None,
+    log: Callable[[str], None] = print,
+    backend: str = "auto",
+) -> list[dict[str, Any]]:
+    """IQM and bootstrap CIs over seeds per (algorithm, task, checkpoint): ``results.md``, ``results.csv``, PNG.
+
+    Seeds of one (algorithm, task) are cut to their common number of checkpoints (a warning says so).
+
+    :param out: the results folder
+    :param reps: bootstrap replications
+    :param confidence: size of the confidence intervals
+    :param seed: seed of the bootstrap
+    :param algos: only these algorithms (None: all found)
+    :param envs: only these tasks (None: all found)
+    :param log: where messages go
+    :param backend: bootstrap of :func:`~sb3_diskill.common.evaluation.iqm_interval_estimates`: ``"auto"``
+        (rliable where it imports), ``"rliable"`` or ``"numpy"`` (the same bootstrap, vectorised: much faster)
+    :return: one row per (task, algorithm, checkpoint)
+    """
+    from sb3_diskill.common.evaluation import _rliable_library, iqm_interval_estimates
+    from sb3_diskill.plots import plot_learning_curves
+
+    runs = {
+        key: value
+        for key, value in collect_runs(out).items()
+        if (algos is None or key[0] in algos) and (envs is None or key[1] in envs)
+    }
+    if not runs:
+        raise SystemExit(f"no evaluations.npz under {out}")
+    if backend == "auto":
+        backend = "rliable" if _rliable_library() is not None else "numpy"
+    scores: dict[str, dict[str, dict[str, Any]]] = {}  # env -> algo -> arrays
+    for (algo, env_id), seeds in runs.items():
+        lengths = [len(data["timesteps"]) for _, data in seeds]
+        n = min(lengths)
+        if len(set(lengths)) > 1:
+            log(f"warning: {algo} on {env_id}: seeds have {lengths} checkpoints; using the first {n}")
+        timesteps = np.asarray(seeds[0][1]["timesteps"][:n])
+        if any(not np.array_equal(data["timesteps"][:n], timesteps) for _, data in seeds):
+            log(f"warning: {algo} on {env_id}: checkpoint episodes differ between seeds; x = seed {seeds[0][0]}'s")
+        scores.setdefault(env_id, {})[algo] = {
+            "timesteps": timesteps,
+            "seeds": [s for s, _ in seeds],
+            "return": np.stack([data["mean_reward"][:n] for _, data in seeds]),  # (n_seeds, T)
+            "success": np.stack([data["success_rate"][:n] for _, data in seeds]),
+        }
+    rows: list[dict[str, Any]] = []
+    curves: dict[str, dict[str, dict[str, np.ndarray]]] = {}
+    for env_id in sorted(scores):
+        by_algo = scores[env_id]
+        estimates = {
+            metric: iqm_interval_estimates(
+                {a: v[metric] for a, v in by_algo.items()}, reps, confidence, seed, backend=backend
+            )
+            for metric in ("return", "success")
+        }
+        for algo in sorted(by_algo, key=_algo_order):
+            v = by_algo[algo]
+            curve: dict[str, np.ndarray] = {"timesteps": v["timesteps"]}
+            for metric, (point, interval) in estimates.items():
+                curve[metric] = np.stack([point[algo], interval[algo][0], interval[algo][1]])  # (3, T)
+            curves.setdefault(env_id, {})[algo] = curve
+            for t, episodes in enumerate(v["timesteps"]):
+                row = {
+                    "env": env_id,
+                    "algo": algo,
+                    "checkpoint": t,
+                    "episodes": int(episodes),
+                    "seeds": len(v["seeds"]),
+                }
+                for metric in ("return", "success"):
+                    row[f"{metric}_iqm"] = float(curve[metric][0, t])
+                    row[f"{metric}_ci_low"] = float(curve[metric][1, t])
+                    row[f"{metric}_ci_high"] = float(curve[metric][2, t])
+                    row[f"{metric}_mean"] = float(v[metric][:, t].mean())
+                    row[f"{metric}_std"] = float(v[metric][:, t].std())
+                rows.append(row)
+    _write_csv(out / "results.csv", rows)
+    (out / "results.md").write_text(_markdown(out, rows, reps, confidence, backend))
+    plot_learning_curves(
+        curves,
+        metrics=(("return", "IQM return"), ("success", "IQM success rate")),
+        path=out / "learning_curves.png",
+        title=f"IQM over seeds, {100 * confidence:g}% stratified bootstrap CI",
+    )
+    files = ", ".join(str(out / name) for name in ("results.md", "results.csv", "learning_curves.png"))
+    log(f"aggregated {len(runs)} (algo, task) pairs ({backend} bootstrap, {reps} reps): {files}")
+    return rows
+
+
+def _algo_order(algo: str) -> tuple[int, str]:
+    names = list(ALGOS)
+    return (names.index(algo) if algo in names else len(names), algo)
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _fmt(row: dict[str, Any], metric: str) -> str:
+    return f"{row[f'{metric}_iqm']:.4g} [{row[f'{metric}_ci_low']:.4g}, {row[f'{metric}_ci_high']:.4g}]"
+
+
+def _markdown(out: Path, rows: list[dict[str, Any]], reps: int, confidence: float, backend: str) -> str:
+    ci = f"{100 * confidence:g}% CI"
+    lines = [
+        f"# Evaluation: {out}",
+        "",
+        f"IQM over seeds with {ci}s (stratified percentile bootstrap, {reps} reps, {backend}). Each checkpoint "
+        "evaluates contexts from p(c), the expert sampled from the gating pi(o|c), its mean executed.",
+        "",
+        "## Final checkpoint",
+        "",
+        f"| task | algorithm | seeds | episodes | return IQM [{ci}] | success rate IQM [{ci}] |",
+        "|---|---|---:|---:|---|---|",
+    ]
+    final: dict[tuple[str, str], dict[str, Any]] = {}
+    for row in rows:
+        final[(row["env"], row["algo"])] = row  # rows are in checkpoint order: the last one stays
+    for (env_id, algo), row in final.items():
+        cells = (env_id, algo, row["seeds"], row["episodes"], _fmt(row, "return"), _fmt(row, "success"))
+        lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
+    lines += ["", "## Every checkpoint"]
+    for env_id, algo in final:
+        lines += [
+            "",
+            f"### {env_id}: {algo}",
+            "",
+            f"| checkpoint | episodes | return IQM [{ci}] | success rate IQM [{ci}] |",
+            "|---:|---:|---|---|",
+        ]
+        lines += [
+            f"| {row['checkpoint']} | {row['episodes']} | {_fmt(row, 'return')} | {_fmt(row, 'success')} |"
+            for row in rows
+            if row["env"] == env_id and row["algo"] == algo
+        ]
+    return "\n".join(lines) + "\n"

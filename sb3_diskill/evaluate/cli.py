@@ -1,0 +1,109 @@
+"""The command line of ``python -m sb3_diskill.evaluate`` (see the package's docstring)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from sb3_diskill.evaluate.aggregate import aggregate
+from sb3_diskill.evaluate.runs import run_experiments
+from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, build_specs
+
+
+# ------------------------------------------------------------------------------------ logging
+class RunLog:
+    """Print and append to ``<out>/evaluate.log``."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+
+    def __call__(self, message: str) -> None:
+        line = f"[{time.strftime('%H:%M:%S')}] {message}"
+        print(line, flush=True)
+        if self.path is not None:
+            with open(self.path, "a") as f:
+                f.write(line + "\n")
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_diskill.evaluate",
+        description="Multi-seed training + evaluation (paper protocol) and IQM/bootstrap-CI aggregation.",
+    )
+    parser.add_argument("--algos", nargs="+", choices=sorted(ALGOS), help="algorithms to run")
+    parser.add_argument("--envs", nargs="+", help="black-box env ids, e.g. diskill/Reacher5L-v0")
+    parser.add_argument("--seeds", type=int, default=3, help="number of seeds per (algorithm, task)")
+    parser.add_argument("--seed-offset", type=int, default=0, help="first seed")
+    parser.add_argument("--budget", type=int, help="episodes per run (default: the YAML's n_timesteps)")
+    parser.add_argument("--eval-freq", type=int, help="evaluate every this many episodes (default: budget / 10)")
+    parser.add_argument("--n-eval-contexts", type=int, default=500, help="contexts per evaluation")
+    parser.add_argument("--out", required=True, help="results folder")
+    parser.add_argument("--workers", type=int, help="parallel processes (default: CPU cores; 0: in this process)")
+    parser.add_argument("--threads", type=int, default=1, help="torch and simulation threads per run")
+    parser.add_argument(
+        "--runs-per-process", type=int, default=1, help="runs per local worker process before a fresh one (1: each run)"
+    )
+    parser.add_argument("--ray-address", help="run on Ray: auto, ray://host:port, or local (start one here)")
+    parser.add_argument("--hyperparams-dir", default=str(DEFAULT_HYPERPARAMS_DIR), help="folder of <algo>.yml")
+    parser.add_argument(
+        "--hyperparams-overrides", nargs="+", metavar="KEY=VALUE", help="override hyperparameters (algo.key=value)"
+    )
+    parser.add_argument(
+        "--analysis-freq", type=int, default=100, help="Figure 2 plots in TensorBoard every N iterations (0: off)"
+    )
+    parser.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard events")
+    parser.add_argument("--overwrite", action="store_true", help="rerun runs that have a summary.json")
+    parser.add_argument("--aggregate-only", action="store_true", help="only aggregate the runs under --out")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
+    parser.add_argument("--confidence", type=float, default=0.95, help="size of the confidence intervals")
+    parser.add_argument(
+        "--bootstrap", choices=("auto", "rliable", "numpy"), default="auto", help="bootstrap implementation"
+    )
+    parser.add_argument("--verbose", type=int, default=0, help="verbosity of each run (1: SB3 logs on stdout)")
+    args = parser.parse_args(argv)
+    if not args.aggregate_only and (not args.algos or not args.envs):
+        parser.error("--algos and --envs are required unless --aggregate-only")
+    for name in ("seeds", "threads", "n_eval_contexts", "reps", "runs_per_process"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.budget is not None and args.budget < 1:
+        parser.error(f"--budget must be >= 1, got {args.budget}")
+    if not 0 < args.confidence < 1:
+        parser.error(f"--confidence must be in (0, 1), got {args.confidence}")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    out = Path(args.out)
+    log = RunLog(out / "evaluate.log")
+    failed = 0
+    if not args.aggregate_only:
+        try:
+            specs = build_specs(args, log)
+        except ValueError as error:
+            log(f"error: {error}")
+            return 2
+        todo = []
+        for spec in specs:
+            if not args.overwrite and (Path(spec.run_dir) / "summary.json").is_file():
+                log(f"{spec.algo} on {spec.env_id} seed {spec.seed}: done before (summary.json), skipped")
+            else:
+                todo.append(spec)
+        start = time.perf_counter()
+        summaries = run_experiments(todo, args.workers, args.ray_address, log, args.runs_per_process)
+        failed = sum(s.get("status") != "ok" for s in summaries)
+        log(f"{len(summaries) - failed} runs done, {failed} failed, in {time.perf_counter() - start:.1f} s")
+    try:
+        aggregate(out, args.reps, args.confidence, algos=args.algos, envs=args.envs, log=log, backend=args.bootstrap)
+    except SystemExit as error:  # nothing to aggregate
+        if failed:  # the runs' own errors (logged above) are the news, not the missing results
+            log(f"nothing to aggregate: every run failed (their tracebacks: <run folder>/error.txt under {out})")
+        else:
+            log(f"error: {error}")
+        return 1
+    return 1 if failed else 0

@@ -1,0 +1,245 @@
+"""What to run: the algorithms, their rl-zoo3 hyperparameters and one :class:`RunSpec` per (algorithm, task, seed)."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import importlib
+import inspect
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sb3_diskill.common.safe_io import resolve_inside
+
+#: algorithm name -> (class "module:Name", policy; None: the YAML's or the class's first alias)
+ALGOS: dict[str, tuple[str, str | None]] = {
+    "diskill": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
+    "lindiskill": ("sb3_diskill.diskill.diskill:DiSkilL", "LinearMPPolicy"),
+    "bbrl": ("sb3_diskill.bbrl.bbrl:BBRL", "MPPolicy"),
+    "svsl": ("sb3_diskill.svsl:SVSL", None),
+}
+#: YAML files tried per algorithm, in order (hyperparams/<name>.yml)
+HYPERPARAM_FILES: dict[str, tuple[str, ...]] = {"lindiskill": ("lindiskill", "diskill")}
+#: rl-zoo3 keys that are not constructor arguments (a black-box algorithm runs on one env, unwrapped)
+ZOO_ONLY_KEYS = frozenset(
+    ("n_envs", "normalize", "normalize_kwargs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback")
+    + ("monitor_kwargs",)
+)
+#: keys handled here rather than passed to the constructor
+SPECIAL_KEYS = frozenset({"n_timesteps", "policy", "env_kwargs"})
+#: constructor arguments this script sets itself
+RESERVED_KEYS = frozenset({"env", "seed", "tensorboard_log", "verbose", "_init_setup_model"})
+#: the package's rl-zoo3 YAMLs (a repo-level ``hyperparams/`` folder where the package has none)
+DEFAULT_HYPERPARAMS_DIR = next(
+    (d for d in (Path(__file__).parents[1] / "hyperparams", Path(__file__).parents[2] / "hyperparams") if d.is_dir()),
+    Path(__file__).parents[1] / "hyperparams",
+)
+
+
+# ------------------------------------------------------------------------------ hyperparameters
+def load_algo_class(algo: str) -> type:
+    """The algorithm class of a name in :data:`ALGOS` (imported lazily: SVSL may not exist yet)."""
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(ALGOS)}")
+    module_name, class_name = ALGOS[algo][0].split(":")
+    try:
+        return getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError) as error:
+        raise ValueError(f"algorithm {algo!r} is not available: {module_name}.{class_name} ({error})") from error
+
+
+def read_hyperparams(algo: str, env_id: str, directory: Path) -> tuple[dict[str, Any], str]:
+    """The YAML entry of ``env_id`` (else ``default``) in ``<directory>/<algo>.yml``.
+
+    :return: a copy of the entry ({} if there is none) and where it came from (for the log)
+    """
+    for name in HYPERPARAM_FILES.get(algo, (algo,)):
+        path = directory / f"{name}.yml"
+        if not path.is_file():
+            continue
+        with open(path) as f:
+            content = yaml.safe_load(f) or {}
+        if not isinstance(content, dict):
+            raise ValueError(f"{path} must map env ids to hyperparameter dicts, got {type(content).__name__}")
+        for key in (env_id, "default"):
+            if key in content:
+                return dict(content[key] or {}), f"{path} [{key}]"
+        return {}, f"{path} has neither {env_id!r} nor 'default': constructor defaults"
+    files = ", ".join(f"{directory / n}.yml" for n in HYPERPARAM_FILES.get(algo, (algo,)))
+    return {}, f"{files} not found: constructor defaults"
+
+
+def parse_value(text: str) -> Any:
+    """A Python literal if it parses as one, else the string itself."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str | None, dict[str, Any]]:
+    """``key=value`` / ``key:value`` / ``algo.key=value`` -> {algo or None: {key: value}}."""
+    overrides: dict[str | None, dict[str, Any]] = {}
+    for item in items:
+        sep = "=" if "=" in item else ":"
+        key, _, value = item.partition(sep)
+        if not key or not _:
+            raise ValueError(f"--hyperparams-overrides entries must be key=value (or key:value), got {item!r}")
+        scope, _, name = key.rpartition(".")
+        if scope and scope not in ALGOS:
+            raise ValueError(f"override {item!r}: unknown algorithm {scope!r}; expected one of {sorted(ALGOS)}")
+        overrides.setdefault(scope or None, {})[name] = parse_value(value)
+    return overrides
+
+
+def constructor_keys(cls: type) -> set[str]:
+    return set(inspect.signature(cls.__init__).parameters) - {"self", "policy"} - RESERVED_KEYS
+
+
+@dataclass
+class RunSpec:
+    """Everything one run needs (picklable: sent to a worker process or a Ray task)."""
+
+    algo: str
+    env_id: str
+    seed: int
+    budget: int
+    eval_freq: int
+    n_eval_contexts: int
+    run_dir: str
+    policy: str
+    hyperparams: dict[str, Any] = field(default_factory=dict)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    hyperparams_source: str = ""
+    tensorboard: bool = True
+    analysis_freq: int = 100
+    threads: int = 1
+    verbose: int = 0
+
+
+def run_dir_of(out: Path, algo: str, env_id: str, seed: int) -> Path:
+    """``<out>/<algo>/<env id>/seed_<k>``; a ValueError if that resolves outside ``out`` (``..``, an absolute id).
+
+    :param out: the output folder
+    :param algo: the algorithm's name
+    :param env_id: the env id (``:`` becomes ``_``)
+    :param seed: the seed
+    :return: the run folder
+    """
+    relative = Path(algo) / env_id.replace(":", "_") / f"seed_{seed}"
+    resolve_inside(out, relative, f"the run folder of {algo} on {env_id!r}")
+    return out / relative
+
+
+def check_env_id(env_id: str) -> None:
+    """Raise a ValueError unless ``env_id`` is a registered gymnasium id (after importing our envs).
+
+    :param env_id: env id given on the command line
+    """
+    import gymnasium as gym
+
+    import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
+
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as error:
+        ours = ", ".join(sorted(key for key in gym.registry if key.startswith("diskill/")))
+        raise ValueError(f"--envs {env_id}: {error}; the package's ids: {ours}") from error
+
+
+def episodes_per_iteration(cls: type, hyperparams: dict[str, Any]) -> int | None:
+    """Episodes of one iteration of ``cls`` with ``hyperparams`` (constructor defaults otherwise).
+
+    :param cls: the algorithm class
+    :param hyperparams: its constructor arguments from the YAML and the overrides
+    :return: K x n for DiSkilL, ``samples_per_iteration`` for BBRL; None where it varies (SVSL)
+    """
+    defaults = {
+        name: parameter.default
+        for name, parameter in inspect.signature(cls.__init__).parameters.items()
+        if parameter.default is not inspect.Parameter.empty
+    }
+    values = {**defaults, **hyperparams}
+    if "num_experts" in values and "samples_per_expert" in values:
+        return int(values["num_experts"]) * int(values["samples_per_expert"])
+    if "samples_per_iteration" in values:
+        return int(values["samples_per_iteration"])
+    return None
+
+
+def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[RunSpec]:
+    """Resolve hyperparameters and check them against the constructors, before anything starts."""
+    overrides = parse_overrides(args.hyperparams_overrides or [])
+    for env_id in args.envs:
+        check_env_id(env_id)
+    classes = {algo: load_algo_class(algo) for algo in args.algos}
+    unscoped = dict(overrides.get(None, {}))
+    unused = set(unscoped)
+    specs = []
+    for algo in args.algos:
+        cls = classes[algo]
+        valid = constructor_keys(cls)
+        for key in list(unscoped):
+            if key in valid or key in SPECIAL_KEYS or key == "policy_kwargs":
+                unused.discard(key)
+        for env_id in args.envs:
+            hyperparams, source = read_hyperparams(algo, env_id, Path(args.hyperparams_dir))
+            log(f"{algo} on {env_id}: hyperparameters from {source}")
+            dropped = sorted(ZOO_ONLY_KEYS & set(hyperparams))
+            if dropped:
+                log(f"{algo} on {env_id}: ignoring rl-zoo3-only keys {dropped}")
+            for key in dropped:
+                hyperparams.pop(key)
+            hyperparams.update({k: v for k, v in unscoped.items() if k in valid or k in SPECIAL_KEYS})
+            hyperparams.update(overrides.get(algo, {}))
+            n_timesteps = hyperparams.pop("n_timesteps", None)
+            budget = args.budget if args.budget is not None else n_timesteps
+            if budget is None:
+                raise ValueError(f"{algo} on {env_id}: give --budget (the YAML has no n_timesteps)")
+            policy = hyperparams.pop("policy", None) or ALGOS[algo][1]
+            if ALGOS[algo][1] is not None and algo == "lindiskill":
+                policy = ALGOS[algo][1]  # LinDi-SkilL is DiSkilL with linear experts, whatever diskill.yml says
+            if policy is None:
+                policy = next(iter(getattr(cls, "policy_aliases", {}) or {"MlpPolicy": None}))
+            env_kwargs = dict(hyperparams.pop("env_kwargs", None) or {})
+            unknown = sorted(set(hyperparams) - valid - {"policy_kwargs"})
+            if unknown:
+                raise ValueError(
+                    f"{algo} on {env_id}: unknown hyperparameters {unknown} ({source}); "
+                    f"{cls.__name__} accepts {sorted(valid)}"
+                )
+            eval_freq = args.eval_freq if args.eval_freq is not None else max(int(budget) // 10, 1)
+            per_iteration = episodes_per_iteration(cls, hyperparams)
+            if per_iteration is not None and eval_freq > per_iteration and eval_freq % per_iteration:
+                # evaluations run at iteration ends: a multiple of the iteration keeps the checkpoints evenly spaced
+                # (at most one iteration apart, every iteration is evaluated anyway)
+                aligned = round(eval_freq / per_iteration) * per_iteration
+                log(f"{algo} on {env_id}: eval_freq {eval_freq} -> {aligned} (a multiple of {per_iteration} episodes)")
+                eval_freq = aligned
+            for seed in range(args.seed_offset, args.seed_offset + args.seeds):
+                specs.append(
+                    RunSpec(
+                        algo=algo,
+                        env_id=env_id,
+                        seed=seed,
+                        budget=int(budget),
+                        eval_freq=int(eval_freq),
+                        n_eval_contexts=args.n_eval_contexts,
+                        run_dir=str(run_dir_of(Path(args.out), algo, env_id, seed)),
+                        policy=policy,
+                        hyperparams=hyperparams,
+                        env_kwargs=env_kwargs,
+                        hyperparams_source=source,
+                        tensorboard=not args.no_tensorboard,
+                        analysis_freq=args.analysis_freq,
+                        threads=args.threads,
+                        verbose=args.verbose,
+                    )
+                )
+    if unused:
+        raise ValueError(f"overrides {sorted(unused)} are accepted by none of {list(args.algos)}")
+    return specs
