@@ -26,7 +26,7 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -37,6 +37,9 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_diskill.common.safe_io import atomic_path
+
+if TYPE_CHECKING:
+    from sb3_diskill.common.diversity import DiversityResult
 
 __all__ = [
     "BlackBoxEvalCallback",
@@ -207,6 +210,13 @@ class BlackBoxEvalCallback(BaseCallback):
     ``timesteps`` (N,), ``results`` (N, n) returns, ``successes`` (N, n), ``ep_lengths`` (N, n)
     simulator steps.
 
+    Diversity (:func:`~sb3_diskill.common.diversity.evaluate_diversity`) on the first ``n_diversity_contexts`` of
+    each evaluation's contexts (no further random draws: the run's random streams are the same with and without
+    it): logged as ``eval/successful_skills`` (successful skills per context), ``eval/multi_skill_contexts``
+    (fraction with >= 2), ``eval/mean_active_experts`` (``eval/active_experts`` is the analysis callback's
+    figure) and, for tasks with mode labels, ``eval/solution_modes``; in the npz as ``diversity_active``,
+    ``diversity_successful`` (N, m) int and ``diversity_modes`` (N, m) float (NaN: the task has no labels).
+
     :param eval_env: the evaluation env (id, Gymnasium env or VecEnv); use a separate instance
     :param n_eval_contexts: contexts per evaluation
     :param eval_freq: evaluate every ``eval_freq`` episodes (<= 0: only at the start and the end)
@@ -216,6 +226,8 @@ class BlackBoxEvalCallback(BaseCallback):
     :param eval_at_start: also evaluate before the first iteration (checkpoint at 0 episodes)
     :param eval_at_end: also evaluate after the last iteration, unless that checkpoint was just evaluated
     :param seed: seed of the evaluation contexts and expert choices
+    :param n_diversity_contexts: contexts of each evaluation whose diversity is measured (at most
+        ``n_eval_contexts``; 0 turns it off); each executes the mean of every active expert (<= K episodes)
     :param verbose: 1 prints every evaluation
     """
 
@@ -230,11 +242,14 @@ class BlackBoxEvalCallback(BaseCallback):
         eval_at_start: bool = True,
         eval_at_end: bool = True,
         seed: int | None = 0,
+        n_diversity_contexts: int = 100,
         verbose: int = 1,
     ) -> None:
         super().__init__(verbose=verbose)
         if int(n_eval_contexts) != n_eval_contexts or n_eval_contexts < 1:
             raise ValueError(f"n_eval_contexts must be a positive integer, got {n_eval_contexts}")
+        if int(n_diversity_contexts) != n_diversity_contexts or n_diversity_contexts < 0:
+            raise ValueError(f"n_diversity_contexts must be a non-negative integer, got {n_diversity_contexts}")
         self.eval_env = black_box_env(eval_env)
         self.n_eval_contexts = int(n_eval_contexts)
         self.eval_freq = int(eval_freq)
@@ -250,6 +265,12 @@ class BlackBoxEvalCallback(BaseCallback):
         self.evaluations_results: list[np.ndarray] = []
         self.evaluations_successes: list[np.ndarray] = []
         self.evaluations_length: list[np.ndarray] = []
+        self.n_diversity_contexts = min(int(n_diversity_contexts), self.n_eval_contexts)
+        self.last_diversity: DiversityResult | None = None
+        # per checkpoint (n_diversity_contexts,): active experts, successful skills, solution modes (NaN: no labels)
+        self.evaluations_diversity_active: list[np.ndarray] = []
+        self.evaluations_diversity_successful: list[np.ndarray] = []
+        self.evaluations_diversity_modes: list[np.ndarray] = []
         self._next_eval = 0
 
     def _init_callback(self) -> None:
@@ -289,21 +310,21 @@ class BlackBoxEvalCallback(BaseCallback):
         result = evaluate_black_box(
             self.model, self.eval_env, self.n_eval_contexts, self._rng, deterministic=self.deterministic
         )
-        self.last_result = result
+        diversity = None
+        if self.n_diversity_contexts > 0:
+            from sb3_diskill.common.diversity import evaluate_diversity
+
+            diversity = evaluate_diversity(self.model, self.eval_env, result.contexts[: self.n_diversity_contexts])
+        self.last_result, self.last_diversity = result, diversity
         self.evaluations_timesteps.append(self.num_timesteps)
         self.evaluations_results.append(result.returns)
         self.evaluations_successes.append(result.successes)
         self.evaluations_length.append(result.lengths)
-        if self.log_path is not None:  # atomic: a run killed here keeps the previous evaluations.npz
-            target = self.log_path if self.log_path.suffix == ".npz" else Path(f"{self.log_path}.npz")
-            with atomic_path(target) as tmp, open(tmp, "wb") as file:  # a file object: np.savez adds no suffix
-                np.savez(
-                    file,
-                    timesteps=np.asarray(self.evaluations_timesteps, dtype=np.int64),
-                    results=np.stack(self.evaluations_results),
-                    successes=np.stack(self.evaluations_successes),
-                    ep_lengths=np.stack(self.evaluations_length),
-                )
+        if diversity is not None:
+            self.evaluations_diversity_active.append(diversity.n_active)
+            self.evaluations_diversity_successful.append(diversity.n_successful)
+            self.evaluations_diversity_modes.append(diversity.n_modes)
+        self._save_evaluations()
         if self.verbose >= 1:
             print(
                 f"Eval num_timesteps={self.num_timesteps}, episode_reward={result.mean_reward:.2f} "
@@ -312,6 +333,12 @@ class BlackBoxEvalCallback(BaseCallback):
         self.logger.record("eval/mean_reward", result.mean_reward)
         self.logger.record("eval/std_reward", result.std_reward)
         self.logger.record("eval/success_rate", result.success_rate)
+        if diversity is not None:
+            self.logger.record("eval/successful_skills", diversity.successful_skills)
+            self.logger.record("eval/multi_skill_contexts", diversity.multi_skill_contexts)
+            self.logger.record("eval/mean_active_experts", diversity.active_experts)
+            if diversity.has_modes:
+                self.logger.record("eval/solution_modes", diversity.solution_modes)
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         self.logger.dump(self.num_timesteps)
         if result.mean_reward > self.best_mean_reward:
@@ -319,6 +346,79 @@ class BlackBoxEvalCallback(BaseCallback):
             if self.best_model_save_path is not None:
                 self.model.save(self.best_model_save_path / "best_model")
         return result
+
+    def _save_evaluations(self) -> None:
+        """Write every evaluation so far to ``evaluations.npz`` (atomic: a run killed here keeps the previous file)."""
+        if self.log_path is None or not self.evaluations_timesteps:
+            return
+        target = self.log_path if self.log_path.suffix == ".npz" else Path(f"{self.log_path}.npz")
+        arrays = {
+            "timesteps": np.asarray(self.evaluations_timesteps, dtype=np.int64),
+            "results": np.stack(self.evaluations_results),
+            "successes": np.stack(self.evaluations_successes),
+            "ep_lengths": np.stack(self.evaluations_length),
+        }
+        diversity = {
+            "diversity_active": (self.evaluations_diversity_active, np.int64),
+            "diversity_successful": (self.evaluations_diversity_successful, np.int64),
+            "diversity_modes": (self.evaluations_diversity_modes, np.float64),
+        }
+        for key, (values, dtype) in diversity.items():
+            # A run resumed from a checkpoint made before diversity was measured lacks the first entries: NaN rows
+            # (the array is float then). Entries of different sizes (n_diversity_contexts changed) are not written.
+            missing = len(self.evaluations_timesteps) - len(values)
+            if not values or missing < 0 or len({np.shape(v) for v in values}) != 1:
+                continue
+            stacked = np.stack(values).astype(dtype)
+            if missing:
+                stacked = np.concatenate([np.full((missing, stacked.shape[1]), np.nan), stacked])
+            arrays[key] = stacked
+        with atomic_path(target) as tmp, open(tmp, "wb") as file:  # a file object: np.savez adds no suffix
+            np.savez(file, **arrays)
+
+    #: attributes of the evaluation history that :meth:`state_dict` carries, besides every ``evaluations_*`` list
+    _STATE_ATTRIBUTES: tuple[str, ...] = ("best_mean_reward", "_next_eval")
+
+    def state_dict(self) -> dict[str, Any]:
+        """The callback's history and random state, for a checkpoint to resume from (plain data: lists, floats,
+        the generator's ``bit_generator.state``); :meth:`load_state_dict` puts it back.
+
+        :return: ``rng`` (the generator's state), ``evaluations_*`` (the lists, one entry per checkpoint) and
+            :attr:`_STATE_ATTRIBUTES`
+        """
+        state: dict[str, Any] = {"rng": self._rng.bit_generator.state}
+        for name, value in vars(self).items():
+            if name.startswith("evaluations_"):
+                state[name] = [np.asarray(item).tolist() for item in value]
+        state.update({name: getattr(self, name) for name in self._STATE_ATTRIBUTES})
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Put back a :meth:`state_dict`: the next evaluation draws what the interrupted run would have drawn, and
+        ``evaluations.npz`` is rewritten with the checkpoint's evaluations (dropping any made after it).
+
+        :param state: from :meth:`state_dict`
+        """
+        self._rng.bit_generator.state = state["rng"]
+        for name, value in state.items():
+            if name.startswith("evaluations_"):
+                like = getattr(self, name, None)
+                if not isinstance(like, list):
+                    raise KeyError(f"checkpoint of the evaluation callback: unknown history {name!r}")
+                dtypes = {
+                    "evaluations_timesteps": np.int64,
+                    "evaluations_successes": bool,
+                    "evaluations_diversity_active": np.int64,
+                    "evaluations_diversity_successful": np.int64,
+                    "evaluations_diversity_modes": np.float64,
+                }
+                dtype = dtypes.get(name)
+                items = [np.asarray(item, dtype=dtype) for item in value]
+                setattr(self, name, [int(item) for item in items] if name == "evaluations_timesteps" else items)
+        for name in self._STATE_ATTRIBUTES:
+            setattr(self, name, state[name])
+        self.num_timesteps = self.evaluations_timesteps[-1] if self.evaluations_timesteps else 0
+        self._save_evaluations()
 
 
 # --------------------------------------------------------------------------------- aggregation
@@ -430,12 +530,25 @@ def iqm_interval_estimates(
 def load_evaluations(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Per-checkpoint summaries of one run's ``evaluations.npz``.
 
+    The diversity summaries (:mod:`sb3_diskill.common.diversity`) are NaN where the file has no diversity arrays
+    (older runs, ``n_diversity_contexts=0``) and at checkpoints without diversity (made before a resume from a
+    checkpoint older than the diversity metrics); ``solution_modes`` also where the task has no mode labels.
+
     :param path: the npz file
-    :return: ``timesteps`` (N,), ``mean_reward`` (N,), ``success_rate`` (N,) and the raw arrays
+    :return: ``timesteps`` (N,), ``mean_reward`` (N,), ``success_rate`` (N,), ``successful_skills`` (N,),
+        ``multi_skill_contexts`` (N,), ``active_experts`` (N,), ``solution_modes`` (N,) and the raw arrays
     """
     with np.load(path) as data:
         out = {key: data[key] for key in data.files}
     out["mean_reward"] = out["results"].mean(axis=1)
     n = out["results"].shape
     out["success_rate"] = out.get("successes", np.zeros(n)).astype(np.float64).mean(axis=1)
+    absent = np.full((n[0], 1), np.nan)  # (N, 1): no diversity at any checkpoint
+    successful, active, modes = (
+        np.asarray(out.get(f"diversity_{name}", absent), dtype=np.float64) for name in ("successful", "active", "modes")
+    )  # (N, m) each; NaN rows: checkpoints without diversity
+    out["successful_skills"] = successful.mean(axis=1)
+    out["multi_skill_contexts"] = np.where(np.isnan(successful).any(axis=1), np.nan, (successful >= 2).mean(axis=1))
+    out["active_experts"] = active.mean(axis=1)
+    out["solution_modes"] = modes.mean(axis=1)
     return out

@@ -12,6 +12,15 @@ import numpy as np
 
 from sb3_diskill.evaluate.specs import ALGOS
 
+#: Diversity metrics of :func:`~sb3_diskill.common.evaluation.load_evaluations` (per checkpoint, averaged over the
+#: diversity contexts; NaN where a run has none): key (column prefix in results.csv) -> header in results.md
+DIVERSITY_METRICS = {
+    "successful_skills": "successful skills per context",
+    "multi_skill_contexts": "contexts with >= 2 successful skills",
+    "solution_modes": "solution modes per context",
+    "active_experts": "active experts per context",
+}
+
 
 def collect_runs(out: Path) -> dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]]:
     """Every run's evaluations under ``out``: (algo, env id) -> [(seed, load_evaluations(...))] by seed."""
@@ -47,7 +56,10 @@ def aggregate(
 ) -> list[dict[str, Any]]:
     """IQM and bootstrap CIs over seeds per (algorithm, task, checkpoint): ``results.md``, ``results.csv``, PNG.
 
-    Seeds of one (algorithm, task) are cut to their common number of checkpoints (a warning says so).
+    Seeds of one (algorithm, task) are cut to their common number of checkpoints (a warning says so). Besides
+    return and success rate, the diversity metrics (:data:`DIVERSITY_METRICS`, see
+    :mod:`sb3_diskill.common.diversity`) get the same IQM and bootstrap CIs; they are NaN for an (algorithm, task)
+    where a seed has no value (runs without diversity arrays; ``solution_modes`` of tasks without mode labels).
 
     :param out: the results folder
     :param reps: bootstrap replications
@@ -86,6 +98,10 @@ def aggregate(
             "seeds": [s for s, _ in seeds],
             "return": np.stack([data["mean_reward"][:n] for _, data in seeds]),  # (n_seeds, T)
             "success": np.stack([data["success_rate"][:n] for _, data in seeds]),
+            **{
+                metric: np.stack([data.get(metric, np.full(n, np.nan))[:n] for _, data in seeds])
+                for metric in DIVERSITY_METRICS
+            },
         }
     rows: list[dict[str, Any]] = []
     curves: dict[str, dict[str, dict[str, np.ndarray]]] = {}
@@ -97,6 +113,16 @@ def aggregate(
             )
             for metric in ("return", "success")
         }
+        for metric in DIVERSITY_METRICS:  # only where every seed has every value (NaN otherwise)
+            finite = {a: v[metric] for a, v in by_algo.items() if np.all(np.isfinite(v[metric]))}
+            point, interval = (
+                iqm_interval_estimates(finite, reps, confidence, seed, backend=backend) if finite else ({}, {})
+            )
+            for algo, v in by_algo.items():
+                if algo not in point:
+                    t = v[metric].shape[1]
+                    point[algo], interval[algo] = np.full(t, np.nan), np.full((2, t), np.nan)
+            estimates[metric] = (point, interval)
         for algo in sorted(by_algo, key=_algo_order):
             v = by_algo[algo]
             curve: dict[str, np.ndarray] = {"timesteps": v["timesteps"]}
@@ -111,7 +137,7 @@ def aggregate(
                     "episodes": int(episodes),
                     "seeds": len(v["seeds"]),
                 }
-                for metric in ("return", "success"):
+                for metric in ("return", "success", *DIVERSITY_METRICS):
                     row[f"{metric}_iqm"] = float(curve[metric][0, t])
                     row[f"{metric}_ci_low"] = float(curve[metric][1, t])
                     row[f"{metric}_ci_high"] = float(curve[metric][2, t])
@@ -144,6 +170,8 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def _fmt(row: dict[str, Any], metric: str) -> str:
+    if not np.isfinite(row[f"{metric}_iqm"]):
+        return "n/a"
     return f"{row[f'{metric}_iqm']:.4g} [{row[f'{metric}_ci_low']:.4g}, {row[f'{metric}_ci_high']:.4g}]"
 
 
@@ -165,6 +193,21 @@ def _markdown(out: Path, rows: list[dict[str, Any]], reps: int, confidence: floa
         final[(row["env"], row["algo"])] = row  # rows are in checkpoint order: the last one stays
     for (env_id, algo), row in final.items():
         cells = (env_id, algo, row["seeds"], row["episodes"], _fmt(row, "return"), _fmt(row, "success"))
+        lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
+    lines += [
+        "",
+        "## Diversity at the final checkpoint",
+        "",
+        "Per evaluation context (the first `n_diversity_contexts` of the checkpoint's): active experts have gating "
+        "pi(o|c) >= 1/(2K); successful skills are active experts whose mean succeeds in the context; solution modes "
+        "are the distinct task mode labels among them (n/a: the task has no labels, or runs without diversity). "
+        "IQM over seeds of the per-run averages over contexts, with the same bootstrap.",
+        "",
+        "| task | algorithm | " + " | ".join(f"{name} IQM [{ci}]" for name in DIVERSITY_METRICS.values()) + " |",
+        "|---|---|" + "---|" * len(DIVERSITY_METRICS),
+    ]
+    for (env_id, algo), row in final.items():
+        cells = (env_id, algo, *(_fmt(row, metric) for metric in DIVERSITY_METRICS))
         lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
     lines += ["", "## Every checkpoint"]
     for env_id, algo in final:

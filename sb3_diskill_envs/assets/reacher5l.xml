@@ -74,5 +74,10 @@
     <actuatorfrc name="a2" actuator="m2"/>
     <actuatorfrc name="a3" actuator="m3"/>
     <actuatorfrc name="a4" actuator="m4"/>
+    <!-- joint angles 2..5 for the solution-mode label (the arm's net bend); sensors do not act on the dynamics -->
+    <jointpos name="qpos1" joint="joint1"/>
+    <jointpos name="qpos2" joint="joint2"/>
+    <jointpos name="qpos3" joint="joint3"/>
+    <jointpos name="qpos4" joint="joint4"/>
   </sensor>
 </mujoco>

@@ -163,6 +163,8 @@
   <sensor>
     <framepos name="ball_pos" objtype="body" objname="ball"/>
     <framepos name="racket_pos" objtype="site" objname="racket_center"/>
+    <!-- the blade's normal (the racket's x axis: red face +x, black face -x), for the stroke's mode label -->
+    <framexaxis name="racket_normal" objtype="site" objname="racket_center"/>
     <contact name="ball_racket_contact" geom1="ball" geom2="blade" data="found" num="1"/>
     <contact name="ball_table_contact" geom1="ball" geom2="table_top" data="found" num="1"/>
     <contact name="ball_floor_contact" geom1="ball" geom2="floor" data="found" num="1"/>

@@ -91,7 +91,9 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     - ``frame_skip``: physics steps per control step; ``horizon``: control steps per episode;
     - ``p_gains``, ``d_gains``: PD gains of the tracking controller, (D,);
     - ``reward_terms``: names of the reward terms that :meth:`episode_returns` reports (0 for rejected
-      trajectories).
+      trajectories);
+    - ``mode_names`` (optional): the task's solution modes; :meth:`episode_returns` then reports ``mode`` (int64
+      labels of the executed episodes, from their recorded sensors; -1 for rejected trajectories).
 
     A desired trajectory is rejected before simulation (``executed=False``) when it leaves the joint limits,
     when a learned duration leaves its bounds, or when one of its servo controls is beyond what MuJoCo
@@ -278,6 +280,8 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             "trajectory_violation": violation,
         }
         infos.update({term: np.zeros(batch) for term in self.reward_terms})
+        if self.mode_names:  # rejected trajectories have no mode; episode_returns labels the executed ones
+            infos["mode"] = np.full(batch, -1, dtype=np.int64)
         if not np.all(valid):
             returns[~valid] = self.invalid_returns(violation[~valid])
         if np.any(valid):

@@ -59,7 +59,8 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
 
     Every ``step`` is a complete episode: ``terminated=True``, ``truncated=False``; the observation it returns is
     the episode's context (the terminal observation): call ``reset`` for the next context. ``info`` holds
-    ``success`` (``d <= success_radius``), ``mode`` (index of the nearest mode), ``distance`` (``d``),
+    ``success`` (``d <= success_radius``), ``mode`` (index of the nearest mode, 0 for m_1 and 1 for m_2: the
+    task's solution mode; there is no simulation, so it is read off the parameters), ``distance`` (``d``),
     ``reward_distance``, ``reward_bump``, ``trajectory_length`` (``0``: no simulator steps) and ``executed``
     (``False`` only for parameters beyond ``PARAM_LIMIT``, whose other entries are 0).
 
@@ -77,6 +78,8 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
 
     #: Number of optimal parameter vectors per context.
     num_modes: int = 2
+    #: Labels of ``info["mode"]``: the nearest optimum, m_1(c) (+x) or m_2(c) (-x).
+    mode_names: tuple[str, ...] = ("m_1", "m_2")
     #: Centres of the modes at c = 0, shape (num_modes, 2).
     MODE_OFFSETS = np.array([[1.5, 0.0], [-1.5, 0.0]])
     #: Gain of the modes' (linear) dependence on the context.

@@ -66,6 +66,8 @@ BOX_SENSORS = ("box_pos", "box_quat", "tip_pos", "rod_quat")
 JOINT_POS_SENSORS = tuple(f"q{i}" for i in range(1, 8))
 JOINT_VEL_SENSORS = tuple(f"qd{i}" for i in range(1, 8))
 CONTEXT_DISTRIBUTIONS = ("authors", "uniform")
+#: Solution modes (``infos["mode"]``, see :func:`box_pushing_modes`): the side on which the box passes the obstacle.
+MODE_NAMES = ("passes left of the obstacle", "passes right of the obstacle")
 
 
 def contexts_valid(contexts: np.ndarray) -> np.ndarray:
@@ -234,6 +236,34 @@ def box_pushing_return(
     return returns, terms
 
 
+def box_pushing_modes(box_path: np.ndarray, goal: np.ndarray, obstacle: np.ndarray) -> np.ndarray:
+    """Solution mode of each episode: the side on which the box passes the obstacle.
+
+    With ``d = goal - start`` (start = the path's first point) and ``v = obstacle - p*`` at the box's closest
+    approach ``p*`` to the obstacle centre (first such row), ``s = d_x v_y - d_y v_x``: ``s < 0`` means the
+    obstacle lies to the right of the direction of travel, i.e. the box passes it on the left (label 0,
+    ``MODE_NAMES[0]``); ``s > 0`` on the right (label 1). ``s = 0`` (box centre and obstacle centre on a line
+    parallel to ``d`` at the closest approach, e.g. a box that never moves) gets 0.
+
+    :param box_path: box centre (x, y) at every control step, (B, T + 1, 2)
+    :param goal: goal centre (x, y), (B, 2)
+    :param obstacle: obstacle centre (x, y), (B, 2)
+    :return: labels (B,) int64 in {0, 1}
+    """
+    box_path, goal, obstacle = (np.asarray(a, dtype=np.float64) for a in (box_path, goal, obstacle))
+    if box_path.ndim != 3 or box_path.shape[2] != 2 or box_path.shape[1] < 1:
+        raise ValueError(f"box_path must have shape (B, T + 1, 2), got {box_path.shape}")
+    batch = box_path.shape[0]
+    if goal.shape != (batch, 2) or obstacle.shape != (batch, 2):
+        raise ValueError(f"goal and obstacle must have shape ({batch}, 2), got {goal.shape} and {obstacle.shape}")
+    to_obstacle = obstacle[:, None] - box_path  # (B, T + 1, 2)
+    closest = np.einsum("btk,btk->bt", to_obstacle, to_obstacle).argmin(axis=1)  # (B,)
+    v = to_obstacle[np.arange(batch), closest]  # (B, 2)
+    d = goal - box_path[:, 0]  # (B, 2)
+    side = d[:, 0] * v[:, 1] - d[:, 1] * v[:, 0]  # (B,) > 0: obstacle on the left of the travel direction
+    return (side > 0.0).astype(np.int64)
+
+
 def goal_poses(contexts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Goal centres (B, 3) and orientations (B, 4) of contexts (B, 5)."""
     pos = np.concatenate([contexts[:, :2], np.full((contexts.shape[0], 1), GOAL_Z)], axis=-1)
@@ -324,6 +354,13 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
     At the end the box is less than 0.05 m from the goal and its rotation error (the angle of the rotation
     between box and goal orientation, ~ the z rotation error) is below 0.5 rad.
 
+    ## Solution modes
+    ``info["mode"]`` (:func:`box_pushing_modes`): the side on which the simulated box passes the obstacle, seen
+    along the direction from the box start to the goal: the sign of ``d x v`` (2-D cross product) with
+    ``d = goal - start`` and ``v = obstacle - box`` at the box's closest approach to the obstacle centre over the
+    episode's control steps. 0: ``d x v <= 0`` (obstacle on the right, the box passes left of it); 1:
+    ``d x v > 0`` (passes right). -1 for the (rare) rejected trajectories.
+
     ## Episode end
     After 100 control steps of 0.02 s (0.002 s x frame skip 10); ``terminated`` is always True.
 
@@ -348,7 +385,8 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
     ## Version history
     - v0: first version. Changed within v0: the default reward became the authors' released one (rod weight
       2, rod-rotation ``alpha / pi`` above pi / 4, ``-50 ||qd_T||`` at the end, ``reward_final_velocity`` in
-      ``info``); the earlier reward (the appendix's) is ``variant="paper"``.
+      ``info``); the earlier reward (the appendix's) is ``variant="paper"``. ``info["mode"]`` added (returns
+      unchanged).
 
     :param num_params: 35 (default, authors' runs) or 28 (paper text)
     :param context_distribution: ``"authors"`` (default) or ``"uniform"``, see Context space
@@ -368,6 +406,7 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
     p_gains = PANDA_P_GAINS
     d_gains = PANDA_D_GAINS
     reward_terms = STEP_TERMS + FINAL_TERMS + ("box_goal_distance", "box_goal_rotation")
+    mode_names = MODE_NAMES
 
     def __init__(
         self,
@@ -447,8 +486,9 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
         action_cost = record.per_control_step_mean(torque_cost(record.physics(*ACTION_SENSORS)))
         after = slice(1, None)  # states after each control step
         goal_pos, goal_quat = goal_poses(contexts)
+        box_pos = record.control("box_pos")  # (B, T + 1, 3): the start and the state after each control step
         returns, terms = box_pushing_return(
-            record.control("box_pos")[:, after],
+            box_pos[:, after],
             record.control("box_quat")[:, after],
             record.control("tip_pos")[:, after],
             record.control("rod_quat")[:, after],
@@ -460,6 +500,7 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
             self.variant,
         )
         terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
+        terms["mode"] = box_pushing_modes(box_pos[..., :2], contexts[:, 0:2], contexts[:, 3:5])
         return returns, terms
 
 

@@ -28,6 +28,8 @@ SUCCESS_DISTANCE = 0.05  # m: final tip distance below which an episode counts a
 GOAL_WEIGHT = 200.0
 VELOCITY_WEIGHT = 10.0
 REWARD_TERMS = ("reward_ctrl", "reward_goal", "reward_velocity")
+#: Solution modes (``infos["mode"]``, see :func:`reacher_modes`): the side the arm bends to at the end.
+MODE_NAMES = ("bends counter-clockwise", "bends clockwise")
 
 
 def sample_goals(n: int, rng: np.random.Generator, radius: float = GOAL_RADIUS) -> np.ndarray:
@@ -65,6 +67,24 @@ def reacher_return(
     }
     returns = terms["reward_ctrl"] + terms["reward_goal"] + terms["reward_velocity"]
     return returns, {**terms, "distance": distance}
+
+
+def reacher_modes(relative_angles: np.ndarray) -> np.ndarray:
+    """Solution mode of each episode: the side the arm bends to in its final configuration.
+
+    The net bend is the sum of the relative joint angles 2..5 (unwrapped: joints 2-4 are unlimited), i.e. the
+    heading of the last link relative to the first. Label 0 (``MODE_NAMES[0]``): net bend >= 0, the arm curls
+    counter-clockwise (to its left); label 1: net bend < 0, clockwise. It depends on the final pose only (the MP
+    ends after 1.5 s and the arm holds its pose for the rest of the 4 s episode), not on the timing of the
+    approach, and not on the base joint, so a label means the same arm shape for every goal.
+
+    :param relative_angles: final relative joint angles of joints 2..5 (rad), (B, 4)
+    :return: labels (B,) int64 in {0, 1}
+    """
+    relative_angles = np.asarray(relative_angles, dtype=np.float64)
+    if relative_angles.ndim != 2 or relative_angles.shape[1] != 4:
+        raise ValueError(f"relative_angles must have shape (B, 4), got {relative_angles.shape}")
+    return (relative_angles.sum(axis=1) < 0.0).astype(np.int64)
 
 
 def reacher_mp_config(num_params: int = 30) -> ProDMPConfig:
@@ -123,6 +143,14 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
     ## Success
     Final tip distance below 0.05 m (the paper gives no criterion for 5LR; this is ours).
 
+    ## Solution modes
+    ``info["mode"]`` (:func:`reacher_modes`): the side the arm bends to at the end of the episode, from the
+    simulated final joint angles. 0: the sum of the relative joint angles 2..5 (unwrapped) is >= 0, the arm
+    curls counter-clockwise; 1: < 0, clockwise. Chosen over "the side from which the tip reaches the goal"
+    because it depends on the settled final pose only (the tip's approach direction is ill-defined where the
+    arm slows down or overshoots), and it is invariant to the base joint. A nearly straight arm (goals near the
+    0.51 m reach) has a net bend near 0 and its label is the side of a small bend.
+
     ## Episode end
     After 200 control steps of 0.02 s (0.01 s x frame skip 2); ``terminated`` is always True.
 
@@ -136,7 +164,8 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
     - v0: first version. Changed in place (sb3-diskill 0.2) to match the authors' release: ProDMP tau
       1.5 s (was the 4 s episode), no trajectory rejection (was ``-sum`` of the excess over [-3, 3] on
       joints 2-5) and only joint 5 limited in the model (were joints 2-5), fingertip at 0.11 m (was
-      0.10). Results before and after are not comparable.
+      0.10). Results before and after are not comparable. Later, ``info["mode"]`` and the joint-angle
+      sensors ``qpos1..qpos4`` were added (returns and dynamics unchanged).
 
     :param num_params: 30 (default, authors' runs) or 25 (paper text)
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
@@ -153,6 +182,7 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
     p_gains = np.full(5, 1.0)
     d_gains = np.full(5, 0.1)
     reward_terms = REWARD_TERMS + ("distance",)
+    mode_names = MODE_NAMES
 
     def __init__(
         self,
@@ -209,6 +239,7 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
         )
         terms["success"] = terms["distance"] < SUCCESS_DISTANCE
         terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
+        terms["mode"] = reacher_modes(record.final("qpos1", "qpos2", "qpos3", "qpos4"))
         return returns, terms
 
 

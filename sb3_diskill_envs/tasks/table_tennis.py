@@ -74,6 +74,8 @@ DELAY_BOUND = (0.05, 0.6)  # s
 RELEASE_DURATION_WEIGHT = 3.0
 SUCCESS_DISTANCE = 0.2  # m
 REWARD_TERMS = ("reward_base", "reward_racket", "reward_landing")
+#: Solution modes (``infos["mode"]``, see :func:`stroke_modes`): the racket face that hits the ball.
+MODE_NAMES = ("forehand", "backhand")
 # Diagnostics in ``info`` besides the reward terms (0 / False for trajectories rejected before simulation).
 DIAGNOSTICS = {
     "reward_branch": np.int64,
@@ -180,8 +182,9 @@ def episode_events(
     :param racket_contact: ball touches the racket, (B, N + 1) bool
     :param table_contact: ball touches the table top, (B, N + 1) bool
     :param floor_contact: ball touches the floor, (B, N + 1) bool
-    :return: ``hit`` (B,) bool, ``landed`` (B,) bool (a landing after a hit), ``landed_on_table`` (B,) bool,
-        ``land_row`` (B,) (valid where ``landed``), ``end_row`` (B,): the last row of the episode
+    :return: ``hit`` (B,) bool, ``hit_row`` (B,) (the first racket contact; valid where ``hit``), ``landed``
+        (B,) bool (a landing after a hit), ``landed_on_table`` (B,) bool, ``land_row`` (B,) (valid where
+        ``landed``), ``end_row`` (B,): the last row of the episode
     """
     n_rows = racket_contact.shape[1]
     rows = np.arange(n_rows)  # (N + 1,)
@@ -198,11 +201,39 @@ def episode_events(
     end_row = np.minimum(end_row, n_rows - 1)  # the horizon
     return {
         "hit": hit,
+        "hit_row": hit_row,
         "landed": landed,
         "landed_on_table": landed & on_table & ~on_floor,
         "land_row": land_row,
         "end_row": end_row,
     }
+
+
+def stroke_modes(
+    ball_pos: np.ndarray, racket_pos: np.ndarray, racket_normal: np.ndarray, hit: np.ndarray, hit_row: np.ndarray
+) -> np.ndarray:
+    """Solution mode of each episode: the racket face that hits the ball (the paper's forehand / backhand).
+
+    At the hit (the first ball-racket contact, see :func:`episode_events`), ``s = (p_ball - p_racket) . n`` with
+    ``n`` the blade's normal, the racket's x axis (its red face; the black face is -x). Label 0
+    (``"forehand"``): ``s >= 0``, the ball is on the red (+x) face, the face that points to the robot's right
+    (+y, looking down the table towards -x) in the ready pose; label 1 (``"backhand"``): ``s < 0``, the black
+    face. -1 where there is no hit. The paper distinguishes the strokes by the face in the same way ("hitting
+    the ball with the green side of the racket is referred to as backhand"); which of our faces is called
+    forehand is a naming convention.
+
+    :param ball_pos: ball centre, (B, N + 1, 3)
+    :param racket_pos: racket centre, (B, N + 1, 3)
+    :param racket_normal: the blade's normal (racket x axis, unit), (B, N + 1, 3)
+    :param hit: (B,) bool, whether the ball was hit
+    :param hit_row: (B,) row of the first racket contact (any value where not ``hit``)
+    :return: labels (B,) int64 in {-1, 0, 1}
+    """
+    batch, n_rows = ball_pos.shape[:2]
+    row = np.clip(np.asarray(hit_row), 0, n_rows - 1)  # (B,)
+    index = np.arange(batch)
+    side = np.einsum("bk,bk->b", ball_pos[index, row] - racket_pos[index, row], racket_normal[index, row])  # (B,)
+    return np.where(np.asarray(hit, dtype=bool), (side < 0.0).astype(np.int64), -1)
 
 
 def table_tennis_return(
@@ -214,6 +245,7 @@ def table_tennis_return(
     goal: np.ndarray,
     ended: np.ndarray | None = None,
     variant: str = "release",
+    racket_normal: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Table tennis return R_task, vectorised over episodes.
 
@@ -241,10 +273,12 @@ def table_tennis_return(
     :param ended: (B,) whether the episode's end is in the record (default: all; a full-horizon record always
         reaches the end, so cond. 1 only applies to records cut short)
     :param variant: ``"release"`` (the authors' code) or ``"paper"`` (the appendix's f_3 for every cond. 3)
+    :param racket_normal: the blade's normal, (B, N + 1, 3); given, the terms also hold ``mode``
+        (:func:`stroke_modes`; it does not enter the return)
     :return: returns (B,) and the terms ``reward_base``, ``reward_racket``, ``reward_landing`` (their sum is the
         return), ``reward_branch`` (the paper's condition 1..5), ``hit_ball``, ``ball_landed``,
         ``landed_on_table``, ``returned`` (on the opponent's half), ``landing_x``, ``landing_y``,
-        ``landing_distance`` (||p_l - p_goal||), ``min_racket_ball_distance``, ``end_row``
+        ``landing_distance`` (||p_l - p_goal||), ``min_racket_ball_distance``, ``end_row`` (and ``mode``)
     """
     _check_variant(variant)
     batch, n_rows = ball_pos.shape[:2]
@@ -291,6 +325,8 @@ def table_tennis_return(
         "min_racket_ball_distance": np.sqrt(min_dist2),
         "end_row": ev["end_row"],
     }
+    if racket_normal is not None:
+        terms["mode"] = stroke_modes(ball_pos, racket_pos, racket_normal, ev["hit"], ev["hit_row"])
     returns = terms["reward_base"] + terms["reward_racket"] + terms["reward_landing"]
     return returns, terms
 
@@ -405,6 +441,14 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     ## Success
     The returned ball lands on the opponent's half of the table (x < 0) within 0.2 m of the goal.
 
+    ## Solution modes
+    ``info["mode"]`` (:func:`stroke_modes`): the racket face that hits the ball, from the simulated state at the
+    first ball-racket contact: the sign of ``(p_ball - p_racket) . n`` with ``n`` the blade's normal (the
+    racket frame's x axis, sensor ``racket_normal``). 0, ``"forehand"``: >= 0, the red (+x) face, which faces
+    the robot's right (+y) in the ready pose; 1, ``"backhand"``: < 0, the black (-x) face (the paper tells the
+    strokes apart by the face in the same way). -1: no hit (or a rejected trajectory); such an episode cannot
+    succeed.
+
     ## Episode end
     When the ball lands on the floor without a hit, when it lands on the floor or the table after a hit, or
     after 350 control steps of 8 ms (2 ms x frame skip 4): 2.8 s, as in the release (its black-box wrapper's
@@ -442,7 +486,8 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
       ball) and contact settings (no racket margin), serve start at 1.85 m (was 1.75 m), serves with
       |y| > 0.6 (and x > -0.2074) resampled, goal y in [-0.65, 0.65] (was [-0.6, 0.6]), the release's
       rejection penalty (was the paper's sum) and floor-landing reward (was 3 - 2 g - h); the former
-      behaviour is ``variant="paper", ball="regulation"`` (up to the serve height).
+      behaviour is ``variant="paper", ball="regulation"`` (up to the serve height). Later ``info["mode"]`` and
+      the sensor ``racket_normal`` were added (returns and dynamics unchanged).
     - v0 (first version): the paper's reward, penalty and ranges with the regulation ball.
 
     :param variant: ``"release"`` (default) or ``"paper"``, see Arguments
@@ -461,6 +506,7 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     p_gains = 0.5 * np.array([1.0, 4.0, 2.0, 4.0, 1.0, 4.0, 1.0])
     d_gains = 0.5 * np.array([0.1, 0.4, 0.2, 0.4, 0.1, 0.4, 0.1])
     reward_terms = REWARD_TERMS
+    mode_names = MODE_NAMES
     #: whether the ball's initial x-velocity is part of the context (TT-H)
     random_velocity = False
 
@@ -636,6 +682,7 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
             sensor("ball_floor_contact")[..., 0] > 0,
             goal,
             variant=self.variant,
+            racket_normal=sensor("racket_normal"),
         )
         terms["success"] = terms["returned"] & (terms["landing_distance"] < SUCCESS_DISTANCE)
         terms["trajectory_length"] = terms.pop("end_row").astype(np.int64)  # physics steps up to the end
@@ -661,7 +708,7 @@ class TableTennisHardEnv(TableTennisEnv):
     0.6] and :func:`serve_is_valid` (the serve clears the net and first bounces at 0.05 <= x <= 1.2 on the
     table), the test of this env's first version.
 
-    ## Parameter space, Rewards, Success, Episode end, Arguments, Differences
+    ## Parameter space, Rewards, Success, Solution modes, Episode end, Arguments, Differences
     As :class:`TableTennisEnv`.
 
     ## Version history

@@ -1,0 +1,251 @@
+"""Diversity metrics: how many different skills solve a context (numbers for what the paper shows as pictures).
+
+The paper shows diversity only as pictures (Fig. 2b: experts active per context; Figs. 4-6: different solutions
+to the same context). Per evaluation context c this module counts:
+
+- **active experts**: those with gating ``pi(o|c) >= 1 / (2K)`` (K experts; the threshold scales with K, so
+  that a uniform gating makes every expert active and one expert cannot be active alone below half its share).
+  A gating equal to the threshold up to rounding (64 ulps, relative) counts as active (as
+  :func:`sb3_diskill.plots.active_expert_mask`, which draws Fig. 2b with the same threshold). A policy without a
+  gating (BBRL, one expert) has ``pi(0|c) = 1``, threshold 1/2;
+- **successful skills**: active experts whose *mean* parameters ``mu_o(c)`` succeed when executed in c (the
+  task's ``success`` flag). BBRL has at most one by construction;
+- **solution modes**: the number of distinct labels ``infos["mode"] >= 0`` among the successful skills (the
+  task's label of the simulated episode, e.g. the side on which the box passes the obstacle; see
+  ``mode_names`` of each task). NaN where the task defines no label (the key is absent).
+
+Averaged over the contexts: :attr:`DiversityResult.active_experts`, :attr:`~DiversityResult.successful_skills`,
+:attr:`~DiversityResult.multi_skill_contexts` (fraction of contexts with >= 2 successful skills, the paper's
+"two or more experts active in most parts of the context region" with success required) and
+:attr:`~DiversityResult.solution_modes`.
+
+No random number is drawn (the gating is evaluated, not sampled; the means are executed), so computing these
+during training leaves every random stream of a run as it was. All active (context, expert) pairs are executed
+in one batched ``execute``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
+
+__all__ = ["DiversityResult", "active_mask", "active_threshold", "diversity_from_outcomes", "evaluate_diversity"]
+
+#: relative tolerance of the activity test, in ulps of the gating's floating-point type: a gating equal to the
+#: threshold up to rounding (Bayes' rule is a log-sum-exp) is active
+THRESHOLD_ULPS = 64
+#: the same for float64 gatings
+THRESHOLD_RTOL = THRESHOLD_ULPS * float(np.finfo(np.float64).eps)
+
+
+def active_threshold(num_experts: int, threshold: float | None = None) -> float:
+    """The gating probability from which an expert counts as active: ``1 / (2K)`` unless given.
+
+    Half the uniform gating 1/K, so that it means the same for every K: the most probable expert (pi(o|c) >= 1/K)
+    is always active, and an expert with half a uniform share of the context still is.
+
+    :param num_experts: K >= 1
+    :param threshold: an explicit threshold in (0, 1] (None: ``1 / (2K)``)
+    :return: the threshold
+    """
+    if int(num_experts) != num_experts or num_experts < 1:
+        raise ValueError(f"num_experts must be a positive integer, got {num_experts!r}")
+    if threshold is None:
+        return 1.0 / (2.0 * int(num_experts))
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"threshold must be in (0, 1], got {threshold!r}")
+    return float(threshold)
+
+
+def active_mask(gating: np.ndarray, threshold: float | None = None) -> np.ndarray:
+    """Which experts are active in which context: pi(o|c) >= ``threshold`` (default ``1 / (2K)``), up to rounding.
+
+    The one definition of "active" used by the diversity metrics and the Fig. 2 plots (:mod:`sb3_diskill.plots`).
+
+    :param gating: (n, K) pi(o|c), rows over the K experts
+    :param threshold: explicit threshold (None: ``1 / (2K)``)
+    :return: (n, K) bool
+    """
+    gating = np.asarray(gating)
+    if gating.ndim != 2:
+        raise ValueError(f"gating must have shape (n, K), got {gating.shape}")
+    dtype = gating.dtype if np.issubdtype(gating.dtype, np.floating) else np.float64
+    rtol = THRESHOLD_ULPS * float(np.finfo(dtype).eps)
+    return gating >= active_threshold(gating.shape[1], threshold) * (1.0 - rtol)
+
+
+@dataclass
+class DiversityResult:
+    """Diversity of a policy on a batch of contexts: per-context counts and their averages.
+
+    :param contexts: (n, dc) the contexts
+    :param gating: (n, K) pi(o|c)
+    :param threshold: activity threshold, ``1 / (2K)``
+    :param active: (n, K) pi(o|c) >= threshold
+    :param successful: (n, K) active and the expert's mean succeeds in the context
+    :param returns: (n, K) return of each active expert's mean (NaN where not active)
+    :param modes: (n, K) the task's mode label of each active expert's episode (-1 where not active, where the
+        episode has no mode, or where the task has no labels)
+    :param mode_names: the task's mode names (label = index; empty: no labels)
+    :param has_modes: whether the task labels modes (``infos["mode"]``)
+    :param n_active: (n,) active experts per context
+    :param n_successful: (n,) successful skills per context
+    :param n_modes: (n,) distinct modes among the successful skills (float; NaN without labels)
+    """
+
+    contexts: np.ndarray
+    gating: np.ndarray
+    threshold: float
+    active: np.ndarray
+    successful: np.ndarray
+    returns: np.ndarray
+    modes: np.ndarray
+    mode_names: tuple[str, ...]
+    has_modes: bool
+    n_active: np.ndarray
+    n_successful: np.ndarray
+    n_modes: np.ndarray
+
+    @property
+    def num_experts(self) -> int:
+        return int(self.gating.shape[1])
+
+    @property
+    def active_experts(self) -> float:
+        """Mean number of active experts per context."""
+        return float(np.mean(self.n_active))
+
+    @property
+    def successful_skills(self) -> float:
+        """Mean number of successful skills per context."""
+        return float(np.mean(self.n_successful))
+
+    @property
+    def multi_skill_contexts(self) -> float:
+        """Fraction of contexts with two or more successful skills."""
+        return float(np.mean(self.n_successful >= 2))
+
+    @property
+    def solution_modes(self) -> float:
+        """Mean number of distinct solution modes per context (NaN where the task has no labels)."""
+        return float(np.mean(self.n_modes)) if self.has_modes else float("nan")
+
+
+def diversity_from_outcomes(
+    contexts: np.ndarray,
+    gating: np.ndarray,
+    successes: np.ndarray,
+    returns: np.ndarray | None = None,
+    modes: np.ndarray | None = None,
+    mode_names: tuple[str, ...] = (),
+) -> DiversityResult:
+    """The diversity counts from the gating and the outcomes of the experts' means (entries of inactive experts are
+    ignored).
+
+    :param contexts: (n, dc)
+    :param gating: (n, K) pi(o|c), rows summing to one
+    :param successes: (n, K) bool, success of expert o's mean in context c
+    :param returns: (n, K) their returns (None: NaN)
+    :param modes: (n, K) int mode labels of their episodes, -1 for none (None: the task has no labels)
+    :param mode_names: the task's mode names
+    :return: the result
+    """
+    contexts = np.asarray(contexts, dtype=np.float64)
+    gating = np.asarray(gating, dtype=np.float64)
+    if gating.ndim != 2 or gating.shape[0] < 1 or gating.shape[1] < 1:
+        raise ValueError(f"gating must have shape (n, K) with n, K >= 1, got {gating.shape}")
+    n, num_experts = gating.shape
+    if contexts.ndim != 2 or contexts.shape[0] != n:
+        raise ValueError(f"contexts must have shape ({n}, dc), got {contexts.shape}")
+    if not np.all(np.isfinite(gating)) or np.any(gating < 0) or not np.allclose(gating.sum(axis=1), 1.0, atol=1e-6):
+        raise ValueError("gating must hold probabilities >= 0 with rows summing to one")
+    successes = np.asarray(successes)
+    if successes.shape != (n, num_experts) or successes.dtype != bool:
+        raise ValueError(
+            f"successes must be a bool array of shape {(n, num_experts)}, got {successes.dtype} {successes.shape}"
+        )
+    returns = np.full((n, num_experts), np.nan) if returns is None else np.asarray(returns, dtype=np.float64)
+    if returns.shape != (n, num_experts):
+        raise ValueError(f"returns must have shape {(n, num_experts)}, got {returns.shape}")
+    has_modes = modes is not None
+    modes = np.full((n, num_experts), -1, dtype=np.int64) if modes is None else np.asarray(modes)
+    if modes.shape != (n, num_experts) or modes.dtype.kind not in "iu":
+        raise ValueError(f"modes must be an integer array of shape {(n, num_experts)}, got {modes.dtype} {modes.shape}")
+
+    threshold = active_threshold(num_experts)
+    active = active_mask(gating)  # (n, K)
+    successful = active & successes  # (n, K)
+    modes = np.where(active, modes, -1).astype(np.int64)  # (n, K)
+    # distinct labels >= 0 among the successful skills: sort each row, count the first of every run of equal labels
+    labels = np.sort(np.where(successful, modes, -1), axis=1)  # (n, K)
+    first = np.ones_like(labels, dtype=bool)
+    first[:, 1:] = labels[:, 1:] != labels[:, :-1]
+    n_modes = ((labels >= 0) & first).sum(axis=1).astype(np.float64)  # (n,)
+    return DiversityResult(
+        contexts=contexts,
+        gating=gating,
+        threshold=threshold,
+        active=active,
+        successful=successful,
+        returns=np.where(active, returns, np.nan),
+        modes=modes,
+        mode_names=tuple(mode_names),
+        has_modes=has_modes,
+        n_active=active.sum(axis=1),
+        n_successful=successful.sum(axis=1),
+        n_modes=n_modes if has_modes else np.full(n, np.nan),
+    )
+
+
+def _gating(policy: BasePolicy, contexts: th.Tensor) -> np.ndarray:
+    """pi(o|c), (n, K): the policy's gating, or one-hot on expert 0 for a policy without one (it always picks 0)."""
+    if callable(getattr(policy, "log_gating", None)):
+        return policy.log_gating(contexts).exp().T.cpu().numpy()  # (n, K)
+    gating = np.zeros((contexts.shape[0], int(getattr(policy, "num_experts", 1))))
+    gating[:, 0] = 1.0
+    return gating
+
+
+def evaluate_diversity(
+    model: BaseAlgorithm | BasePolicy, env: gym.Env | VecEnv | str, contexts: np.ndarray
+) -> DiversityResult:
+    """Diversity of a black-box policy on the given contexts: the gating of every context, then the mean of every
+    active (context, expert) pair executed in one batched ``execute``. Draws no random numbers.
+
+    :param model: a DiSkilL/LinDi-SkilL/BBRL/SVSL model or its policy
+    :param env: the evaluation env (id, Gymnasium env or VecEnv)
+    :param contexts: (n, dc) valid contexts, n >= 1
+    :return: the per-context counts and their averages
+    """
+    policy, bb_env = _policy_of(model), black_box_env(env)
+    contexts_np = np.asarray(contexts, dtype=np.float64)
+    if contexts_np.ndim != 2 or contexts_np.shape[0] < 1:
+        raise ValueError(f"contexts must have shape (n, dc) with n >= 1, got {contexts_np.shape}")
+    with th.no_grad():
+        contexts_t = policy._as_contexts(contexts_np)  # (n, dc); checks dc and finiteness
+        gating = _gating(policy, contexts_t)  # (n, K)
+        n, num_experts = gating.shape
+        active = active_mask(gating)  # (n, K)
+        rows, experts = np.nonzero(active)  # (M,) every active pair, context-major
+        index = th.as_tensor(rows, device=contexts_t.device)
+        params = expert_params(policy, contexts_t[index], th.as_tensor(experts, device=contexts_t.device), False)
+    returns, infos = bb_env.execute(contexts_np[rows], params.cpu().numpy())  # (M,) one batched call
+    success = np.zeros((n, num_experts), dtype=bool)
+    success[rows, experts] = np.asarray(infos["success"], dtype=bool)
+    expert_returns = np.full((n, num_experts), np.nan)
+    expert_returns[rows, experts] = returns
+    modes = None
+    if "mode" in infos:
+        modes = np.full((n, num_experts), -1, dtype=np.int64)
+        modes[rows, experts] = np.asarray(infos["mode"], dtype=np.int64)
+    return diversity_from_outcomes(
+        contexts_np, gating, success, expert_returns, modes, tuple(getattr(bb_env, "mode_names", ()) or ())
+    )
