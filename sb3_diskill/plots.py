@@ -8,11 +8,18 @@ Figure 2 of the paper (Sec. 4.4, 5-link reacher):
   (``policy.log_context_probs``), then scaled by its maximum over the plotted grid, so that every
   expert's region is visible whatever its mass. Where regions overlap the colours mix, weighted towards
   the more probable expert. The valid context set is outlined in red.
-- (b) :func:`plot_active_experts`: the number of experts with gating pi(o|c) >= ``threshold`` for every
-  context (:func:`sb3_diskill.common.mixture.active_experts`).
-- (c) :func:`plot_trajectories`: diverse solutions for fixed contexts: the task-space path of the mean
-  of every active expert (thick, with its final pose where the task has one) and of a few samples of
-  the mixture (thin; expert drawn from the gating, parameters from that expert), coloured by expert.
+- (b) :func:`plot_active_experts`: the number of active experts for every context.
+- (c) :func:`plot_trajectories` / :func:`plot_trajectory_panels`: diverse solutions for fixed contexts: the
+  task-space path of the mean of every active expert (thick, with its final pose where the task has one) and
+  of a few samples of the mixture (thin; expert drawn from the gating, parameters from that expert), coloured
+  by expert. The contexts are given, or chosen among ``n_candidates`` contexts drawn with the seed
+  (:func:`classify_contexts`): ``"solved"`` ones (the mean of at least one active expert succeeds there),
+  ``"unsolved"`` ones (none does) or ``"random"`` ones; the panel says which, and how many candidates
+  were solved.
+
+An expert o is *active* in a context c when its gating pi(o|c) >= 1/(2K) (K experts; half the uniform
+gating, :func:`activity_threshold`), unless a ``threshold`` is given: the definition of the "successful
+skills per context" metric too. With it every context has at least one active expert (max_o pi(o|c) >= 1/K).
 
 Task-space paths come from a *path extractor* (the hook for other tasks): a function
 ``fn(env, contexts (B, dc), params (B, P)) -> TaskPaths``. It is looked up, in this order, from the
@@ -42,15 +49,20 @@ from matplotlib.axes import Axes
 from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgb
 from matplotlib.figure import Figure
 
+from sb3_diskill.common.diversity import active_mask, active_threshold
 from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
-from sb3_diskill.common.mixture import active_experts
 
 __all__ = [
     "TaskPaths",
     "ALGO_COLORS",
+    "CONTEXT_KINDS",
     "CONTEXT_NAMES",
+    "CandidateContexts",
     "ContextGrid",
+    "active_expert_mask",
+    "activity_threshold",
     "bandit_param_points",
+    "classify_contexts",
     "context_grid",
     "expert_colors",
     "planar_arm_fk",
@@ -59,6 +71,7 @@ __all__ = [
     "plot_context_regions",
     "plot_learning_curves",
     "plot_trajectories",
+    "plot_trajectory_panels",
     "reacher_tip_paths",
     "register_path_extractor",
     "task_paths",
@@ -100,6 +113,30 @@ def _log_gating(policy: Any, contexts: np.ndarray) -> np.ndarray:
         return np.zeros((1, contexts.shape[0]))
     with th.no_grad():
         return policy.log_gating(policy._as_contexts(contexts)).cpu().numpy()
+
+
+#: the gating probability from which an expert is active (1/(2K) unless given): the diversity metrics' definition
+activity_threshold = active_threshold
+
+
+def active_expert_mask(log_gating: np.ndarray | th.Tensor, threshold: float | None = None) -> np.ndarray:
+    """Which experts are active in which context: pi(o|c) >= ``threshold`` (default ``1 / (2K)``), up to rounding
+    (:func:`sb3_diskill.common.diversity.active_mask`, the definition of the diversity metrics).
+
+    :param log_gating: (K, N) log pi(o|c)
+    :param threshold: gating threshold (None: ``1 / (2K)``)
+    :return: (K, N) bool
+    """
+    log_g = log_gating.detach().cpu().numpy() if th.is_tensor(log_gating) else np.asarray(log_gating)
+    if log_g.ndim != 2:
+        raise ValueError(f"log_gating must have shape (K, N), got {log_g.shape}")
+    return active_mask(np.exp(log_g).T, threshold).T
+
+
+def _threshold_text(num_experts: int, threshold: float | None) -> str:
+    """The threshold as the plots print it: ``1/(2K) = 0.05`` for the default."""
+    value = activity_threshold(num_experts, threshold)
+    return f"1/(2K) = {value:.3g}" if threshold is None else f"{value:g}"
 
 
 #: Axis labels of context dimensions per env class (an env's own ``context_names`` attribute wins).
@@ -250,17 +287,18 @@ def plot_active_experts(
     model: Any,
     env: Any,
     ax: Axes | None = None,
-    threshold: float = 1e-2,
+    threshold: float | None = None,
     resolution: int = 100,
     dims: tuple[int, int] = (0, 1),
     base_context: np.ndarray | None = None,
 ) -> Figure:
-    """Figure 2b: number of active experts (gating pi(o|c) >= ``threshold``) for every context.
+    """Figure 2b: number of active experts (gating pi(o|c) >= ``threshold``, default 1/(2K)) for every context.
 
     :param model: DiSkilL model or MPPolicy
     :param env: black-box env (id, env or VecEnv)
     :param ax: axes to draw into (None: a new figure)
-    :param threshold: gating probability above which an expert counts as active
+    :param threshold: gating probability from which an expert counts as active (None: 1/(2K), see
+        :func:`activity_threshold`)
     :param resolution: grid points per axis
     :param dims: the two plotted context dimensions
     :param base_context: (dc,) values of the other dimensions (see :func:`context_grid`)
@@ -269,11 +307,11 @@ def plot_active_experts(
     policy, env = _policy_of(model), black_box_env(env)
     _require_gating(policy, "plot_active_experts")
     grid = context_grid(env, resolution, dims, base_context)
-    log_g = th.as_tensor(_log_gating(policy, grid.contexts[grid.valid]))  # (K, Mv)
+    log_g = _log_gating(policy, grid.contexts[grid.valid])  # (K, Mv)
     num_experts = log_g.shape[0]
     counts = np.full(grid.valid.size, np.nan)  # (M,)
     if grid.valid.any():
-        counts[grid.valid] = active_experts(log_g, threshold).numpy()
+        counts[grid.valid] = active_expert_mask(log_g, threshold).sum(axis=0)
     fig, ax = _new_axes(ax)
     cmap = ListedColormap(matplotlib.colormaps["viridis"](np.linspace(0, 1, num_experts + 1))).with_extremes(
         bad="white"
@@ -283,12 +321,13 @@ def plot_active_experts(
         np.ma.masked_invalid(counts.reshape(grid.shape)), origin="lower", extent=grid.extent, cmap=cmap, norm=norm
     )
     ticks = np.unique(np.linspace(0, num_experts, min(num_experts + 1, 11)).round().astype(int))
-    fig.colorbar(image, ax=ax, ticks=ticks, shrink=0.8, label=f"experts with pi(o|c) >= {threshold:g}")
+    label = f"experts with pi(o|c) >= {_threshold_text(num_experts, threshold)}"
+    fig.colorbar(image, ax=ax, ticks=ticks, shrink=0.8, label=label)
     _outline_valid_set(ax, grid)
     ax.set_aspect("equal")
     ax.set_xlabel(_context_labels(env, grid.dims)[0])
     ax.set_ylabel(_context_labels(env, grid.dims)[1])
-    ax.set_title("(b) active experts per context")
+    ax.set_title(f"(b) active experts per context, K={num_experts}")
     return fig
 
 
@@ -418,65 +457,226 @@ register_path_extractor("MultimodalBanditEnv", bandit_param_points)
 
 
 # ---------------------------------------------------------------------- (c) diverse trajectories
-def plot_trajectories(
-    model: Any,
-    env: Any,
-    contexts: np.ndarray,
-    ax: Axes | None = None,
-    n_samples: int = 5,
-    threshold: float = 1e-2,
-    path_fn: PathExtractor | None = None,
-    seed: int = 0,
-) -> Figure:
-    """Figure 2c: task-space paths of the active experts' means (thick) and of mixture samples (thin).
+#: How :func:`plot_trajectories` chooses its contexts among the candidates of :func:`classify_contexts`.
+CONTEXT_KINDS = ("solved", "unsolved", "random")
 
-    For every context, every expert with gating pi(o|c) >= ``threshold`` (at least the most probable one)
-    contributes the path of its mean parameters; ``n_samples`` further episodes draw the expert from the
-    gating and the parameters from that expert. Colour = expert (the colours of :func:`plot_context_regions`).
-    Torch's global random state is left untouched.
 
-    :param model: DiSkilL or BBRL model (or policy)
-    :param env: black-box env (id, env or VecEnv)
-    :param contexts: (B, dc) fixed contexts, all drawn into the same axes
-    :param ax: axes to draw into (None: a new figure)
-    :param n_samples: sampled episodes per context
-    :param threshold: gating probability above which an expert's mean is drawn
-    :param path_fn: path extractor (default: the env's, see the module docstring)
-    :param seed: seed of the samples
-    :return: the figure
+def _active_rows(log_gating: np.ndarray, threshold: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """(context, expert) of every active expert, at least the most probable one per context.
+
+    :param log_gating: (K, B) log pi(o|c)
+    :param threshold: gating threshold (None: 1/(2K))
+    :return: context indices (R,) and experts (R,), sorted by context, then expert
     """
-    policy, env = _policy_of(model), black_box_env(env)
-    contexts = np.atleast_2d(np.asarray(contexts, dtype=np.float64))  # (B, dc)
-    if not np.all(env.contexts_valid(contexts)):
-        raise ValueError(f"contexts must lie in {env.context_set_description()}, got {contexts}")
-    rng = np.random.default_rng(seed)
-    if n_samples and not callable(getattr(policy, "expert_params", None)):
-        warnings.warn(f"{type(policy).__name__} cannot sample experts (no expert_params): means only", stacklevel=2)
-        n_samples = 0
-    gating = np.exp(_log_gating(policy, contexts))  # (K, B)
-    num_experts = gating.shape[0]
-    colors = expert_colors(num_experts)
-    rows: list[tuple[int, int, bool]] = []  # (context index, expert, is mean)
-    for b in range(contexts.shape[0]):
-        active = np.flatnonzero(gating[:, b] >= threshold)
-        active = active if active.size else np.array([int(np.argmax(gating[:, b]))])
-        rows += [(b, int(o), True) for o in active]
-        probs = gating[:, b] / gating[:, b].sum()
-        rows += [(b, int(o), False) for o in rng.choice(num_experts, size=n_samples, p=probs)]
-    ctx_idx = np.array([r[0] for r in rows])
-    experts = np.array([r[1] for r in rows])
-    is_mean = np.array([r[2] for r in rows])
+    mask = active_expert_mask(log_gating, threshold)  # (K, B)
+    mask[np.argmax(log_gating, axis=0), np.arange(log_gating.shape[1])] = True  # an explicit threshold > 1/K
+    ctx_idx, experts = np.nonzero(mask.T)
+    return ctx_idx, experts
+
+
+def _expert_params(
+    policy: Any, contexts: np.ndarray, experts: np.ndarray, is_mean: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Means (``is_mean``) or samples of the given experts, under a forked torch RNG seeded from ``rng``.
+
+    :param policy: the policy
+    :param contexts: (R, dc)
+    :param experts: (R,)
+    :param is_mean: (R,) bool
+    :param rng: seeds the samples (the training run's torch generator stays untouched)
+    :return: (R, dtheta)
+    """
     with th.random.fork_rng(devices=[]), th.no_grad():
         th.manual_seed(int(rng.integers(2**63)))
-        c = policy._as_contexts(contexts[ctx_idx])  # (R, dc)
+        c = policy._as_contexts(contexts)  # (R, dc)
         e = th.as_tensor(experts, device=c.device)
         params = expert_params(policy, c, e, sample=False)  # (R, dtheta)
         if not is_mean.all():
             sample = expert_params(policy, c, e, sample=True)
             params = th.where(th.as_tensor(is_mean, device=c.device)[:, None], params, sample)
-        params = params.cpu().numpy()
-    tp = _find_path_extractor(env, path_fn)(env, contexts[ctx_idx], params)
+        return params.cpu().numpy()
+
+
+@dataclass
+class CandidateContexts:
+    """Candidate contexts of the trajectory panel, classified by whether the model solves them.
+
+    :param contexts: (N, dc) the candidates, in the order drawn
+    :param solved: (N,) whether the mean of at least one active expert succeeds there
+    :param threshold: gating threshold of the active experts (None: 1/(2K))
+    """
+
+    contexts: np.ndarray
+    solved: np.ndarray
+    threshold: float | None = None
+
+    @property
+    def n_solved(self) -> int:
+        return int(self.solved.sum())
+
+    def indices(self, kind: str, n: int) -> np.ndarray:
+        """The first ``n`` candidates of a kind (fewer where fewer qualify; the candidates are random draws).
+
+        :param kind: ``"solved"``, ``"unsolved"`` or ``"random"`` (any candidate)
+        :param n: how many
+        :return: (m,) candidate indices, m <= n
+        """
+        if kind not in CONTEXT_KINDS:
+            raise ValueError(f"kind must be one of {CONTEXT_KINDS}, got {kind!r}")
+        pool = {"solved": self.solved, "unsolved": ~self.solved, "random": np.ones_like(self.solved)}[kind]
+        return np.flatnonzero(pool)[: int(n)]
+
+    def title(self, kind: str) -> str:
+        """What a panel of this kind shows, for its title."""
+        return (
+            f"(c) {kind} contexts: {self.n_solved}/{len(self.solved)} candidates solved\n"
+            "(solved: the mean of an active expert succeeds)"
+        )
+
+    def none_text(self, kind: str) -> str:
+        """What a panel says when no candidate is of its kind."""
+        return f"no {kind} context among\nthe {len(self.solved)} candidates"
+
+
+def classify_contexts(
+    model: Any,
+    env: Any,
+    n_candidates: int = 64,
+    threshold: float | None = None,
+    seed: int = 0,
+) -> CandidateContexts:
+    """Draw candidate contexts and mark those the model solves: the mean of an active expert succeeds there.
+
+    Active: gating pi(o|c) >= ``threshold`` (default 1/(2K)), at least the most probable expert. The means of
+    all active experts at all candidates run in one batched ``execute``; success is the env's ``success``
+    info. Torch's global random state is left untouched, the candidates come from a generator of ``seed``.
+
+    :param model: DiSkilL or BBRL model (or policy)
+    :param env: black-box env (id, env or VecEnv)
+    :param n_candidates: N
+    :param threshold: gating threshold (None: 1/(2K), see :func:`activity_threshold`)
+    :param seed: seed of the candidates
+    :return: the classified candidates
+    """
+    policy, env = _policy_of(model), black_box_env(env)
+    if int(n_candidates) != n_candidates or n_candidates < 1:
+        raise ValueError(f"n_candidates must be a positive integer, got {n_candidates}")
+    rng = np.random.default_rng(seed)
+    contexts = np.asarray(env.sample_contexts(int(n_candidates), rng), dtype=np.float64)  # (N, dc)
+    ctx_idx, experts = _active_rows(_log_gating(policy, contexts), threshold)  # (R,), (R,)
+    params = _expert_params(policy, contexts[ctx_idx], experts, np.ones(ctx_idx.size, dtype=bool), rng)
+    _, infos = env.execute(contexts[ctx_idx], params)
+    if "success" not in infos:
+        raise ValueError(f"{type(env).__name__}.execute reports no `success`: cannot tell solved contexts")
+    solved = np.zeros(contexts.shape[0], dtype=bool)  # (N,)
+    np.logical_or.at(solved, ctx_idx, np.asarray(infos["success"], dtype=bool))
+    return CandidateContexts(contexts, solved, threshold)
+
+
+def _candidates(
+    policy: Any, env: Any, candidates: CandidateContexts | None, n_candidates: int, threshold: float | None, seed: int
+) -> CandidateContexts:
+    if candidates is None:
+        return classify_contexts(policy, env, n_candidates, threshold, seed)
+    if candidates.threshold != threshold:
+        raise ValueError(f"candidates were classified with threshold {candidates.threshold}, not {threshold}")
+    return candidates
+
+
+def _say_none(ax: Axes, text: str, title: str) -> None:
+    """An empty panel that says why it is empty."""
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize="large")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize="medium")
+
+
+def plot_trajectories(
+    model: Any,
+    env: Any,
+    contexts: np.ndarray | str,
+    ax: Axes | None = None,
+    n_samples: int = 5,
+    threshold: float | None = None,
+    path_fn: PathExtractor | None = None,
+    seed: int = 0,
+    n_contexts: int = 2,
+    n_candidates: int = 64,
+    candidates: CandidateContexts | None = None,
+) -> Figure:
+    """Figure 2c: task-space paths of the active experts' means (thick) and of mixture samples (thin).
+
+    For every context, every active expert (gating pi(o|c) >= ``threshold``, default 1/(2K); at least the most
+    probable one) contributes the path of its mean parameters; ``n_samples`` further episodes draw the expert
+    from the gating and the parameters from that expert. Colour = expert (the colours of
+    :func:`plot_context_regions`). The contexts are given, or ``n_contexts`` of a kind (``"solved"``,
+    ``"unsolved"``, ``"random"``) among the candidates of :func:`classify_contexts`; the title then says the
+    kind and how many candidates were solved, and a panel with no context of its kind says so. Torch's global
+    random state is left untouched.
+
+    :param model: DiSkilL or BBRL model (or policy)
+    :param env: black-box env (id, env or VecEnv)
+    :param contexts: (B, dc) fixed contexts, all drawn into the same axes, or a kind of :data:`CONTEXT_KINDS`
+    :param ax: axes to draw into (None: a new figure)
+    :param n_samples: sampled episodes per context
+    :param threshold: gating probability from which an expert's mean is drawn (None: 1/(2K))
+    :param path_fn: path extractor (default: the env's, see the module docstring)
+    :param seed: seed of the samples (and of the candidates)
+    :param n_contexts: number of contexts of a kind
+    :param n_candidates: number of candidates drawn for a kind (when ``candidates`` is None)
+    :param candidates: classified candidates to choose from (classified with the same ``threshold``)
+    :return: the figure
+    """
+    policy, env = _policy_of(model), black_box_env(env)
+    title = None
+    if isinstance(contexts, str):
+        kind, candidates = contexts, _candidates(policy, env, candidates, n_candidates, threshold, seed)
+        contexts, title = candidates.contexts[candidates.indices(kind, n_contexts)], candidates.title(kind)
+        if contexts.shape[0] == 0:
+            fig, ax = _new_axes(ax)
+            _say_none(ax, candidates.none_text(kind), title)
+            return fig
+    contexts = np.atleast_2d(np.asarray(contexts, dtype=np.float64))  # (B, dc)
     fig, ax = _new_axes(ax)
+    _draw_trajectories(policy, env, contexts, ax, n_samples, threshold, path_fn, seed, title)
+    return fig
+
+
+def _context_text(contexts: np.ndarray) -> str:
+    return ", ".join(np.array2string(ci, precision=2) for ci in contexts)
+
+
+def _draw_trajectories(
+    policy: Any,
+    env: Any,
+    contexts: np.ndarray,
+    ax: Axes,
+    n_samples: int,
+    threshold: float | None,
+    path_fn: PathExtractor | None,
+    seed: int,
+    title: str | None,
+) -> None:
+    """Draw :func:`plot_trajectories` at (B, dc) contexts; the title (default: the contexts) gets the threshold."""
+    if not np.all(env.contexts_valid(contexts)):
+        raise ValueError(f"contexts must lie in {env.context_set_description()}, got {contexts}")
+    rng = np.random.default_rng(seed)
+    if n_samples and not callable(getattr(policy, "expert_params", None)):
+        warnings.warn(f"{type(policy).__name__} cannot sample experts (no expert_params): means only", stacklevel=3)
+        n_samples = 0
+    log_g = _log_gating(policy, contexts)  # (K, B)
+    num_experts = log_g.shape[0]
+    colors = expert_colors(num_experts)
+    mean_ctx, mean_experts = _active_rows(log_g, threshold)  # (Rm,), (Rm,)
+    probs = np.exp(log_g - log_g.max(axis=0))
+    probs /= probs.sum(axis=0)  # (K, B)
+    sample_ctx = np.repeat(np.arange(contexts.shape[0]), n_samples)  # (Rs,)
+    sample_experts = [rng.choice(num_experts, size=n_samples, p=probs[:, b]) for b in range(contexts.shape[0])]
+    ctx_idx = np.concatenate([mean_ctx, sample_ctx])  # (R,)
+    experts = np.concatenate([mean_experts, *sample_experts]).astype(np.int64)  # (R,)
+    is_mean = np.arange(ctx_idx.size) < mean_ctx.size  # (R,)
+    params = _expert_params(policy, contexts[ctx_idx], experts, is_mean, rng)  # (R, dtheta)
+    tp = _find_path_extractor(env, path_fn)(env, contexts[ctx_idx], params)
     if tp.boundary is not None:
         ax.plot(tp.boundary[:, 0], tp.boundary[:, 1], color="red", lw=1.0)
     order = np.argsort(is_mean, kind="stable")  # samples first, means on top
@@ -499,47 +699,107 @@ def plot_trajectories(
     ax.set_aspect("equal")
     ax.set_xlabel(tp.xlabel)
     ax.set_ylabel(tp.ylabel)
-    ax.set_title("(c) diverse solutions: " + ", ".join(np.array2string(ci, precision=2) for ci in contexts))
+    title = title if title is not None else f"(c) diverse solutions: {_context_text(contexts)}"
+    ax.set_title(f"{title}\nmeans: experts with pi(o|c) >= {_threshold_text(num_experts, threshold)}", fontsize=9)
+
+
+def plot_trajectory_panels(
+    model: Any,
+    env: Any,
+    contexts: np.ndarray | str = "solved",
+    n_contexts: int = 3,
+    n_samples: int = 5,
+    threshold: float | None = None,
+    path_fn: PathExtractor | None = None,
+    seed: int = 0,
+    n_candidates: int = 64,
+    candidates: CandidateContexts | None = None,
+) -> Figure:
+    """Figure 2c with one panel per context (:func:`plot_trajectories` each), what TensorBoard shows.
+
+    :param model: DiSkilL or BBRL model (or policy)
+    :param env: black-box env (id, env or VecEnv)
+    :param contexts: (B, dc) fixed contexts, or a kind of :data:`CONTEXT_KINDS`: ``n_contexts`` of the
+        candidates of :func:`classify_contexts`, the kind and the number of solved candidates in the figure's
+        title, each panel saying whether its context is solved, and a single panel saying so where none is of
+        the kind
+    :param n_contexts: number of contexts of a kind
+    :param n_samples: sampled episodes per context
+    :param threshold: gating threshold of the active experts (None: 1/(2K))
+    :param path_fn: path extractor
+    :param seed: seed of the samples and of the candidates
+    :param n_candidates: number of candidates drawn for a kind (when ``candidates`` is None)
+    :param candidates: classified candidates to choose from (classified with the same ``threshold``)
+    :return: the figure
+    """
+    policy, env = _policy_of(model), black_box_env(env)
+    if isinstance(contexts, str):
+        kind, candidates = contexts, _candidates(policy, env, candidates, n_candidates, threshold, seed)
+        chosen = candidates.indices(kind, n_contexts)
+        contexts, solved = candidates.contexts[chosen], candidates.solved[chosen]  # (B, dc), (B,)
+    else:
+        kind, contexts, solved = None, np.atleast_2d(np.asarray(contexts, dtype=np.float64)), None
+    ncols = max(contexts.shape[0], 1)
+    fig = Figure(figsize=(4.3 * ncols, 4.4), layout="constrained")
+    axes = fig.subplots(1, ncols, squeeze=False)[0]
+    for i, context in enumerate(contexts):  # no context of the kind: one empty panel
+        title = None if solved is None else f"{'solved' if solved[i] else 'unsolved'}: {_context_text(context[None])}"
+        _draw_trajectories(policy, env, context[None], axes[i], n_samples, threshold, path_fn, seed, title)
+    if kind is not None:
+        fig.suptitle(candidates.title(kind))
+        if contexts.shape[0] == 0:
+            _say_none(axes[0], candidates.none_text(kind), "")
     return fig
 
 
 def plot_analysis(
     model: Any,
     env: Any,
-    contexts: np.ndarray | None = None,
+    contexts: np.ndarray | str | Sequence[str] | None = ("solved", "unsolved"),
     n_contexts: int = 2,
     resolution: int = 100,
-    threshold: float = 1e-2,
+    threshold: float | None = None,
     n_samples: int = 5,
     path_fn: PathExtractor | None = None,
     seed: int = 0,
+    n_candidates: int = 64,
 ) -> Figure:
     """The three analysis panels of Figure 2 side by side (for a single-expert policy only (c)).
 
     :param model: DiSkilL or BBRL model (or policy)
     :param env: black-box env (id, env or VecEnv)
-    :param contexts: (B, dc) contexts of the trajectory panels, one panel each (None: ``n_contexts`` sampled)
-    :param n_contexts: number of sampled contexts when ``contexts`` is None
+    :param contexts: the trajectory panels: kinds of :data:`CONTEXT_KINDS` (one panel of ``n_contexts``
+        contexts each, all chosen from the same :func:`classify_contexts` candidates), (B, dc) contexts (one
+        panel each) or None (``n_contexts`` sampled contexts, one panel each)
+    :param n_contexts: contexts per kind, or sampled contexts when ``contexts`` is None
     :param resolution: grid points per axis of (a) and (b)
-    :param threshold: gating threshold of (b) and of the experts drawn in (c)
+    :param threshold: gating threshold of the active experts in (b) and (c) (None: 1/(2K))
     :param n_samples: sampled episodes per context in (c)
     :param path_fn: path extractor of (c)
-    :param seed: seed of the sampled contexts and episodes
+    :param seed: seed of the sampled contexts, candidates and episodes
+    :param n_candidates: number of candidates of the kinds
     :return: the figure
     """
     policy, env = _policy_of(model), black_box_env(env)
     if contexts is None:
         contexts = env.sample_contexts(n_contexts, np.random.default_rng(seed))
-    contexts = np.atleast_2d(np.asarray(contexts, dtype=np.float64))
+    kinds = [contexts] if isinstance(contexts, str) else None
+    if kinds is None and len(contexts) and all(isinstance(kind, str) for kind in contexts):
+        kinds = list(contexts)
+    panels = kinds if kinds is not None else list(np.atleast_2d(np.asarray(contexts, dtype=np.float64))[:, None])
+    candidates = classify_contexts(policy, env, n_candidates, threshold, seed) if kinds is not None else None
     moe = _has_gating(policy)
-    ncols = (2 if moe else 0) + contexts.shape[0]
-    fig = Figure(figsize=(4.3 * ncols, 4.0), layout="constrained")
+    ncols = (2 if moe else 0) + len(panels)
+    fig = Figure(figsize=(4.3 * ncols, 4.2), layout="constrained")
     axes = fig.subplots(1, ncols, squeeze=False)[0]
     if moe:
         plot_context_regions(policy, env, axes[0], resolution=resolution)
         plot_active_experts(policy, env, axes[1], threshold=threshold, resolution=resolution)
-    for i, context in enumerate(contexts):
-        plot_trajectories(policy, env, context[None], axes[(2 if moe else 0) + i], n_samples, threshold, path_fn, seed)
+    for i, panel in enumerate(panels):
+        ax = axes[(2 if moe else 0) + i]
+        plot_trajectories(
+            policy, env, panel, ax, n_samples, threshold, path_fn, seed, n_contexts, candidates=candidates
+        )
     return fig
 
 

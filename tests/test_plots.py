@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import random
+
 import gymnasium as gym
 import matplotlib.image
 import mujoco
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.logger import configure
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_diskill import BBRL, DiSkilL, plots
-from sb3_diskill.common.mixture import active_experts
 from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback, model_hparams
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
 from sb3_diskill_envs.tasks.reacher import LINK_LENGTHS
@@ -28,6 +30,13 @@ GOALS = np.array([[-0.3, 0.1], [0.2, 0.3]])
 def reacher_model():
     model = DiSkilL("MPPolicy", gym.make(REACHER, num_threads=1), seed=0, **TINY)
     model.learn(60)  # two iterations
+    return model
+
+
+@pytest.fixture(scope="module")
+def bandit_model():
+    model = DiSkilL("MPPolicy", BANDIT, seed=0, **sizes.TINY)
+    model.learn(48)  # two iterations: the experts' means differ from each other and across contexts
     return model
 
 
@@ -84,14 +93,20 @@ def test_analysis_figure_of_a_reacher_model(reacher_model, tmp_path):
     grid = plots.context_grid(env, resolution=60)
     inside = rgb.reshape(-1, 3)[grid.valid]
     assert np.all(inside.min(axis=1) < 1.0) and np.all(rgb.reshape(-1, 3)[~grid.valid] == 1.0)
-    # (b): the counts are active_experts of the policy's gating on the grid
+    # (b): the counts are the experts with gating >= 1/(2K) = 1/6 on the grid
     counts = ax_active.images[0].get_array()
-    log_g = reacher_model.policy.log_gating(reacher_model.policy._as_contexts(grid.contexts[grid.valid])).detach()
-    np.testing.assert_array_equal(counts.compressed(), active_experts(log_g).numpy())
+    gating = reacher_model.policy.gating(grid.contexts[grid.valid])  # (Mv, K)
+    np.testing.assert_array_equal(counts.compressed(), np.sum(gating >= 1 / 6, axis=1))
+    assert "1/(2K) = 0.167" in fig.axes[-1].get_ylabel()  # the colour bar says the threshold
     # (c): one thick mean path per active expert + 3 samples, each the reacher's 201-point tip path
     lines = [line for line in ax_goal1.lines if len(line.get_xdata()) == env.unwrapped.horizon + 1]
-    gating = reacher_model.policy.gating(GOALS[:1])[0]
-    assert len(lines) == int(np.sum(gating >= 1e-2)) + 3
+    assert len(lines) == int(np.sum(reacher_model.policy.gating(GOALS[:1])[0] >= 1 / 6)) + 3
+    # by default, (c) is a panel of solved and one of unsolved goals, from the same candidates
+    n_solved = plots.classify_contexts(reacher_model, env, n_candidates=16).n_solved
+    fig = plots.plot_analysis(reacher_model, env, resolution=20, n_samples=0, n_candidates=16)
+    titles = [ax.get_title() for ax in fig.axes[2:4]]
+    assert [t.split(":")[0] for t in titles] == ["(c) solved contexts", "(c) unsolved contexts"]
+    assert all(f"{n_solved}/16 candidates solved" in t for t in titles)
 
 
 def test_single_expert_policy_gets_only_trajectories():
@@ -111,6 +126,117 @@ def test_svsl_policy_without_sampling_gets_means_only():
     with pytest.warns(UserWarning, match="means only"):
         fig = plots.plot_analysis(model, BANDIT, contexts=np.zeros((1, 2)), resolution=20)
     assert len(fig.axes) == 4  # (a), (b) with its colour bar, (c)
+
+
+def _gating_at_the_threshold(num_experts: int) -> np.ndarray:
+    """(K,) gating with expert 0 exactly at 1/(2K), expert 1 just below it, the others sharing the rest (K >= 3)."""
+    t = 1 / (2 * num_experts)
+    rest = (1 - t * (2 - 1e-3)) / (num_experts - 2)  # > t for every K >= 3
+    return np.array([t, t * (1 - 1e-3), *([rest] * (num_experts - 2))])
+
+
+@pytest.mark.parametrize("dtype", [th.float32, th.float64])
+def test_activity_threshold_is_one_over_2k(dtype):
+    assert [plots.activity_threshold(k) for k in (1, 3, 10)] == [0.5, 1 / 6, 0.05]
+    assert plots.activity_threshold(10, 0.3) == 0.3  # an explicit threshold wins
+    with pytest.raises(ValueError, match="threshold"):
+        plots.activity_threshold(3, 0.0)
+    for k in (3, 4, 5, 10, 12, 13, 17, 20):
+        expected = np.array([True, False] + [True] * (k - 2))  # at the threshold: active, below: not
+        for scale in (1.0, 7.3, 0.01):  # normalised like the policy's Bayes rule: rounding lands on either side
+            log_g = th.log_softmax(th.log(th.as_tensor(scale * _gating_at_the_threshold(k), dtype=dtype)), dim=0)
+            np.testing.assert_array_equal(plots.active_expert_mask(log_g[:, None])[:, 0], expected)
+    log_g = th.log(th.tensor([[0.5], [0.25], [0.25]], dtype=dtype))
+    np.testing.assert_array_equal(plots.active_expert_mask(log_g, 0.5)[:, 0], [True, False, False])
+
+
+def test_active_experts_and_trajectory_means_use_one_over_2k(bandit_model, monkeypatch):
+    policy = bandit_model.policy
+    at, below = np.array([1 / 6, 1 / 6, 2 / 3]), np.array([1 / 6 * (1 - 1e-3), 1 / 6, 1 - 1 / 6 * (2 - 1e-3)])
+
+    def log_gating(contexts):  # x < 0: 3 experts active (two exactly at 1/6); x >= 0: 2 (expert 0 just below 1/6)
+        gating = np.where(contexts[:, :1].cpu().numpy() < 0, at, below).T  # (K, M)
+        return th.log(th.as_tensor(gating, dtype=th.float32))
+
+    monkeypatch.setattr(policy, "log_gating", log_gating)
+    fig = plots.plot_active_experts(policy, BANDIT, resolution=10)
+    counts = fig.axes[0].images[0].get_array().reshape(-1)
+    grid = plots.context_grid(BANDIT, resolution=10)
+    np.testing.assert_array_equal(counts, np.where(grid.contexts[:, 0] < 0, 3, 2))
+    assert fig.axes[1].get_ylabel() == "experts with pi(o|c) >= 1/(2K) = 0.167"
+    fig = plots.plot_active_experts(policy, BANDIT, threshold=0.5, resolution=10)  # only the 2/3 expert
+    np.testing.assert_array_equal(fig.axes[0].images[0].get_array().reshape(-1), 1)
+    assert fig.axes[1].get_ylabel() == "experts with pi(o|c) >= 0.5"
+    for context, n_means in (([-0.5, 0.0], 3), ([0.5, 0.0], 2)):  # one mean marker (size 40) per active expert
+        ax = plots.plot_trajectories(policy, BANDIT, np.array([context]), n_samples=0).axes[0]
+        assert sum(c.get_sizes()[0] == 40 for c in ax.collections) == n_means
+        assert ax.get_title().endswith("pi(o|c) >= 1/(2K) = 0.167")
+
+
+def _shown_bandit_contexts(ax) -> np.ndarray:
+    """The contexts a bandit trajectory panel shows, read back from its target stars: c = 2 (m_1 - (1.5, 0))."""
+    stars = np.concatenate([c.get_offsets() for c in ax.collections if c.get_sizes()[0] == 160])  # (2R, 2)
+    contexts = (stars[0::2] - MultimodalBanditEnv.MODE_OFFSETS[0]) / MultimodalBanditEnv.CONTEXT_GAIN  # (R, 2)
+    _, first = np.unique(contexts, axis=0, return_index=True)  # a star pair per drawn episode: once per context
+    return contexts[np.sort(first)]
+
+
+def _solved_by_an_active_mean(policy, env, contexts: np.ndarray) -> np.ndarray:
+    """(B,) whether the mean of an expert with gating >= 1/(2K) lands within the success radius of a mode."""
+    gating = policy.gating(contexts)  # (B, K)
+    num_experts = gating.shape[1]
+    solved = np.zeros(len(contexts), dtype=bool)
+    for o in range(num_experts):
+        means = policy.expert_params(policy._as_contexts(contexts), th.full((len(contexts),), o), sample=False)
+        dist = np.linalg.norm(means.detach().numpy()[:, None] - env.unwrapped.mode_centers(contexts), axis=-1)
+        solved |= (gating[:, o] >= 1 / (2 * num_experts)) & (dist.min(axis=1) <= env.unwrapped.success_radius)
+    return solved
+
+
+def test_solved_and_unsolved_trajectory_contexts(bandit_model):
+    policy, env = bandit_model.policy, gym.make(BANDIT, success_radius=1.2)
+    candidates = plots.classify_contexts(bandit_model, env, n_candidates=40, seed=3)
+    expected = _solved_by_an_active_mean(policy, env, candidates.contexts)
+    np.testing.assert_array_equal(candidates.solved, expected)
+    assert 0 < candidates.n_solved < 40  # both kinds exist: the check below is not vacuous
+    np.testing.assert_array_equal(candidates.contexts, env.unwrapped.sample_contexts(40, np.random.default_rng(3)))
+    for kind, solved in (("solved", True), ("unsolved", False)):
+        fig = plots.plot_trajectory_panels(policy, env, kind, n_contexts=3, n_samples=2, candidates=candidates, seed=3)
+        assert fig.get_suptitle().startswith(f"(c) {kind} contexts: {candidates.n_solved}/40 candidates solved")
+        shown = np.concatenate([_shown_bandit_contexts(ax) for ax in fig.axes])  # (3, 2)
+        np.testing.assert_allclose(shown, candidates.contexts[candidates.solved == solved][:3], atol=1e-12)
+        np.testing.assert_array_equal(_solved_by_an_active_mean(policy, env, shown), solved)
+        assert all(ax.get_title().startswith(f"{kind}: ") for ax in fig.axes)
+        ax = plots.plot_trajectories(policy, env, kind, n_contexts=2, candidates=candidates, seed=3).axes[0]
+        np.testing.assert_allclose(_shown_bandit_contexts(ax), shown[:2], atol=1e-12)  # one axes, the same two
+        assert ax.get_title().startswith(f"(c) {kind} contexts: {candidates.n_solved}/40 candidates solved")
+    with pytest.raises(ValueError, match="threshold"):  # candidates of another threshold
+        plots.plot_trajectories(policy, env, "solved", threshold=0.4, candidates=candidates)
+
+
+@pytest.mark.parametrize(("radius", "kind"), [(1e-9, "solved"), (10.0, "unsolved")])
+def test_a_trajectory_panel_without_its_kind_says_so(bandit_model, radius, kind):
+    env = gym.make(BANDIT, success_radius=radius)  # nothing / everything within reach of the means
+    fig = plots.plot_trajectory_panels(bandit_model, env, kind, n_candidates=16)
+    (ax,) = fig.axes
+    assert [t.get_text() for t in ax.texts] == [f"no {kind} context among\nthe 16 candidates"]
+    assert not ax.collections and not ax.lines  # no random contexts drawn instead
+    assert f"{16 if kind == 'unsolved' else 0}/16 candidates solved" in fig.get_suptitle()
+    ax = plots.plot_trajectories(bandit_model, env, kind, n_candidates=16).axes[0]
+    assert len(ax.texts) == 1 and not ax.collections
+
+
+def test_plots_leave_every_generator_untouched(bandit_model):
+    env = bandit_model.get_env().envs[0].unwrapped  # the training env itself
+    states = (th.get_rng_state(), np.random.get_state()[1].copy(), random.getstate(), env.np_random.bit_generator.state)
+    first = plots.classify_contexts(bandit_model, env, 16, seed=5)
+    plots.plot_analysis(bandit_model, env, resolution=10, n_samples=3, n_candidates=16, seed=5)
+    plots.plot_trajectory_panels(bandit_model, env, "random", n_samples=3, n_candidates=16, seed=5)
+    assert th.equal(th.get_rng_state(), states[0]) and np.array_equal(np.random.get_state()[1], states[1])
+    assert random.getstate() == states[2] and env.np_random.bit_generator.state == states[3]
+    second = plots.classify_contexts(bandit_model, env, 16, seed=5)  # seeded: the same candidates every time
+    np.testing.assert_array_equal(first.contexts, second.contexts)
+    np.testing.assert_array_equal(first.solved, second.solved)
 
 
 class _EnvWithoutPaths(MultimodalBanditEnv):
@@ -154,17 +280,22 @@ def test_learning_curves_plot(tmp_path):
         plots.plot_learning_curves({})
 
 
+TRAJECTORY_TAGS = ("eval/trajectories_solved", "eval/trajectories_unsolved")
+
+
 def test_tensorboard_callback_logs_images_and_hparams(tmp_path):
-    model = DiSkilL("MPPolicy", BANDIT, seed=0, **{**TINY, "context_batch_size": 64, "num_reference_contexts": 64})
+    kwargs = {**TINY, "context_batch_size": 64, "num_reference_contexts": 64}
+    model = DiSkilL("MPPolicy", BANDIT, seed=0, **kwargs)
     model.set_logger(configure(str(tmp_path), ["tensorboard"]))
     callback = TensorBoardAnalysisCallback(plot_freq=1, n_contexts=2, resolution=20, hparams={"note": "tiny"})
+    assert callback.plots == ("context_regions", "active_experts", "trajectories_solved", "trajectories_unsolved")
     model.learn(60, callback=callback)  # two iterations of 30 episodes
     assert callback.logged == [(30, name) for name in callback.plots] + [(60, name) for name in callback.plots]
     accumulator = EventAccumulator(str(tmp_path), size_guidance={"images": 0})
     accumulator.Reload()
-    tags = accumulator.Tags()
-    assert {"eval/context_regions", "eval/active_experts", "eval/trajectories"} <= set(tags["images"])
-    for tag in ("eval/context_regions", "eval/active_experts", "eval/trajectories"):
+    tags = ("eval/context_regions", "eval/active_experts", *TRAJECTORY_TAGS)
+    assert set(tags) <= set(accumulator.Tags()["images"])
+    for tag in tags:
         events = accumulator.Images(tag)
         assert [e.step for e in events] == [30, 60] and events[0].width > 100
     assert "_hparams_/experiment" in accumulator.PluginTagToContent("hparams")
@@ -172,14 +303,30 @@ def test_tensorboard_callback_logs_images_and_hparams(tmp_path):
     assert hparams["algo"] == "DiSkilL" and hparams["num_experts"] == 3 and hparams["env"] == BANDIT
     assert hparams["expert_hidden_sizes"] == "[16]"
     assert all(v is None or isinstance(v, (bool, int, float, str)) for v in hparams.values())
+    # the figures say their kind and the candidates' count: those of classify_contexts with the callback's seed
+    n_solved = plots.classify_contexts(model, BANDIT, n_candidates=64, seed=0).n_solved
+    figures = callback.make_figures()
+    for kind in ("solved", "unsolved"):
+        title = figures[f"trajectories_{kind}"].get_suptitle()
+        assert title.startswith(f"(c) {kind} contexts: {n_solved}/64 candidates solved")
+    # plotting during training leaves the run as it would be without: the same parameters after the same episodes
+    plain = DiSkilL("MPPolicy", BANDIT, seed=0, tensorboard_analysis_freq=0, **kwargs)
+    plain.learn(60)
+    for name, value in plain.policy.state_dict().items():
+        assert th.equal(value, model.policy.state_dict()[name]), name
 
 
-def test_tensorboard_callback_skips_moe_plots_for_bbrl(tmp_path):
+def test_tensorboard_callback_keeps_fixed_trajectory_contexts(tmp_path):
     model = BBRL("MPPolicy", BANDIT, seed=0, samples_per_iteration=10, expert_hidden_sizes=[8], expert_epochs=2)
     model.set_logger(configure(str(tmp_path / "tb"), ["tensorboard"]))
-    callback = TensorBoardAnalysisCallback(plot_freq=2, n_contexts=1, save_path=tmp_path / "png")
+    callback = TensorBoardAnalysisCallback(plot_freq=2, contexts=np.zeros((2, 2)), save_path=tmp_path / "png")
     model.learn(40, callback=callback)
-    assert callback.logged == [(20, "trajectories"), (40, "trajectories")]
-    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == ["trajectories_20.png", "trajectories_40.png"]
+    names = ("trajectories_solved", "trajectories_unsolved", "trajectories")  # no MoE plots for BBRL
+    assert callback.logged == [(20, name) for name in names] + [(40, name) for name in names]
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == sorted(
+        f"{name}_{step}.png" for name in names for step in (20, 40)
+    )
+    fixed = callback.make_figures()["trajectories"]
+    assert [ax.get_title().split("\n")[0] for ax in fixed.axes] == ["(c) diverse solutions: [0. 0.]"] * 2
     with pytest.raises(ValueError, match="subset"):
         TensorBoardAnalysisCallback(plots=("nope",))

@@ -19,11 +19,14 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_diskill.common.evaluation import black_box_env
 from sb3_diskill.common.safe_io import atomic_path
 
-__all__ = ["ANALYSIS_PLOTS", "TensorBoardAnalysisCallback", "model_hparams"]
+__all__ = ["ANALYSIS_PLOTS", "DEFAULT_PLOTS", "TensorBoardAnalysisCallback", "model_hparams"]
 
 #: The plots of :class:`TensorBoardAnalysisCallback`, logged as ``eval/<name>`` images.
-ANALYSIS_PLOTS = ("context_regions", "active_experts", "trajectories")
+ANALYSIS_PLOTS = ("context_regions", "active_experts", "trajectories_solved", "trajectories_unsolved", "trajectories")
+#: The plots made unless ``plots`` says otherwise (plus ``trajectories`` where fixed ``contexts`` are given).
+DEFAULT_PLOTS = ANALYSIS_PLOTS[:4]
 _MOE_PLOTS = ("context_regions", "active_experts")
+_KIND_PLOTS = {"trajectories_solved": "solved", "trajectories_unsolved": "unsolved"}
 _NOT_HPARAMS = {"self", "policy", "env", "tensorboard_log", "verbose", "device", "_init_setup_model", "policy_kwargs"}
 _EXCLUDE_TEXT = ("stdout", "log", "json", "csv")
 
@@ -65,38 +68,55 @@ class TensorBoardAnalysisCallback(BaseCallback):
     """Log the hyperparameters (SB3 ``HParam``) at the start and the analysis plots as TensorBoard images.
 
     Every ``plot_freq`` iterations (at the end of the iteration, after the update) the plots of
-    :mod:`sb3_diskill.plots` are logged with SB3's ``Figure`` type as ``eval/context_regions`` (Fig. 2a),
-    ``eval/active_experts`` (Fig. 2b) and ``eval/trajectories`` (Fig. 2c) at step ``num_timesteps``
-    (episodes). The first two need a Mixture-of-Experts policy with context distributions (DiSkilL); for
-    other policies (BBRL) they are skipped. Nothing is drawn when the model logs to no TensorBoard (and
-    no ``save_path`` is given); a plot that fails is skipped with a warning, training goes on. The
-    metrics of TensorBoard's HPARAMS tab: ``eval/mean_reward``, ``eval/success_rate``, ``rollout/ep_rew_mean``.
+    :mod:`sb3_diskill.plots` are logged with SB3's ``Figure`` type at step ``num_timesteps`` (episodes):
+
+    - ``eval/context_regions`` (Fig. 2a) and ``eval/active_experts`` (Fig. 2b: experts with gating
+      pi(o|c) >= ``threshold``, default 1/(2K), per context); they need a Mixture-of-Experts policy with
+      context distributions (DiSkilL) and are skipped for other policies (BBRL);
+    - ``eval/trajectories_solved`` and ``eval/trajectories_unsolved`` (Fig. 2c): the trajectories at up to
+      ``n_contexts`` contexts the model solves (the mean of an active expert succeeds) and at up to
+      ``n_contexts`` it does not, chosen among ``n_candidates`` contexts drawn with ``seed`` (the same
+      candidates every time; :func:`sb3_diskill.plots.classify_contexts`, one batched ``execute`` of the
+      active experts' means shared by both plots). The title says how many candidates were solved; a plot
+      with no context of its kind says so;
+    - ``eval/trajectories`` (Fig. 2c, the tag's meaning before the two above): the trajectories at fixed
+      contexts, solved or not, one panel each: ``contexts``, or ``n_contexts`` sampled once with ``seed``;
+      made where ``contexts`` are given or ``plots`` names it.
+
+    Nothing is drawn when the model logs to no TensorBoard (and no ``save_path`` is given); a plot that
+    fails is skipped with a warning, training goes on. The plots leave torch's global random state and the
+    envs' generators untouched. The metrics of TensorBoard's HPARAMS tab: ``eval/mean_reward``,
+    ``eval/success_rate``, ``rollout/ep_rew_mean``.
 
     :param plot_freq: plot every ``plot_freq`` iterations (<= 0: never)
-    :param plots: which plots, a subset of ``ANALYSIS_PLOTS``
-    :param env: black-box env for the contexts and paths (None: the model's training env)
-    :param contexts: (B, dc) fixed contexts of the trajectory plot (None: ``n_contexts`` sampled once)
-    :param n_contexts: number of sampled trajectory contexts
+    :param plots: which plots, a subset of ``ANALYSIS_PLOTS`` (None: ``DEFAULT_PLOTS``, plus ``trajectories``
+        where ``contexts`` are given)
+    :param env: black-box env for the contexts, the candidates' episodes and the paths (None: the model's
+        training env)
+    :param contexts: (B, dc) fixed contexts of ``eval/trajectories`` (None: ``n_contexts`` sampled once)
+    :param n_contexts: contexts per trajectory plot
+    :param n_candidates: candidate contexts of the solved / unsolved trajectory plots
     :param resolution: grid points per axis of the context plots
-    :param threshold: gating probability above which an expert is active
-    :param n_samples: sampled episodes per context in the trajectory plot
+    :param threshold: gating probability from which an expert is active (None: 1/(2K) for K experts)
+    :param n_samples: sampled episodes per context in the trajectory plots
     :param plot_at_start: also plot before the first iteration
     :param log_hparams: log the hyperparameters at the start of training
     :param hparams: extra hyperparameters (override those read from the model)
     :param save_path: also save every plot as ``<save_path>/<name>_<num_timesteps>.png``
-    :param seed: seed of the sampled contexts and episodes
+    :param seed: seed of the sampled contexts, candidates and episodes
     :param verbose: 1 prints what is skipped
     """
 
     def __init__(
         self,
         plot_freq: int = 100,
-        plots: Sequence[str] = ANALYSIS_PLOTS,
+        plots: Sequence[str] | None = None,
         env: gym.Env | VecEnv | str | None = None,
         contexts: np.ndarray | None = None,
         n_contexts: int = 3,
+        n_candidates: int = 64,
         resolution: int = 60,
-        threshold: float = 1e-2,
+        threshold: float | None = None,
         n_samples: int = 5,
         plot_at_start: bool = False,
         log_hparams: bool = True,
@@ -106,6 +126,8 @@ class TensorBoardAnalysisCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
+        if plots is None:
+            plots = DEFAULT_PLOTS + (("trajectories",) if contexts is not None else ())
         unknown = set(plots) - set(ANALYSIS_PLOTS)
         if unknown:
             raise ValueError(f"plots must be a subset of {ANALYSIS_PLOTS}, got unknown {sorted(unknown)}")
@@ -114,8 +136,9 @@ class TensorBoardAnalysisCallback(BaseCallback):
         self._env_arg = env
         self.contexts = None if contexts is None else np.atleast_2d(np.asarray(contexts, dtype=np.float64))
         self.n_contexts = int(n_contexts)
+        self.n_candidates = int(n_candidates)
         self.resolution = int(resolution)
-        self.threshold = float(threshold)
+        self.threshold = None if threshold is None else float(threshold)
         self.n_samples = int(n_samples)
         self.plot_at_start = plot_at_start
         self.log_hparams = log_hparams
@@ -127,7 +150,7 @@ class TensorBoardAnalysisCallback(BaseCallback):
 
     def _init_callback(self) -> None:
         self.env = black_box_env(self._env_arg if self._env_arg is not None else self.model.get_env())
-        if self.contexts is None:
+        if self.contexts is None and "trajectories" in self.plots:
             self.contexts = np.asarray(self.env.sample_contexts(self.n_contexts, np.random.default_rng(self.seed)))
         if self.save_path is not None:
             self.save_path.mkdir(parents=True, exist_ok=True)
@@ -158,6 +181,9 @@ class TensorBoardAnalysisCallback(BaseCallback):
 
         policy = self.model.policy
         figures = {}
+        candidates = None  # classified once, on the first solved / unsolved plot, for both
+        seed = self.seed
+        panel_kwargs = {"n_samples": self.n_samples, "threshold": self.threshold, "seed": seed}
         for name in self.plots:
             if name in _MOE_PLOTS and not plots._has_gating(policy):
                 if self.verbose >= 1:
@@ -170,24 +196,19 @@ class TensorBoardAnalysisCallback(BaseCallback):
                     figures[name] = plots.plot_active_experts(
                         policy, self.env, threshold=self.threshold, resolution=self.resolution
                     )
+                elif name in _KIND_PLOTS:
+                    if candidates is None:
+                        candidates = plots.classify_contexts(policy, self.env, self.n_candidates, self.threshold, seed)
+                    figures[name] = plots.plot_trajectory_panels(
+                        policy, self.env, _KIND_PLOTS[name], self.n_contexts, candidates=candidates, **panel_kwargs
+                    )
                 else:
-                    figures[name] = self._trajectory_figure(policy)
+                    figures[name] = plots.plot_trajectory_panels(policy, self.env, self.contexts, **panel_kwargs)
             except Exception as error:  # noqa: BLE001  (a plot must never end a training run)
                 warnings.warn(
                     f"TensorBoardAnalysisCallback: {name} failed: {type(error).__name__}: {error}", stacklevel=2
                 )
         return figures
-
-    def _trajectory_figure(self, policy: Any) -> Any:
-        from matplotlib.figure import Figure as MplFigure
-
-        from sb3_diskill import plots
-
-        n = self.contexts.shape[0]
-        fig = MplFigure(figsize=(4.3 * n, 4.0), layout="constrained")
-        for ax, context in zip(fig.subplots(1, n, squeeze=False)[0], self.contexts, strict=True):
-            plots.plot_trajectories(policy, self.env, context[None], ax, self.n_samples, self.threshold, seed=self.seed)
-        return fig
 
     def log_figures(self) -> None:
         """Make the plots now and log them (and save them where ``save_path`` is set)."""
