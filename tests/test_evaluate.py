@@ -238,3 +238,23 @@ def test_ray_backend(tmp_path):
     assert summary["status"] == "ok"
     np.testing.assert_array_equal(np.load(tmp_path / "run" / "evaluations.npz")["timesteps"], [0, 20, 40])
     assert json.loads((tmp_path / "run" / "config.json").read_text())["run_dir"] == str(tmp_path / "run")
+
+
+def test_ablation_algorithms_read_diskill_yaml_and_apply_the_ablation():
+    """diskill_v2/v3 (the paper's TT ablations): Di-SkilL's entry, the ablation's settings on top, same budget."""
+    from sb3_diskill.zoo import ABLATIONS
+
+    args = cli.parse_args(
+        ["--algos", "diskill", "diskill_v2", "diskill_v3", "--envs", "diskill/TableTennis-v0"]
+        + ["--seeds", "1", "--out", "/tmp/unused"]
+    )
+    specs = {spec.algo: spec for spec in cli.build_specs(args, lambda message: None)}
+    base = specs["diskill"].hyperparams
+    for algo in ("diskill_v2", "diskill_v3"):
+        spec = specs[algo]
+        assert spec.budget == specs["diskill"].budget and spec.policy == "MPPolicy"
+        assert {k: spec.hyperparams[k] for k in ABLATIONS[algo]} == ABLATIONS[algo]
+        assert {k: v for k, v in spec.hyperparams.items() if k not in ABLATIONS[algo]} == {
+            k: v for k, v in base.items() if k not in ABLATIONS[algo]
+        }
+    assert specs["diskill_v3"].hyperparams["samples_per_expert"] == 260 and base["samples_per_expert"] == 50

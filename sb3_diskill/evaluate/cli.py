@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 
 from sb3_diskill.evaluate.aggregate import aggregate
-from sb3_diskill.evaluate.runs import run_experiments
+from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
+from sb3_diskill.evaluate.runs import resume_mismatch, run_experiments
 from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, build_specs
 
 
@@ -41,6 +43,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--budget", type=int, help="episodes per run (default: the YAML's n_timesteps)")
     parser.add_argument("--eval-freq", type=int, help="evaluate every this many episodes (default: budget / 10)")
     parser.add_argument("--n-eval-contexts", type=int, default=500, help="contexts per evaluation")
+    parser.add_argument(
+        "--n-diversity-contexts", type=int, default=100, help="of those, measured for diversity (0: none)"
+    )
     parser.add_argument("--out", required=True, help="results folder")
     parser.add_argument("--workers", type=int, help="parallel processes (default: CPU cores; 0: in this process)")
     parser.add_argument("--threads", type=int, default=1, help="torch and simulation threads per run")
@@ -57,7 +62,22 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard events")
     parser.add_argument("--overwrite", action="store_true", help="rerun runs that have a summary.json")
+    parser.add_argument(
+        "--resume", action="store_true", help="continue unfinished runs from their checkpoint.zip (finished ones skip)"
+    )
+    parser.add_argument(
+        "--time-limit", type=float, help="seconds: then every run checkpoints at its iteration end and pauses"
+    )
+    parser.add_argument(
+        "--checkpoint-interval", type=float, default=600.0, help="at most this many seconds between two checkpoints"
+    )
     parser.add_argument("--aggregate-only", action="store_true", help="only aggregate the runs under --out")
+    parser.add_argument(
+        "--export-trained",
+        metavar="DIR",
+        help="copy each (algorithm, task)'s best finished seed to DIR, rl-zoo3 layout",
+    )
+    parser.add_argument("--no-gif", action="store_true", help="with --export-trained: no episode.gif")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
     parser.add_argument("--confidence", type=float, default=0.95, help="size of the confidence intervals")
     parser.add_argument(
@@ -67,11 +87,19 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not args.aggregate_only and (not args.algos or not args.envs):
         parser.error("--algos and --envs are required unless --aggregate-only")
+    if args.n_diversity_contexts < 0:
+        parser.error(f"--n-diversity-contexts must be >= 0, got {args.n_diversity_contexts}")
     for name in ("seeds", "threads", "n_eval_contexts", "reps", "runs_per_process"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.budget is not None and args.budget < 1:
         parser.error(f"--budget must be >= 1, got {args.budget}")
+    if args.resume and args.overwrite:
+        parser.error("--resume continues runs and --overwrite starts them anew: give one of them")
+    for name in ("time_limit", "checkpoint_interval"):
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            parser.error(f"--{name.replace('_', '-')} must be > 0 seconds, got {value}")
     if not 0 < args.confidence < 1:
         parser.error(f"--confidence must be in (0, 1), got {args.confidence}")
     return args
@@ -81,29 +109,59 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     out = Path(args.out)
     log = RunLog(out / "evaluate.log")
-    failed = 0
+    failed = paused = 0
     if not args.aggregate_only:
         try:
             specs = build_specs(args, log)
         except ValueError as error:
             log(f"error: {error}")
             return 2
-        todo = []
+        todo, unfinished = [], []
+        deadline = None if args.time_limit is None else time.time() + args.time_limit
         for spec in specs:
-            if not args.overwrite and (Path(spec.run_dir) / "summary.json").is_file():
-                log(f"{spec.algo} on {spec.env_id} seed {spec.seed}: done before (summary.json), skipped")
-            else:
-                todo.append(spec)
+            run_dir, name = Path(spec.run_dir), f"{spec.algo} on {spec.env_id} seed {spec.seed}"
+            if not args.overwrite and (run_dir / "summary.json").is_file():
+                log(f"{name}: done before (summary.json), skipped")
+                continue
+            if (run_dir / CHECKPOINT_NAME).is_file():
+                if not (args.resume or args.overwrite):
+                    unfinished.append(str(run_dir))
+                    continue
+                if args.resume:
+                    mismatch = resume_mismatch(asdict(spec), run_dir)
+                    if mismatch:
+                        log(f"error: {name}: cannot resume, made with other settings: {'; '.join(mismatch)}")
+                        return 2
+                    log(f"{name}: resuming from {run_dir / CHECKPOINT_NAME}")
+            spec.deadline = deadline
+            todo.append(spec)
+        if unfinished:
+            log(
+                f"error: {len(unfinished)} runs have a checkpoint of an unfinished attempt ({', '.join(unfinished)}): "
+                "continue them with --resume, or start them anew with --overwrite"
+            )
+            return 2
         start = time.perf_counter()
         summaries = run_experiments(todo, args.workers, args.ray_address, log, args.runs_per_process)
-        failed = sum(s.get("status") != "ok" for s in summaries)
-        log(f"{len(summaries) - failed} runs done, {failed} failed, in {time.perf_counter() - start:.1f} s")
+        failed = sum(s.get("status") not in ("ok", "paused") for s in summaries)
+        paused = sum(s.get("status") == "paused" for s in summaries)
+        log(
+            f"{len(summaries) - failed - paused} runs done, {paused} paused (continue with --resume), {failed} failed, "
+            f"in {time.perf_counter() - start:.1f} s"
+        )
     try:
         aggregate(out, args.reps, args.confidence, algos=args.algos, envs=args.envs, log=log, backend=args.bootstrap)
     except SystemExit as error:  # nothing to aggregate
+        if not failed and not args.aggregate_only and paused:
+            log("nothing to aggregate yet: the runs paused before their first evaluation")
+            return 0
         if failed:  # the runs' own errors (logged above) are the news, not the missing results
             log(f"nothing to aggregate: every run failed (their tracebacks: <run folder>/error.txt under {out})")
         else:
             log(f"error: {error}")
         return 1
+    if args.export_trained:
+        from sb3_diskill.evaluate.export import export_trained
+
+        export_trained(out, Path(args.export_trained), gif=not args.no_gif, log=log)
     return 1 if failed else 0

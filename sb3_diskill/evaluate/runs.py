@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import importlib
 import inspect
+import io
 import json
 import multiprocessing as mp
 import os
+import shutil
+import signal
 import sys
 import tempfile
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
@@ -21,6 +26,14 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_diskill.common.safe_io import atomic_write_bytes, atomic_write_text, resolve_inside
+from sb3_diskill.evaluate.checkpoints import (
+    CHECKPOINT_NAME,
+    RunCheckpoint,
+    RunPaused,
+    read_checkpoint,
+    restore_progress_csv,
+    trim_progress_csv,
+)
 from sb3_diskill.evaluate.specs import RunSpec, constructor_keys, load_algo_class
 
 
@@ -103,8 +116,101 @@ class RunProgress(BaseCallback):
         )
 
 
+#: the spec's entries a resumed run must share with its checkpoint's run (the others do not change the numbers)
+RESUME_KEYS = (
+    "algo",
+    "env_id",
+    "seed",
+    "budget",
+    "eval_freq",
+    "n_eval_contexts",
+    "policy",
+    "hyperparams",
+    "env_kwargs",
+)
+#: what a run writes into its folder (a fresh start removes them first, so no stale file survives)
+RUN_OUTPUTS = ("evaluations.npz", "model.zip", "summary.json", "error.txt", "attempts.jsonl", CHECKPOINT_NAME, "tb")
+
+
+def resume_mismatch(spec: dict[str, Any], run_dir: Path) -> list[str]:
+    """The :data:`RESUME_KEYS` in which ``spec`` differs from the run folder's ``config.json`` (none: resumable).
+
+    :param spec: the run to resume
+    :param run_dir: its folder
+    :return: "key: saved -> now" per difference; ``["config.json missing"]`` without one
+    """
+    config = run_dir / "config.json"
+    if not config.is_file():
+        return ["config.json missing"]
+    saved = json.loads(config.read_text())
+    now = json.loads(json.dumps(spec, default=str))  # as it would be saved
+    return [f"{key}: {saved.get(key)!r} -> {now.get(key)!r}" for key in RESUME_KEYS if saved.get(key) != now.get(key)]
+
+
+@functools.cache
+def code_version() -> str:
+    """The commit of the package's checkout (``+dirty`` with uncommitted changes to tracked files), else its version.
+
+    :return: e.g. ``"fc8d4a6...+dirty"`` or ``"sb3-diskill 0.2.0"`` (installed without git)
+    """
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=10
+        ).stdout.strip()
+        changes = subprocess.run(
+            [
+                "git",
+                "-C",
+                str(root),
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                "sb3_diskill",
+                "sb3_diskill_envs",
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+        return commit + ("+dirty" if changes else "")
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return f"sb3-diskill {version('sb3-diskill')}"
+        except PackageNotFoundError:
+            return "unknown"
+
+
+def _record_attempt(run_dir: Path, **entry: Any) -> None:
+    """Append one line to ``attempts.jsonl``: which code ran the run, from where to where (one per start and end)."""
+    entry = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "commit": code_version(), **entry}
+    with open(run_dir / "attempts.jsonl", "a") as f:
+        f.write(json.dumps(entry, default=str) + "\n")
+
+
+def _clear_outputs(run_dir: Path) -> None:
+    for name in RUN_OUTPUTS:
+        path = run_dir / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
-    """Train and evaluate one (algorithm, task, seed); returns the summary (also written to summary.json)."""
+    """Train and evaluate one (algorithm, task, seed); returns the summary (also written to summary.json).
+
+    With ``spec["resume"]`` and a ``checkpoint.zip`` in the run folder, the run continues from it (see
+    :mod:`sb3_diskill.evaluate.checkpoints`); otherwise it starts afresh (removing what an earlier attempt wrote).
+    A run that pauses (``deadline``, ``pause_at``, SIGTERM) returns ``status="paused"`` and keeps its checkpoint;
+    a finished one writes ``model.zip`` and ``summary.json`` and removes its checkpoint.
+    """
     _limit_threads(spec["threads"])
     import torch as th
 
@@ -116,58 +222,122 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback
 
     run_dir = Path(spec["run_dir"])
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / "config.json", json.dumps(spec, indent=2, default=str))
-    (run_dir / "error.txt").unlink(missing_ok=True)
     summary: dict[str, Any] = {k: spec[k] for k in ("algo", "env_id", "seed", "budget", "policy")}
+    deadline = spec.get("deadline")
+    if deadline is not None and time.time() >= deadline:  # queued past the time limit: leave it as it is
+        return {**summary, "status": "paused", "reason": "time limit before start", "wall_s": 0.0}
+    if _stopped():
+        return {**summary, "status": "paused", "reason": "SIGTERM before start", "wall_s": 0.0}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = run_dir / CHECKPOINT_NAME
+    resuming = bool(spec.get("resume")) and checkpoint_path.is_file()
     start = time.perf_counter()
+    checkpoint: RunCheckpoint | None = None
     try:
+        if resuming:
+            mismatch = resume_mismatch(spec, run_dir)
+            if mismatch:
+                raise ValueError(
+                    f"cannot resume {run_dir}: the run was made with other settings ({'; '.join(mismatch)})"
+                )
+            model_bytes, resume_state = read_checkpoint(checkpoint_path)
+            progress = trim_progress_csv(run_dir / "tb" / "progress.csv", resume_state["num_timesteps"])
+        else:
+            _clear_outputs(run_dir)
+            resume_state, progress = None, ""
+        atomic_write_text(run_dir / "config.json", json.dumps(spec, indent=2, default=str))
+        (run_dir / "error.txt").unlink(missing_ok=True)
         cls = load_algo_class(spec["algo"])
         env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
         eval_env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
-        kwargs = _materialize(spec["hyperparams"])
-        if "torch_threads" in constructor_keys(cls):
-            kwargs.setdefault("torch_threads", spec["threads"])  # --threads, unless the YAML or an override says
-        model = cls(spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **kwargs)
+        if resume_state is not None:
+            model = cls.load(io.BytesIO(model_bytes), env=env, verbose=spec["verbose"])
+        else:
+            kwargs = _materialize(spec["hyperparams"])
+            if "torch_threads" in constructor_keys(cls):
+                kwargs.setdefault("torch_threads", spec["threads"])  # --threads, unless the YAML or an override says
+            model = cls(spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **kwargs)
         formats = ["csv"] + (["tensorboard"] if spec["tensorboard"] else []) + (["stdout"] if spec["verbose"] else [])
-        model.set_logger(configure(str(run_dir / "tb"), formats))
+        logger = configure(str(run_dir / "tb"), formats)  # opens progress.csv anew: the kept rows go back in
+        restore_progress_csv(logger, progress)
+        model.set_logger(logger)
         eval_callback = BlackBoxEvalCallback(
             eval_env,
             n_eval_contexts=spec["n_eval_contexts"],
             eval_freq=spec["eval_freq"],
             log_path=run_dir,
             seed=spec["seed"] + 1_000_003,
+            eval_at_start=resume_state is None,  # a resumed run was evaluated where the first attempt was
+            n_diversity_contexts=spec.get("n_diversity_contexts", 100),
             verbose=spec["verbose"],
         )
+        if resume_state is not None:
+            eval_callback.load_state_dict(resume_state["eval_callback"])
+        checkpoint = RunCheckpoint(
+            checkpoint_path,
+            eval_callback,
+            {"env": env, "eval_env": eval_env},
+            interval_s=spec.get("checkpoint_interval", 600.0),
+            resume_state=resume_state,
+            deadline=deadline,
+            pause_at=spec.get("pause_at"),
+        )
         label = f"{spec['algo']} on {spec['env_id']} seed {spec['seed']}"
-        callbacks = [eval_callback, RunProgress(label, spec["budget"])]
+        callbacks = [eval_callback, checkpoint, RunProgress(label, spec["budget"])]
         if spec["tensorboard"]:
             hparams = {"seed": spec["seed"], "budget": spec["budget"], "hyperparams_source": spec["hyperparams_source"]}
             callbacks.append(
                 TensorBoardAnalysisCallback(plot_freq=spec["analysis_freq"], hparams=hparams, env=eval_env)
             )
-        model.learn(spec["budget"], callback=CallbackList(callbacks))
+        if resume_state is not None:
+            summary["resumed_at"] = int(model.num_timesteps)
+        _record_attempt(run_dir, event="start", num_timesteps=int(model.num_timesteps))
+        remaining = spec["budget"] - model.num_timesteps
+        model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=resume_state is None)
         model.save(run_dir / "model")
-        result = eval_callback.last_result
         summary.update(
             status="ok",
             num_timesteps=int(model.num_timesteps),
             checkpoints=len(eval_callback.evaluations_timesteps),
-            final_mean_reward=result.mean_reward if result else None,
-            final_success_rate=result.success_rate if result else None,
+            final_mean_reward=float(np.mean(eval_callback.evaluations_results[-1])),  # the last checkpoint's
+            final_success_rate=float(np.mean(eval_callback.evaluations_successes[-1])),
         )
+    except RunPaused as paused:
+        summary.update(status="paused", num_timesteps=paused.num_timesteps, reason=paused.reason)
     except Exception as error:  # noqa: BLE001  (one failed run must not take the others down)
         (run_dir / "error.txt").write_text(traceback.format_exc())
         summary.update(status="error", error=f"{type(error).__name__}: {error}")
+    finally:
+        if checkpoint is not None:
+            checkpoint.close()
     summary["wall_s"] = round(time.perf_counter() - start, 2)
+    if (run_dir / "attempts.jsonl").is_file():
+        _record_attempt(run_dir, event="end", **{k: summary.get(k) for k in ("status", "num_timesteps", "wall_s")})
     if summary["status"] == "ok":
+        summary["commits"] = list(
+            dict.fromkeys(
+                json.loads(line)["commit"] for line in (run_dir / "attempts.jsonl").read_text().splitlines() if line
+            )
+        )
         atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))  # the "done" mark: whole or none
+        checkpoint_path.unlink(missing_ok=True)  # finished: the final model and the evaluations are what stays
     return summary
 
 
 def run_one_collect(spec: dict[str, Any]) -> dict[str, Any]:
-    """:func:`run_one` in a temporary folder; the run folder's files come back in the result (for Ray)."""
+    """:func:`run_one` in a temporary folder; the run folder's files come back in the result (for Ray).
+
+    ``spec["files"]`` (relative name -> bytes), where given, is written into the folder first: a run to resume
+    takes its checkpoint, evaluations and logs along. (A worker's periodic checkpoints stay on its node until the
+    task ends, paused or finished: a killed Ray task resumes from the checkpoint this machine last received.)
+    """
+    spec = dict(spec)
+    files = spec.pop("files", None) or {}
     with tempfile.TemporaryDirectory(prefix="sb3_diskill_run_") as tmp:
+        for rel, content in files.items():
+            target = resolve_inside(Path(tmp), rel, "a file name sent to a worker")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(content)
         summary = run_one({**spec, "run_dir": tmp})
         summary["files"] = {
             str(path.relative_to(tmp)): path.read_bytes() for path in Path(tmp).rglob("*") if path.is_file()
@@ -192,7 +362,27 @@ def _write_files(run_dir: Path, files: dict[str, bytes]) -> None:
         atomic_write_text(config, json.dumps(data, indent=2, default=str))
 
 
-def _init_worker(threads: int) -> None:
+#: set by SIGTERM (:func:`_request_stop`): runs not started yet are left as they are
+_stop_requested = False
+#: a local-process campaign's stop flag, shared by its worker processes (each run may get a fresh one)
+_stop_event: Any = None
+
+
+def _request_stop() -> None:
+    global _stop_requested
+    _stop_requested = True
+    if _stop_event is not None:
+        _stop_event.set()
+
+
+def _stopped() -> bool:
+    return _stop_requested or (_stop_event is not None and _stop_event.is_set())
+
+
+def _init_worker(threads: int, stop_event: Any = None) -> None:
+    global _stop_event
+    _stop_event = stop_event
+    signal.signal(signal.SIGTERM, lambda signum, frame: _request_stop())  # a run's RunCheckpoint chains to it
     _limit_threads(threads)
     import torch as th
 
@@ -201,6 +391,10 @@ def _init_worker(threads: int) -> None:
 
 def _describe(summary: dict[str, Any]) -> str:
     head = f"{summary['algo']} on {summary['env_id']} seed {summary['seed']}"
+    if summary.get("status") == "paused":
+        done = summary.get("num_timesteps")
+        where = f"at {done} of {summary['budget']} episodes" if done is not None else "before it started"
+        return f"{head}: paused {where} ({summary.get('reason')}); continue it with --resume"
     if summary.get("status") != "ok":
         return f"{head}: FAILED after {summary.get('wall_s', 0):.1f} s: {summary.get('error')}"
     return (
@@ -236,29 +430,65 @@ def run_experiments(
     if ray_address is not None:
         return _run_ray(specs, workers, ray_address, log)
     if workers == 0:
-        for spec in specs:
-            summaries.append(run_one(spec))
-            log(_describe(summaries[-1]))
+        with _on_sigterm(_request_stop):  # the running run pauses itself (RunCheckpoint chains to this)
+            for spec in specs:
+                summaries.append(run_one(spec))
+                log(_describe(summaries[-1]))
         return summaries
     workers = min(len(specs), workers or os.cpu_count() or 1)
     threads = max(spec["threads"] for spec in specs)
-    kwargs: dict[str, Any] = dict(max_workers=workers, mp_context=mp.get_context("spawn"))
+    context = mp.get_context("spawn")
+    stop_event = context.Event()
+    kwargs: dict[str, Any] = dict(max_workers=workers, mp_context=context)
     if sys.version_info >= (3, 11):
         kwargs["max_tasks_per_child"] = int(runs_per_process)
     log(f"running {len(specs)} runs in {workers} local processes")
     # By module path, not through __main__ (``python -m sb3_diskill.evaluate``), for the spawned workers.
     worker = importlib.import_module("sb3_diskill.evaluate.runs").run_one
-    with ProcessPoolExecutor(initializer=_init_worker, initargs=(threads,), **kwargs) as pool:
+    with ProcessPoolExecutor(initializer=_init_worker, initargs=(threads, stop_event), **kwargs) as pool:
         futures = {pool.submit(worker, spec): spec for spec in specs}
-        for future in as_completed(futures):
-            spec = futures[future]
-            try:
-                summary = future.result()
-            except Exception as error:  # noqa: BLE001  (the worker process itself died)
-                summary = {**{k: spec[k] for k in ("algo", "env_id", "seed")}, "status": "error", "error": repr(error)}
-            summaries.append(summary)
-            log(_describe(summary))
+
+        def stop() -> None:  # SIGTERM here: queued runs stay as they are, running ones checkpoint and pause
+            log("SIGTERM: the running runs checkpoint at their iteration end and pause; queued runs are not started")
+            stop_event.set()
+            for future in futures:
+                future.cancel()
+            for process in list(getattr(pool, "_processes", {}).values()):  # CPython's pool: forward the signal
+                process.terminate()
+
+        with _on_sigterm(stop):
+            for future in as_completed(futures):
+                spec = futures[future]
+                if future.cancelled():
+                    summary = {**{k: spec[k] for k in ("algo", "env_id", "seed", "budget")}, "status": "paused"}
+                    summary["reason"] = "SIGTERM before start"
+                else:
+                    try:
+                        summary = future.result()
+                    except Exception as error:  # noqa: BLE001  (the worker process itself died)
+                        summary = {**{k: spec[k] for k in ("algo", "env_id", "seed")}, "status": "error"}
+                        summary["error"] = repr(error)
+                summaries.append(summary)
+                log(_describe(summary))
     return summaries
+
+
+@contextlib.contextmanager
+def _on_sigterm(handler: Callable[[], None]) -> Iterator[None]:
+    """Call ``handler`` on SIGTERM while inside (main thread only; elsewhere nothing changes).
+
+    :param handler: what to do
+    """
+    try:
+        previous = signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGTERM, lambda signum, frame: handler())
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log: Callable[[str], None]) -> list:
@@ -281,7 +511,15 @@ def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log
                 ) from error
     log(f"running {len(specs)} runs on Ray ({ray.cluster_resources().get('CPU', 0):g} CPUs)")
     task = ray.remote(num_cpus=1)(importlib.import_module("sb3_diskill.evaluate.runs").run_one_collect)
-    pending = {task.remote(spec): spec for spec in specs}
+    pending = {}
+    for spec in specs:
+        run_dir = Path(spec["run_dir"])
+        if spec.get("resume") and (run_dir / CHECKPOINT_NAME).is_file():  # the worker starts from this folder
+            files = {str(p.relative_to(run_dir)): p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+            pending[task.remote({**spec, "files": files})] = spec
+        else:
+            _clear_outputs(run_dir)  # the worker starts afresh: nothing of an earlier attempt may stay here
+            pending[task.remote(spec)] = spec
     summaries = []
     while pending:
         done, _ = ray.wait(list(pending), num_returns=1)
@@ -291,6 +529,8 @@ def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log
         except Exception as error:  # noqa: BLE001  (a task or its node died)
             summary = {**{k: spec[k] for k in ("algo", "env_id", "seed")}, "status": "error", "error": repr(error)}
         _write_files(Path(spec["run_dir"]), summary.pop("files", {}))
+        if summary.get("status") == "ok":
+            (Path(spec["run_dir"]) / CHECKPOINT_NAME).unlink(missing_ok=True)
         summaries.append(summary)
         log(_describe(summary))
     return summaries

@@ -14,6 +14,7 @@ from typing import Any
 import yaml
 
 from sb3_diskill.common.safe_io import resolve_inside
+from sb3_diskill.zoo import ABLATIONS
 
 #: algorithm name -> (class "module:Name", policy; None: the YAML's or the class's first alias)
 ALGOS: dict[str, tuple[str, str | None]] = {
@@ -21,9 +22,16 @@ ALGOS: dict[str, tuple[str, str | None]] = {
     "lindiskill": ("sb3_diskill.diskill.diskill:DiSkilL", "LinearMPPolicy"),
     "bbrl": ("sb3_diskill.bbrl.bbrl:BBRL", "MPPolicy"),
     "svsl": ("sb3_diskill.svsl:SVSL", None),
+    # the TT ablations of the paper's "ACL Benefits" (sb3_diskill.zoo.ABLATIONS): Di-SkilL's YAML entry, then these
+    "diskill_v2": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
+    "diskill_v3": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
 }
 #: YAML files tried per algorithm, in order (hyperparams/<name>.yml)
-HYPERPARAM_FILES: dict[str, tuple[str, ...]] = {"lindiskill": ("lindiskill", "diskill")}
+HYPERPARAM_FILES: dict[str, tuple[str, ...]] = {
+    "lindiskill": ("lindiskill", "diskill"),
+    "diskill_v2": ("diskill",),
+    "diskill_v3": ("diskill",),
+}
 #: rl-zoo3 keys that are not constructor arguments (a black-box algorithm runs on one env, unwrapped)
 ZOO_ONLY_KEYS = frozenset(
     ("n_envs", "normalize", "normalize_kwargs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback")
@@ -119,6 +127,16 @@ class RunSpec:
     analysis_freq: int = 100
     threads: int = 1
     verbose: int = 0
+    #: contexts of each evaluation whose diversity is measured (0: none; BlackBoxEvalCallback)
+    n_diversity_contexts: int = 100
+    #: continue from the run folder's checkpoint.zip where there is one
+    resume: bool = False
+    #: at most this many seconds of wall time between two checkpoints
+    checkpoint_interval: float = 600.0
+    #: ``time.time()`` at which the run checkpoints and pauses (None: no limit)
+    deadline: float | None = None
+    #: pause once this many episodes are done (None: never)
+    pause_at: int | None = None
 
 
 def run_dir_of(out: Path, algo: str, env_id: str, seed: int) -> Path:
@@ -194,6 +212,9 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                 log(f"{algo} on {env_id}: ignoring rl-zoo3-only keys {dropped}")
             for key in dropped:
                 hyperparams.pop(key)
+            if algo in ABLATIONS:
+                log(f"{algo} on {env_id}: the ablation's settings {ABLATIONS[algo]} (same episode budget)")
+                hyperparams.update(ABLATIONS[algo])
             hyperparams.update({k: v for k, v in unscoped.items() if k in valid or k in SPECIAL_KEYS})
             hyperparams.update(overrides.get(algo, {}))
             n_timesteps = hyperparams.pop("n_timesteps", None)
@@ -238,6 +259,9 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                         analysis_freq=args.analysis_freq,
                         threads=args.threads,
                         verbose=args.verbose,
+                        n_diversity_contexts=int(getattr(args, "n_diversity_contexts", 100)),
+                        resume=bool(getattr(args, "resume", False)),
+                        checkpoint_interval=float(getattr(args, "checkpoint_interval", 600.0)),
                     )
                 )
     if unused:

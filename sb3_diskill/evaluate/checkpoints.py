@@ -1,0 +1,314 @@
+"""Resumable runs: one checkpoint file per run, written atomically, from which a stopped run continues exactly.
+
+A checkpoint (``<run folder>/checkpoint.zip``) holds everything the rest of the run depends on:
+
+- ``model.zip``: the model as :meth:`~sb3_diskill.common.black_box_algorithm.BlackBoxAlgorithm.save` writes it
+  (networks, optimiser states, the algorithm's torch variables such as ``return_history``, its generator and
+  counters);
+- ``state.json``: the random states that live outside the model (torch's and numpy's global generators, Python's
+  ``random``, both envs' ``np_random``, the model's own generator, to be sure), the evaluation callback's history
+  and generator (:meth:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback.state_dict`) and the episode count.
+
+Resuming loads the model, puts every random state back once ``learn`` has set itself up (SB3's ``_setup_learn``
+resets the env, which draws from its generator), rewrites ``evaluations.npz`` and ``progress.csv`` as they were at
+the checkpoint (an evaluation or a log row made after it is made again) and trains the remaining episodes. The
+evaluations are then the same as those of a run that was never stopped (tested on the bandit and on 5LR).
+
+Checkpoints are written at iteration ends: after every evaluation, at least every ``interval_s`` seconds of wall
+time, and when the run is paused (a deadline, an episode count, or SIGTERM: the run saves at the end of the
+iteration it is in and stops). The file is replaced atomically, so a run killed at any moment keeps the previous
+one. Loading a checkpoint unpickles the model's data (SB3's format): it is the run's own file, not one to accept
+from others (use ``load(safe=True)`` on a ``model.zip`` for those).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import random
+import signal
+import time
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_diskill.common.evaluation import BlackBoxEvalCallback
+from sb3_diskill.common.safe_io import atomic_write_bytes
+
+#: name of the checkpoint in a run folder
+CHECKPOINT_NAME = "checkpoint.zip"
+#: the wall clock of the checkpoint interval (a name of its own, so tests can drive it)
+_clock = time.monotonic
+#: bump when the layout changes; older checkpoints are refused with a clear error
+CHECKPOINT_VERSION = 1
+
+
+class RunPaused(Exception):
+    """Raised out of ``learn`` when a paused run would start its next iteration (a deadline, an episode count,
+    SIGTERM): its checkpoint and the log row of its last iteration are written.
+
+    :param num_timesteps: episodes done when it paused
+    :param reason: why it paused
+    """
+
+    def __init__(self, num_timesteps: int, reason: str) -> None:
+        super().__init__(f"paused at {num_timesteps} episodes ({reason})")
+        self.num_timesteps = int(num_timesteps)
+        self.reason = reason
+
+
+# ----------------------------------------------------------------------------------- random states
+def _np_generator_of(env: Any) -> np.random.Generator | None:
+    unwrapped = getattr(env, "unwrapped", env)
+    return getattr(unwrapped, "_np_random", None)
+
+
+def capture_random_state(model: Any, envs: dict[str, Any]) -> dict[str, Any]:
+    """Every random state a run draws from, as plain data (JSON).
+
+    :param model: the algorithm (its ``_rng``, a numpy generator, where it has one)
+    :param envs: name -> env whose ``np_random`` to keep (None where it has not been seeded yet)
+    :return: the states
+    """
+    mt_name, keys, pos, has_gauss, cached = np.random.get_state()
+    state: dict[str, Any] = {
+        "torch": base64.b64encode(th.get_rng_state().numpy().tobytes()).decode("ascii"),
+        "numpy": [mt_name, np.asarray(keys).tolist(), int(pos), int(has_gauss), float(cached)],
+        "python": _to_lists(random.getstate()),
+        "envs": {},
+    }
+    if isinstance(getattr(model, "_rng", None), np.random.Generator):
+        state["model_rng"] = model._rng.bit_generator.state
+    for name, env in envs.items():
+        generator = _np_generator_of(env)
+        state["envs"][name] = None if generator is None else generator.bit_generator.state
+    return state
+
+
+def restore_random_state(state: dict[str, Any], model: Any, envs: dict[str, Any]) -> None:
+    """Put back what :func:`capture_random_state` captured.
+
+    :param state: its result
+    :param model: the algorithm
+    :param envs: the same names as when it was captured
+    """
+    torch_state = np.frombuffer(base64.b64decode(state["torch"]), dtype=np.uint8).copy()
+    th.set_rng_state(th.from_numpy(torch_state))
+    mt_name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((mt_name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+    random.setstate(_to_tuples(state["python"]))
+    if "model_rng" in state:
+        model._rng.bit_generator.state = state["model_rng"]
+    for name, env_state in state["envs"].items():
+        if env_state is None:
+            continue
+        if name not in envs:
+            raise KeyError(f"the checkpoint holds the random state of env {name!r}; given: {sorted(envs)}")
+        unwrapped = getattr(envs[name], "unwrapped", envs[name])
+        generator = np.random.Generator(getattr(np.random, env_state["bit_generator"])())
+        generator.bit_generator.state = env_state
+        unwrapped.np_random = generator
+
+
+def _to_lists(value: Any) -> Any:
+    return [_to_lists(item) for item in value] if isinstance(value, (tuple, list)) else value
+
+
+def _to_tuples(value: Any) -> Any:
+    return tuple(_to_tuples(item) for item in value) if isinstance(value, list) else value
+
+
+# ---------------------------------------------------------------------------------------- the file
+def write_checkpoint(path: Path, model: Any, state: dict[str, Any]) -> None:
+    """Write ``model`` and ``state`` into one zip, atomically (the previous checkpoint survives a kill).
+
+    :param path: the checkpoint file
+    :param model: the algorithm
+    :param state: plain data (JSON)
+    """
+    model_bytes = io.BytesIO()
+    model.save(model_bytes)
+    archive = io.BytesIO()
+    with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("model.zip", model_bytes.getvalue())
+        zf.writestr("state.json", json.dumps({"version": CHECKPOINT_VERSION, **state}))
+    atomic_write_bytes(path, archive.getvalue())
+
+
+def read_checkpoint(path: Path) -> tuple[bytes, dict[str, Any]]:
+    """The model's bytes and the state of a checkpoint written by :func:`write_checkpoint`.
+
+    :param path: the checkpoint file
+    :return: (``model.zip``'s bytes, the state)
+    :raises ValueError: a file that is not such a checkpoint, or one of another layout version
+    """
+    try:
+        with zipfile.ZipFile(path) as zf:
+            model_bytes = zf.read("model.zip")
+            state = json.loads(zf.read("state.json"))
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path} is not a run checkpoint (model.zip + state.json): {error}") from error
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(
+            f"{path}: checkpoint layout version {state.get('version')!r}, this code reads {CHECKPOINT_VERSION}; "
+            "rerun the run without --resume (or with --overwrite)"
+        )
+    return model_bytes, state
+
+
+def trim_progress_csv(path: Path, num_timesteps: int) -> str:
+    """The content of SB3's ``progress.csv`` up to ``num_timesteps`` episodes (rows logged later are dropped).
+
+    :param path: the CSV (missing: empty)
+    :param num_timesteps: the checkpoint's episodes
+    :return: the header and the kept rows
+    """
+    if not path.is_file():
+        return ""
+    lines = path.read_text().splitlines(keepends=True)
+    if not lines:
+        return ""
+    header = lines[0].rstrip("\n").split(",")
+    if "time/total_timesteps" not in header:
+        return "".join(lines)
+    column = header.index("time/total_timesteps")
+    kept = [lines[0]]
+    for line in lines[1:]:
+        cells = line.rstrip("\n").split(",")
+        try:
+            if int(float(cells[column])) > num_timesteps:
+                break
+        except (IndexError, ValueError):
+            pass  # a row without the count: keep it with its neighbours
+        kept.append(line)
+    return "".join(kept)
+
+
+def restore_progress_csv(logger: Any, content: str) -> None:
+    """Write the kept ``progress.csv`` rows into the logger's fresh CSV output (SB3 opens it with ``w+``).
+
+    :param logger: the run's SB3 logger
+    :param content: from :func:`trim_progress_csv`
+    """
+    from stable_baselines3.common.logger import CSVOutputFormat
+
+    if not content:
+        return
+    for output in logger.output_formats:
+        if isinstance(output, CSVOutputFormat):
+            output.file.write(content)
+            output.file.flush()
+            output.keys = content.splitlines()[0].split(",")
+
+
+# -------------------------------------------------------------------------------------- the callback
+class RunCheckpoint(BaseCallback):
+    """Write the run's checkpoint at iteration ends; on resume, put the random states back before training.
+
+    Put it after the :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback` in the callback list, so that a
+    checkpoint includes the evaluation of its iteration.
+
+    :param path: the checkpoint file
+    :param eval_callback: the run's evaluation callback (its history goes into the checkpoint)
+    :param envs: name -> env whose random state to keep (the training env and the evaluation env)
+    :param interval_s: at most this many seconds of wall time between two checkpoints (also one after every
+        evaluation)
+    :param resume_state: the state of the checkpoint this run resumes from (None: a fresh run)
+    :param deadline: a ``time.time()`` after which the run saves and pauses at the next iteration end (None: none)
+    :param pause_at: pause once this many episodes are done (None: never; for tests and time-boxed sittings)
+    :param handle_sigterm: pause at the next iteration end on SIGTERM (main thread only)
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        eval_callback: BlackBoxEvalCallback,
+        envs: dict[str, Any],
+        interval_s: float = 600.0,
+        resume_state: dict[str, Any] | None = None,
+        deadline: float | None = None,
+        pause_at: int | None = None,
+        handle_sigterm: bool = True,
+    ) -> None:
+        super().__init__()
+        if not interval_s > 0:
+            raise ValueError(f"interval_s must be > 0 seconds, got {interval_s}")
+        self.path = Path(path)
+        self.eval_callback = eval_callback
+        self.envs = envs
+        self.interval_s = float(interval_s)
+        self.resume_state = resume_state
+        self.deadline = deadline
+        self.pause_at = pause_at
+        self.handle_sigterm = handle_sigterm
+        self.saves = 0
+        self._last_save = _clock()
+        self._sigterm = False
+        self._paused: str | None = None
+        self._previous_handler: Any = None
+
+    def _init_callback(self) -> None:
+        # Called at the end of SB3's _setup_learn, after its env.reset(): the last word on the random states.
+        if self.resume_state is not None:
+            restore_random_state(self.resume_state["random"], self.model, self.envs)
+        self._last_save = _clock()
+        if self.handle_sigterm:
+            try:
+                self._previous_handler = signal.signal(signal.SIGTERM, self._on_sigterm)
+            except ValueError:  # not the main thread: no handler, the run is still checkpointed periodically
+                self._previous_handler = None
+
+    def _on_sigterm(self, signum: int, frame: Any) -> None:
+        self._sigterm = True
+        if callable(self._previous_handler):  # e.g. evaluate's own, which then starts no further run
+            self._previous_handler(signum, frame)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _pause_reason(self) -> str | None:
+        if self._sigterm:
+            return "SIGTERM"
+        if self.deadline is not None and time.time() >= self.deadline:
+            return "time limit"
+        if self.pause_at is not None and self.model.num_timesteps >= self.pause_at:
+            return f"pause_at={self.pause_at}"
+        return None
+
+    def _on_rollout_end(self) -> None:
+        history = self.eval_callback.evaluations_timesteps
+        evaluated = bool(history) and history[-1] == self.model.num_timesteps
+        reason = self._pause_reason()
+        if evaluated or reason is not None or _clock() - self._last_save >= self.interval_s:
+            self.save()
+        self._paused = reason  # raised when the next iteration starts: this one's log row is written first
+
+    def _on_rollout_start(self) -> None:
+        if self._paused is not None:
+            raise RunPaused(self.model.num_timesteps, self._paused)
+
+    def _on_training_end(self) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Give SIGTERM back to its previous handler (also when ``learn`` ended with :class:`RunPaused`)."""
+        if self._previous_handler is not None:
+            signal.signal(signal.SIGTERM, self._previous_handler)
+            self._previous_handler = None
+
+    def save(self) -> None:
+        """Write the checkpoint now (at an iteration end)."""
+        state = {
+            "num_timesteps": int(self.model.num_timesteps),
+            "random": capture_random_state(self.model, self.envs),
+            "eval_callback": self.eval_callback.state_dict(),
+            "wall_time": time.time(),
+        }
+        write_checkpoint(self.path, self.model, state)
+        self.saves += 1
+        self._last_save = _clock()

@@ -1,0 +1,141 @@
+"""Trained models: the best seed of each (algorithm, task) of a results folder, in rl-zoo3's layout, with a GIF.
+
+``export_trained(out, trained)`` writes, per (algorithm, task) with finished runs,
+``<trained>/<algo>/<env name>_1/<env name>.zip`` (the env name is rl-zoo3's: ``/`` becomes ``-``), so that::
+
+    python -m sb3_diskill.enjoy --algo diskill --env diskill/Reacher5L-v0 -f trained --exp-id 1 --no-render
+
+runs it, ``DiSkilL.load(path)`` (or ``load(path, safe=True)``) loads it, and beside it ``card.json`` (which run it
+is: seed, budget, episodes, final return and success, the commits it ran on, the results folder) and
+``episode.gif``: one evaluation episode by the paper's protocol (expert sampled from the gating, its mean
+executed) in a context the model solves, the first of 64 seeded candidates (if it solves none, the candidate with
+the highest return, and the card says so). Rendering needs an offscreen OpenGL (``MUJOCO_GL=egl`` where there is no
+display).
+
+"Best" is the seed with the highest mean return at the final checkpoint; only runs with a ``summary.json`` count.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_diskill.common.safe_io import atomic_write_text
+from sb3_diskill.evaluate.specs import load_algo_class
+
+
+def env_name(env_id: str) -> str:
+    """rl-zoo3's folder name of an env id (``diskill/Reacher5L-v0`` -> ``diskill-Reacher5L-v0``)."""
+    from rl_zoo3.utils import EnvironmentName
+
+    return str(EnvironmentName(env_id))
+
+
+def finished_runs(out: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """(algo, env id) -> the finished runs under ``out``: their folder, seed and final mean return / success."""
+    runs: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for summary_path in sorted(out.rglob("summary.json")):
+        run_dir = summary_path.parent
+        summary = json.loads(summary_path.read_text())
+        if summary.get("status") != "ok" or not (run_dir / "model.zip").is_file():
+            continue
+        with np.load(run_dir / "evaluations.npz") as data:
+            final_return = float(data["results"][-1].mean())
+            final_success = float(data["successes"][-1].mean()) if "successes" in data.files else float("nan")
+        entry = {"run_dir": run_dir, "summary": summary, "final_return": final_return, "final_success": final_success}
+        runs.setdefault((summary["algo"], summary["env_id"]), []).append(entry)
+    return runs
+
+
+def solved_episode(model: Any, env: Any, n_candidates: int = 64, seed: int = 0) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A context the model solves and the parameters it executes there (the paper's evaluation protocol).
+
+    :param model: the algorithm
+    :param env: its black-box env
+    :param n_candidates: contexts tried (one batched ``execute``)
+    :param seed: seed of the contexts and the expert choice
+    :return: context (dc,), parameters (P,), whether it is solved (else the highest-return candidate)
+    """
+    from sb3_diskill.common.evaluation import evaluate_black_box, expert_params
+
+    result = evaluate_black_box(model, env, n_candidates, np.random.default_rng(seed))
+    solved = np.flatnonzero(result.successes)
+    index = int(solved[0]) if len(solved) else int(np.argmax(result.returns))
+    policy = model.policy
+    import torch as th
+
+    with th.no_grad():
+        contexts = policy._as_contexts(result.contexts[index : index + 1])  # (1, dc)
+        experts = th.as_tensor(result.experts[index : index + 1])  # (1,) the expert the protocol chose
+        params = expert_params(policy, contexts, experts, sample=False)  # (1, P)
+    return result.contexts[index], params.cpu().numpy()[0], bool(len(solved))
+
+
+def export_trained(
+    out: Path, trained: Path, gif: bool = True, log: Callable[[str], None] = print
+) -> list[dict[str, Any]]:
+    """Copy the best seed's model of every (algorithm, task) under ``out`` into ``trained`` (see the module).
+
+    :param out: a results folder of ``python -m sb3_diskill.evaluate``
+    :param trained: where the models go
+    :param gif: also render ``episode.gif`` (needs an offscreen OpenGL without a display)
+    :param log: where messages go
+    :return: the cards written
+    """
+    import gymnasium as gym
+
+    import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
+    from sb3_diskill_envs.rendering import save_episode
+
+    cards = []
+    for (algo, env_id), runs in sorted(finished_runs(out).items()):
+        best = max(runs, key=lambda run: run["final_return"])
+        name = env_name(env_id)
+        folder = trained / algo / f"{name}_1"
+        folder.mkdir(parents=True, exist_ok=True)
+        target = folder / f"{name}.zip"
+        shutil.copyfile(best["run_dir"] / "model.zip", target)
+        config = json.loads((best["run_dir"] / "config.json").read_text())
+        card: dict[str, Any] = {
+            "algo": algo,
+            "env_id": env_id,
+            "seed": best["summary"]["seed"],
+            "budget": best["summary"]["budget"],
+            "episodes": best["summary"]["num_timesteps"],
+            "final_mean_return": best["final_return"],
+            "final_success_rate": best["final_success"],
+            "seeds_compared": sorted(run["summary"]["seed"] for run in runs),
+            "commits": _commits(best["run_dir"]),
+            "results_folder": str(out),
+            "hyperparams": config.get("hyperparams"),
+            "env_kwargs": config.get("env_kwargs"),
+        }
+        if gif:
+            model = load_algo_class(algo).load(target, safe=True)
+            env = gym.make(env_id, render_mode="rgb_array", **config.get("env_kwargs", {}))
+            context, params, solved = solved_episode(model, env)
+            frames = save_episode(folder / "episode.gif", env, context, params)
+            card["gif"] = {"context": context.tolist(), "solved": solved, "frames": frames}
+            env.close()
+        atomic_write_text(folder / "card.json", json.dumps(card, indent=2, default=str))
+        log(
+            f"{algo} on {env_id}: seed {card['seed']} of {card['seeds_compared']} (final return "
+            f"{card['final_mean_return']:.4g}, success {card['final_success_rate']:.2f}) -> {target}"
+        )
+        cards.append(card)
+    if not cards:
+        log(f"no finished run (summary.json and model.zip) under {out}: nothing exported")
+    return cards
+
+
+def _commits(run_dir: Path) -> list[str]:
+    path = run_dir / "attempts.jsonl"
+    if not path.is_file():
+        return []
+    commits = [json.loads(line).get("commit") for line in path.read_text().splitlines() if line.strip()]
+    return list(dict.fromkeys(c for c in commits if c))

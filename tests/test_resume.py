@@ -1,0 +1,250 @@
+"""Resumable runs (``evaluate --resume``): a paused and resumed run gives the evaluations of an uninterrupted one."""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+import zipfile
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_diskill import evaluate as cli
+from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME, read_checkpoint, trim_progress_csv
+from sb3_diskill.evaluate.runs import run_one
+from tests.sizes import TINY
+
+BANDIT = "diskill/MultimodalBandit-v0"
+REACHER = "diskill/Reacher5L-v0"
+TINY_BBRL = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
+
+
+def _spec(run_dir: Path, algo: str, env_id: str, budget: int, eval_freq: int, hyperparams: dict, **extra) -> dict:
+    policy = {"diskill": "MPPolicy", "bbrl": "MPPolicy", "lindiskill": "LinearMPPolicy", "svsl": "MlpPolicy"}[algo]
+    spec = cli.RunSpec(algo, env_id, 3, budget, eval_freq, 16, str(run_dir), policy, dict(hyperparams), **extra)
+    spec.analysis_freq = 0
+    return asdict(spec)
+
+
+def _evaluations(run_dir: Path) -> dict[str, np.ndarray]:
+    with np.load(run_dir / "evaluations.npz") as data:
+        return {key: data[key] for key in data.files}
+
+
+def _progress_steps(run_dir: Path) -> list[int]:
+    with open(run_dir / "tb" / "progress.csv") as f:
+        # rows without a count (the HPARAMS record at each start) are left out
+        return [int(float(row["time/total_timesteps"])) for row in csv.DictReader(f) if row["time/total_timesteps"]]
+
+
+def _paused_then_resumed(tmp_path: Path, algo: str, env_id: str, budget: int, freq: int, hp: dict, pause_at: int):
+    straight = run_one(_spec(tmp_path / "straight", algo, env_id, budget, freq, hp))
+    assert straight["status"] == "ok", straight
+    paused_dir = tmp_path / "paused"
+    first = run_one(_spec(paused_dir, algo, env_id, budget, freq, hp, pause_at=pause_at))
+    assert first["status"] == "paused" and first["num_timesteps"] >= pause_at, first
+    assert (paused_dir / CHECKPOINT_NAME).is_file() and not (paused_dir / "summary.json").exists()
+    second = run_one(_spec(paused_dir, algo, env_id, budget, freq, hp, resume=True))
+    assert second["status"] == "ok" and second["resumed_at"] == first["num_timesteps"], second
+    assert not (paused_dir / CHECKPOINT_NAME).exists()  # finished: only the final model and evaluations stay
+    return tmp_path / "straight", paused_dir
+
+
+@pytest.mark.parametrize(
+    ("algo", "hp", "budget", "freq", "pause_at"),
+    [
+        ("diskill", TINY, 24 * 6, 24 * 2, 24 * 3),  # paused between two evaluations
+        ("diskill", TINY, 24 * 6, 24 * 2, 24 * 2),  # paused right after one
+        ("bbrl", TINY_BBRL, 20 * 6, 20 * 2, 20 * 3),
+    ],
+)
+def test_resumed_bandit_run_equals_uninterrupted(tmp_path, algo, hp, budget, freq, pause_at):
+    straight, resumed = _paused_then_resumed(tmp_path, algo, BANDIT, budget, freq, hp, pause_at)
+    a, b = _evaluations(straight), _evaluations(resumed)
+    assert set(a) == set(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert len(a["timesteps"]) == budget // freq + 1
+    # progress.csv: one row per iteration, each once, as in the uninterrupted run
+    assert _progress_steps(resumed) == _progress_steps(straight)
+    # the final models are the same too
+    from sb3_diskill.evaluate.specs import load_algo_class
+
+    cls = load_algo_class(algo)
+    m1, m2 = cls.load(straight / "model.zip"), cls.load(resumed / "model.zip")
+    for (name, p1), p2 in zip(m1.policy.state_dict().items(), m2.policy.state_dict().values(), strict=True):
+        assert np.array_equal(p1.numpy(), p2.numpy()), name
+
+
+def test_resumed_reacher_run_equals_uninterrupted(tmp_path):
+    hp = {**TINY, "num_experts": 2, "samples_per_expert": 6, "context_batch_size": 32}  # 12 episodes per iteration
+    straight, resumed = _paused_then_resumed(tmp_path, "diskill", REACHER, 12 * 4, 12 * 2, hp, 12)
+    a, b = _evaluations(straight), _evaluations(resumed)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert not np.all(a["results"][0] == a["results"][-1])  # it learned something, so equality is not trivial
+
+
+def test_checkpoint_holds_model_and_states_and_is_written_atomically(tmp_path, monkeypatch):
+    run_dir = tmp_path / "run"
+    summary = run_one(_spec(run_dir, "diskill", BANDIT, 24 * 4, 24 * 2, TINY, pause_at=24))
+    assert summary["status"] == "paused"
+    model_bytes, state = read_checkpoint(run_dir / CHECKPOINT_NAME)
+    assert state["num_timesteps"] == 24 and state["eval_callback"]["evaluations_timesteps"] == [0]
+    assert {"torch", "numpy", "python", "envs", "model_rng"} <= set(state["random"])
+    with zipfile.ZipFile(run_dir / CHECKPOINT_NAME) as zf:
+        assert sorted(zf.namelist()) == ["model.zip", "state.json"]
+    # a write that dies half-way leaves the previous checkpoint as it was
+    import sb3_diskill.common.safe_io as safe_io
+
+    before = (run_dir / CHECKPOINT_NAME).read_bytes()
+
+    def broken_replace(src, dst):
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(safe_io.os, "replace", broken_replace)
+    summary = run_one(_spec(run_dir, "diskill", BANDIT, 24 * 4, 24 * 2, TINY, resume=True, pause_at=48))
+    assert summary["status"] == "error" and "disk gone" in summary["error"]
+    assert (run_dir / CHECKPOINT_NAME).read_bytes() == before
+    assert not [p for p in run_dir.iterdir() if p.name.startswith(".") or p.suffix == ".tmp"]
+
+
+def test_checkpoints_at_least_every_interval(tmp_path, monkeypatch):
+    import sb3_diskill.evaluate.checkpoints as checkpoints
+
+    clock = iter(float(t) for t in range(0, 10_000, 7))  # every call: 7 s later
+    monkeypatch.setattr(checkpoints, "_clock", lambda: next(clock))
+    saves: list[int] = []
+    original = checkpoints.RunCheckpoint.save
+
+    def counting_save(self):
+        saves.append(self.model.num_timesteps)
+        original(self)
+
+    monkeypatch.setattr(checkpoints.RunCheckpoint, "save", counting_save)
+    spec = _spec(tmp_path / "run", "diskill", BANDIT, 24 * 4, 10_000, TINY, checkpoint_interval=10.0)
+    assert run_one(spec)["status"] == "ok"
+    # no evaluation in between (eval_freq > budget): saved once 10 s had passed: the clock reads 7 s later at each
+    # iteration end (7, 14: save at 48 episodes, reset at 21; 28, 35: save at 96)
+    assert saves == [48, 96]
+
+
+def test_cli_resume_skips_finished_refuses_without_flag_and_checks_settings(tmp_path):
+    hp = tmp_path / "hp"
+    hp.mkdir()
+    (hp / "diskill.yml").write_text(json.dumps({BANDIT: TINY}))  # JSON is YAML
+    out = tmp_path / "out"
+    base = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "2", "--budget", "96", "--eval-freq", "48"]
+    base += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "0"]
+    base += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200"]
+    # seed 0 finishes; seed 1 is left with a checkpoint as a stopped machine would leave it
+    assert cli.main([*base, "--seeds", "1"]) == 0
+    seed1 = cli.run_dir_of(out, "diskill", BANDIT, 1)
+    spec = json.loads((cli.run_dir_of(out, "diskill", BANDIT, 0) / "config.json").read_text())
+    spec.update(seed=1, run_dir=str(seed1), pause_at=48)
+    assert run_one(spec)["status"] == "paused"
+    assert cli.main(base) == 2  # unfinished run, neither --resume nor --overwrite: refused, nothing run
+    assert (seed1 / CHECKPOINT_NAME).is_file()
+    assert cli.main([*base, "--budget", "120", "--resume"]) == 2  # other settings than the checkpoint's
+    assert "budget: 96 -> 120" in (out / "evaluate.log").read_text()
+    assert cli.main([*base, "--resume"]) == 0
+    log = (out / "evaluate.log").read_text()
+    assert "seed 0: done before (summary.json), skipped" in log and "resuming from" in log
+    assert (seed1 / "summary.json").is_file() and not (seed1 / CHECKPOINT_NAME).exists()
+    assert _evaluations(seed1)["timesteps"].tolist() == [0, 48, 96]
+
+
+def test_time_limit_pauses_runs_and_leaves_queued_ones(tmp_path):
+    hp = tmp_path / "hp"
+    hp.mkdir()
+    (hp / "diskill.yml").write_text(json.dumps({BANDIT: TINY}))
+    out = tmp_path / "out"
+    argv = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "1", "--budget", "2400", "--eval-freq", "240"]
+    argv += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "0"]
+    argv += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200", "--time-limit", "1e-6"]
+    assert cli.main(argv) == 0  # past the limit before it started: left as it was, nothing to aggregate yet
+    log = (out / "evaluate.log").read_text()
+    assert "0 runs done, 1 paused" in log and "paused before it started" in log
+    # a limit reached during the run (2400 episodes = 100 iterations: well over 0.5 s): checkpoint, then pause
+    spec = _spec(tmp_path / "run", "diskill", BANDIT, 2400, 240, TINY)
+    spec["deadline"] = time.time() + 0.5
+    summary = run_one(spec)
+    assert summary["status"] == "paused" and summary["reason"] == "time limit", summary
+    assert 0 < summary["num_timesteps"] < 2400
+    assert read_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)[1]["num_timesteps"] == summary["num_timesteps"]
+
+
+def test_trim_progress_csv(tmp_path):
+    path = tmp_path / "progress.csv"
+    path.write_text("a,time/total_timesteps\n1,24\n2,48\n3,72\n")
+    assert trim_progress_csv(path, 48) == "a,time/total_timesteps\n1,24\n2,48\n"
+    assert trim_progress_csv(tmp_path / "missing.csv", 48) == ""
+
+
+def test_sigterm_checkpoints_and_pauses_a_local_process_campaign(tmp_path):
+    """SIGTERM to ``evaluate`` (local processes): the running run checkpoints at its iteration end and pauses, the
+    queued one is not started; ``--resume`` then finishes both."""
+    import signal
+    import subprocess
+    import sys
+
+    hp = tmp_path / "hp"
+    hp.mkdir()
+    (hp / "diskill.yml").write_text(json.dumps({BANDIT: TINY}))
+    out = tmp_path / "out"
+    argv = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "2", "--budget", "1200", "--eval-freq", "240"]
+    argv += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "1"]
+    argv += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200"]
+    process = subprocess.Popen([sys.executable, "-m", "sb3_diskill.evaluate", *argv], cwd=Path(__file__).parents[1])
+    first = cli.run_dir_of(out, "diskill", BANDIT, 0)
+    deadline = time.time() + 120
+    while not (first / CHECKPOINT_NAME).is_file():  # the first checkpoint (after the evaluation at 0... at 240)
+        assert time.time() < deadline and process.poll() is None, "no checkpoint within 120 s"
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=120) == 0
+    log = (out / "evaluate.log").read_text()
+    assert "0 runs done, 2 paused" in log, log
+    assert not (first / "summary.json").exists() and (first / CHECKPOINT_NAME).is_file()
+    assert not (cli.run_dir_of(out, "diskill", BANDIT, 1) / "config.json").exists()  # never started
+    assert cli.main([*argv, "--workers", "0", "--resume"]) == 0
+    assert _evaluations(first)["timesteps"].tolist() == [0, 240, 480, 720, 960, 1200]
+
+
+def test_export_trained_best_seed_loads_and_enjoys(tmp_path):
+    """--export-trained: the best finished seed per (algorithm, task) in rl-zoo3's layout, loadable, with a card."""
+    import os
+    import subprocess
+    import sys
+
+    from sb3_diskill import DiSkilL
+
+    hp = tmp_path / "hp"
+    hp.mkdir()
+    tiny = {**TINY, "num_experts": 2, "samples_per_expert": 6, "context_batch_size": 32}
+    (hp / "diskill.yml").write_text(json.dumps({REACHER: tiny}))
+    out, trained = tmp_path / "out", tmp_path / "trained"
+    argv = ["--algos", "diskill", "--envs", REACHER, "--seeds", "2", "--budget", "24", "--eval-freq", "12"]
+    argv += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "0"]
+    argv += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200", "--export-trained", str(trained)]
+    assert cli.main(argv) == 0
+    folder = trained / "diskill" / "diskill-Reacher5L-v0_1"
+    card = json.loads((folder / "card.json").read_text())
+    finals = {
+        seed: _evaluations(cli.run_dir_of(out, "diskill", REACHER, seed))["results"][-1].mean() for seed in (0, 1)
+    }
+    assert card["seed"] == max(finals, key=finals.get) and card["seeds_compared"] == [0, 1]
+    assert card["final_mean_return"] == pytest.approx(finals[card["seed"]])
+    assert card["commits"] and all(isinstance(c, str) for c in card["commits"])
+    assert (folder / "episode.gif").stat().st_size > 1000 and card["gif"]["frames"] > 1  # conftest: MUJOCO_GL=egl
+    model = DiSkilL.load(folder / "diskill-Reacher5L-v0.zip", safe=True)
+    assert model.num_timesteps == 24
+    # rl-zoo3's enjoy finds and runs it
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    enjoy = [sys.executable, "-m", "sb3_diskill.enjoy", "--algo", "diskill", "--env", REACHER, "-f", str(trained)]
+    enjoy += ["--exp-id", "1", "--no-render", "-n", "3"]
+    done = subprocess.run(enjoy, capture_output=True, text=True, timeout=300, env=env, cwd=Path(__file__).parents[1])
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
