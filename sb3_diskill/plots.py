@@ -49,8 +49,8 @@ from matplotlib.axes import Axes
 from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgb
 from matplotlib.figure import Figure
 
-from sb3_diskill.common.diversity import active_mask, active_threshold
 from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
+from sb3_diskill.common.mixture import active_mask, active_threshold
 
 __all__ = [
     "TaskPaths",
@@ -121,7 +121,7 @@ activity_threshold = active_threshold
 
 def active_expert_mask(log_gating: np.ndarray | th.Tensor, threshold: float | None = None) -> np.ndarray:
     """Which experts are active in which context: pi(o|c) >= ``threshold`` (default ``1 / (2K)``), up to rounding
-    (:func:`sb3_diskill.common.diversity.active_mask`, the definition of the diversity metrics).
+    (:func:`sb3_diskill.common.mixture.active_mask`, the definition of the diversity metrics).
 
     :param log_gating: (K, N) log pi(o|c)
     :param threshold: gating threshold (None: ``1 / (2K)``)
@@ -130,7 +130,7 @@ def active_expert_mask(log_gating: np.ndarray | th.Tensor, threshold: float | No
     log_g = log_gating.detach().cpu().numpy() if th.is_tensor(log_gating) else np.asarray(log_gating)
     if log_g.ndim != 2:
         raise ValueError(f"log_gating must have shape (K, N), got {log_g.shape}")
-    return active_mask(np.exp(log_g).T, threshold).T
+    return active_mask(np.exp(log_g), threshold, expert_axis=0)
 
 
 def _threshold_text(num_experts: int, threshold: float | None) -> str:

@@ -36,50 +36,12 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
+from sb3_diskill.common.mixture import THRESHOLD_ULPS, active_mask, active_threshold
 
 __all__ = ["DiversityResult", "active_mask", "active_threshold", "diversity_from_outcomes", "evaluate_diversity"]
 
-#: relative tolerance of the activity test, in ulps of the gating's floating-point type: a gating equal to the
-#: threshold up to rounding (Bayes' rule is a log-sum-exp) is active
-THRESHOLD_ULPS = 64
-#: the same for float64 gatings
+#: the activity test's rounding allowance for float64 gatings (:data:`~sb3_diskill.common.mixture.THRESHOLD_ULPS`)
 THRESHOLD_RTOL = THRESHOLD_ULPS * float(np.finfo(np.float64).eps)
-
-
-def active_threshold(num_experts: int, threshold: float | None = None) -> float:
-    """The gating probability from which an expert counts as active: ``1 / (2K)`` unless given.
-
-    Half the uniform gating 1/K, so that it means the same for every K: the most probable expert (pi(o|c) >= 1/K)
-    is always active, and an expert with half a uniform share of the context still is.
-
-    :param num_experts: K >= 1
-    :param threshold: an explicit threshold in (0, 1] (None: ``1 / (2K)``)
-    :return: the threshold
-    """
-    if int(num_experts) != num_experts or num_experts < 1:
-        raise ValueError(f"num_experts must be a positive integer, got {num_experts!r}")
-    if threshold is None:
-        return 1.0 / (2.0 * int(num_experts))
-    if not 0.0 < threshold <= 1.0:
-        raise ValueError(f"threshold must be in (0, 1], got {threshold!r}")
-    return float(threshold)
-
-
-def active_mask(gating: np.ndarray, threshold: float | None = None) -> np.ndarray:
-    """Which experts are active in which context: pi(o|c) >= ``threshold`` (default ``1 / (2K)``), up to rounding.
-
-    The one definition of "active" used by the diversity metrics and the Fig. 2 plots (:mod:`sb3_diskill.plots`).
-
-    :param gating: (n, K) pi(o|c), rows over the K experts
-    :param threshold: explicit threshold (None: ``1 / (2K)``)
-    :return: (n, K) bool
-    """
-    gating = np.asarray(gating)
-    if gating.ndim != 2:
-        raise ValueError(f"gating must have shape (n, K), got {gating.shape}")
-    dtype = gating.dtype if np.issubdtype(gating.dtype, np.floating) else np.float64
-    rtol = THRESHOLD_ULPS * float(np.finfo(dtype).eps)
-    return gating >= active_threshold(gating.shape[1], threshold) * (1.0 - rtol)
 
 
 @dataclass
@@ -181,7 +143,7 @@ def diversity_from_outcomes(
         raise ValueError(f"modes must be an integer array of shape {(n, num_experts)}, got {modes.dtype} {modes.shape}")
 
     threshold = active_threshold(num_experts)
-    active = active_mask(gating)  # (n, K)
+    active = active_mask(gating, expert_axis=1)  # (n, K)
     successful = active & successes  # (n, K)
     modes = np.where(active, modes, -1).astype(np.int64)  # (n, K)
     # distinct labels >= 0 among the successful skills: sort each row, count the first of every run of equal labels
@@ -233,7 +195,7 @@ def evaluate_diversity(
         contexts_t = policy._as_contexts(contexts_np)  # (n, dc); checks dc and finiteness
         gating = _gating(policy, contexts_t)  # (n, K)
         n, num_experts = gating.shape
-        active = active_mask(gating)  # (n, K)
+        active = active_mask(gating, expert_axis=1)  # (n, K)
         rows, experts = np.nonzero(active)  # (M,) every active pair, context-major
         index = th.as_tensor(rows, device=contexts_t.device)
         params = expert_params(policy, contexts_t[index], th.as_tensor(experts, device=contexts_t.device), False)

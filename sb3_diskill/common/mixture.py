@@ -14,10 +14,21 @@ sample (a context, or a context/parameter pair) evaluated under every expert.
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
+import numpy as np
 import torch as th
 
-__all__ = ["active_experts", "effective_num_experts", "log_gating", "log_responsibilities"]
+ArrayOrTensor = TypeVar("ArrayOrTensor", np.ndarray, th.Tensor)
+
+__all__ = [
+    "active_experts",
+    "active_mask",
+    "active_threshold",
+    "effective_num_experts",
+    "log_gating",
+    "log_responsibilities",
+]
 
 
 def _log_normalize_over_experts(log_joint: th.Tensor) -> th.Tensor:
@@ -84,17 +95,59 @@ def log_responsibilities(log_expert_likelihoods: th.Tensor, log_gating: th.Tenso
     return _log_normalize_over_experts(log_expert_likelihoods + log_gating)  # (K, M)
 
 
-def active_experts(log_gating: th.Tensor, threshold: float = 1e-2) -> th.Tensor:
-    """
-    Number of experts with non-negligible gating probability for every context, for logging and analysis.
+#: rounding allowance of the activity test, in ulps of the gating's floating-point type: a gating equal to the
+#: threshold up to rounding (Bayes' rule is a log-sum-exp) counts as active
+THRESHOLD_ULPS = 64
 
-    :param log_gating: ``log pi(o|c)`` of shape ``(K, N)``.
-    :param threshold: An expert counts as active for a context when ``pi(o|c) >= threshold``.
-    :return: Counts of shape ``(N,)``, dtype ``torch.long``, in ``[0, K]`` (at least 1 when ``threshold <= 1/K``).
+
+def active_threshold(num_experts: int, threshold: float | None = None) -> float:
+    """The gating probability from which an expert counts as active in a context: ``1 / (2K)`` unless given.
+
+    Half the uniform gating 1/K, so that it means the same for every K: the most probable expert (pi(o|c) >= 1/K)
+    is always active, and an expert with half a uniform share of the context still is. The one definition of the
+    diversity metrics (:mod:`sb3_diskill.common.diversity`), the Fig. 2 plots and ``train/active_experts``.
+
+    :param num_experts: K >= 1
+    :param threshold: an explicit threshold in (0, 1] (None: ``1 / (2K)``)
+    :return: the threshold
     """
+    if int(num_experts) != num_experts or num_experts < 1:
+        raise ValueError(f"num_experts must be a positive integer, got {num_experts!r}")
+    if threshold is None:
+        return 1.0 / (2.0 * int(num_experts))
     if not 0.0 < threshold <= 1.0:
         raise ValueError(f"threshold must be in (0, 1], got {threshold!r}")
-    return (log_gating >= math.log(threshold)).sum(dim=0)  # (N,)
+    return float(threshold)
+
+
+def active_mask(gating: ArrayOrTensor, threshold: float | None = None, expert_axis: int = 0) -> ArrayOrTensor:
+    """Which experts are active in which context: pi(o|c) >= ``threshold`` (default ``1 / (2K)``), up to rounding.
+
+    :param gating: pi(o|c) (probabilities, not logs), a numpy array or a tensor with the K experts on ``expert_axis``
+    :param threshold: explicit threshold (None: ``1 / (2K)``)
+    :param expert_axis: the axis of the experts
+    :return: bool of the same shape and kind
+    """
+    if gating.ndim < 1:
+        raise ValueError(f"gating needs an expert axis, got shape {tuple(gating.shape)}")
+    if th.is_tensor(gating):
+        eps = th.finfo(gating.dtype).eps if gating.is_floating_point() else th.finfo(th.float64).eps
+    else:
+        dtype = gating.dtype if np.issubdtype(gating.dtype, np.floating) else np.float64
+        eps = float(np.finfo(dtype).eps)
+    limit = active_threshold(gating.shape[expert_axis], threshold) * (1.0 - THRESHOLD_ULPS * eps)
+    return gating >= limit
+
+
+def active_experts(log_gating: th.Tensor, threshold: float | None = None) -> th.Tensor:
+    """
+    Number of active experts (:func:`active_mask`) per context, for logging and analysis.
+
+    :param log_gating: ``log pi(o|c)`` of shape ``(K, N)``.
+    :param threshold: An expert counts as active for a context when ``pi(o|c) >= threshold`` (None: ``1 / (2K)``).
+    :return: Counts of shape ``(N,)``, dtype ``torch.long``, in ``[1, K]`` for the default threshold.
+    """
+    return active_mask(log_gating.exp(), threshold).sum(dim=0)  # (N,)
 
 
 def effective_num_experts(log_gating: th.Tensor) -> th.Tensor:
