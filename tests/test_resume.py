@@ -212,6 +212,13 @@ def test_sigterm_checkpoints_and_pauses_a_local_process_campaign(tmp_path):
     assert not (cli.run_dir_of(out, "diskill", BANDIT, 1) / "config.json").exists()  # never started
     assert cli.main([*argv, "--workers", "0", "--resume"]) == 0
     assert _evaluations(first)["timesteps"].tolist() == [0, 240, 480, 720, 960, 1200]
+    # started in a worker process, resumed in this one: the same evaluations as a run that was never stopped
+    straight = tmp_path / "straight"
+    assert cli.main([*argv, "--workers", "0", "--seeds", "1", "--out", str(straight)]) == 0
+    a, b = _evaluations(cli.run_dir_of(straight, "diskill", BANDIT, 0)), _evaluations(first)
+    assert set(a) == set(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
 def test_export_trained_best_seed_loads_and_enjoys(tmp_path):
