@@ -9,6 +9,9 @@ Figure 2 of the paper (Sec. 4.4, 5-link reacher):
   expert's region is visible whatever its mass. Where regions overlap the colours mix, weighted towards
   the more probable expert. The valid context set is outlined in red.
 - (b) :func:`plot_active_experts`: the number of active experts for every context.
+- (b') :func:`plot_successful_skills`: the same map with success required, the number of *successful skills*
+  (active experts whose mean succeeds) or of distinct solution modes for every context (the numbers of
+  :func:`sb3_diskill.common.diversity.evaluate_diversity`), for every algorithm (a single expert: 0 or 1).
 - (c) :func:`plot_trajectories` / :func:`plot_trajectory_panels`: diverse solutions for fixed contexts: the
   task-space path of the mean of every active expert (thick, with its final pose where the task has one) and
   of a few samples of the mixture (thin; expert drawn from the gating, parameters from that expert), coloured
@@ -46,9 +49,10 @@ import matplotlib
 import numpy as np
 import torch as th
 from matplotlib.axes import Axes
-from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgb
+from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgb, to_rgba
 from matplotlib.figure import Figure
 
+from sb3_diskill.common.diversity import evaluate_diversity
 from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
 from sb3_diskill.common.mixture import active_mask, active_threshold
 
@@ -57,6 +61,8 @@ __all__ = [
     "ALGO_COLORS",
     "CONTEXT_KINDS",
     "CONTEXT_NAMES",
+    "SKILL_COUNTS",
+    "ZERO_COLOR",
     "CandidateContexts",
     "ContextGrid",
     "active_expert_mask",
@@ -70,6 +76,7 @@ __all__ = [
     "plot_analysis",
     "plot_context_regions",
     "plot_learning_curves",
+    "plot_successful_skills",
     "plot_trajectories",
     "plot_trajectory_panels",
     "reacher_tip_paths",
@@ -312,23 +319,115 @@ def plot_active_experts(
     counts = np.full(grid.valid.size, np.nan)  # (M,)
     if grid.valid.any():
         counts[grid.valid] = active_expert_mask(log_g, threshold).sum(axis=0)
+    label = f"experts with pi(o|c) >= {_threshold_text(num_experts, threshold)}"
+    title = f"(b) active experts per context, K={num_experts}"
+    return _draw_count_map(ax, env, grid, counts, num_experts, label, title)
+
+
+#: colour of a count of 0 in :func:`plot_successful_skills` (no successful skill: set apart from the colour scale)
+ZERO_COLOR = "0.75"
+
+
+def _draw_count_map(
+    ax: Axes | None,
+    env: Any,
+    grid: ContextGrid,
+    counts: np.ndarray,
+    max_count: int,
+    label: str,
+    title: str,
+    zero_color: str | None = None,
+) -> Figure:
+    """Draw integer counts per grid context with a discrete colour bar 0 .. ``max_count`` (invalid contexts white).
+
+    :param ax: axes to draw into (None: a new figure)
+    :param env: the black-box env (for the axis labels)
+    :param grid: the grid
+    :param counts: (M,) counts, NaN outside the valid set
+    :param max_count: the largest possible count
+    :param label: the colour bar's label
+    :param title: the axes' title
+    :param zero_color: colour of 0, the others on viridis (None: 0 is viridis' first colour)
+    :return: the figure
+    """
+    viridis = matplotlib.colormaps["viridis"]
+    if zero_color is None:
+        colors = viridis(np.linspace(0, 1, max_count + 1))  # (max_count + 1, 4)
+    else:
+        colors = np.vstack([to_rgba(zero_color), viridis(np.linspace(0, 1, max_count))])  # (max_count + 1, 4)
+    cmap = ListedColormap(colors).with_extremes(bad="white")
+    norm = BoundaryNorm(np.arange(-0.5, max_count + 1.5), cmap.N)
     fig, ax = _new_axes(ax)
-    cmap = ListedColormap(matplotlib.colormaps["viridis"](np.linspace(0, 1, num_experts + 1))).with_extremes(
-        bad="white"
-    )
-    norm = BoundaryNorm(np.arange(-0.5, num_experts + 1.5), cmap.N)
     image = ax.imshow(
         np.ma.masked_invalid(counts.reshape(grid.shape)), origin="lower", extent=grid.extent, cmap=cmap, norm=norm
     )
-    ticks = np.unique(np.linspace(0, num_experts, min(num_experts + 1, 11)).round().astype(int))
-    label = f"experts with pi(o|c) >= {_threshold_text(num_experts, threshold)}"
+    ticks = np.unique(np.linspace(0, max_count, min(max_count + 1, 11)).round().astype(int))
     fig.colorbar(image, ax=ax, ticks=ticks, shrink=0.8, label=label)
     _outline_valid_set(ax, grid)
     ax.set_aspect("equal")
     ax.set_xlabel(_context_labels(env, grid.dims)[0])
     ax.set_ylabel(_context_labels(env, grid.dims)[1])
-    ax.set_title(f"(b) active experts per context, K={num_experts}")
+    ax.set_title(title)
     return fig
+
+
+#: what :func:`plot_successful_skills` counts per context
+SKILL_COUNTS = ("successful", "modes")
+
+
+def plot_successful_skills(
+    model: Any,
+    env: Any,
+    ax: Axes | None = None,
+    resolution: int = 40,
+    dims: tuple[int, int] = (0, 1),
+    base_context: np.ndarray | None = None,
+    what: str = "successful",
+) -> Figure:
+    """Figure 2b with success required: the number of successful skills (active experts, gating >= 1/(2K), whose
+    mean succeeds when executed) for every context, or of distinct solution modes among them
+    (:func:`sb3_diskill.common.diversity.evaluate_diversity`, one batched ``execute`` of every active pair on the
+    grid's valid contexts; no random number drawn). 0 is grey. The title gives the mean over the valid grid contexts
+    and the share of them with >= 2.
+
+    :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy); a single expert gives 0 or 1
+    :param env: black-box env (id, env or VecEnv)
+    :param ax: axes to draw into (None: a new figure)
+    :param resolution: grid points per axis (resolution ** 2 contexts, at most K episodes each)
+    :param dims: the two plotted context dimensions
+    :param base_context: (dc,) values of the other dimensions (see :func:`context_grid`)
+    :param what: ``"successful"`` (successful skills) or ``"modes"`` (distinct task mode labels among them: only for
+        tasks with labels, ``mode_names``)
+    :return: the figure
+    """
+    if what not in SKILL_COUNTS:
+        raise ValueError(f"what must be one of {SKILL_COUNTS}, got {what!r}")
+    policy, env = _policy_of(model), black_box_env(env)
+    mode_names = tuple(getattr(env, "mode_names", ()) or ())
+    if what == "modes" and not mode_names:  # checked before the executes, which can be expensive
+        raise ValueError(f"what='modes' needs a task with mode labels (mode_names), {type(env).__name__} has none")
+    grid = context_grid(env, resolution, dims, base_context)
+    num_experts = int(getattr(policy, "num_experts", 1))
+    counts = np.full(grid.valid.size, np.nan)  # (M,)
+    if grid.valid.any():
+        result = evaluate_diversity(policy, env, grid.contexts[grid.valid])
+        if what == "modes" and not result.has_modes:
+            raise ValueError(f"what='modes' needs a task with mode labels, {type(env).__name__} reports no 'mode'")
+        num_experts = result.num_experts
+        counts[grid.valid] = result.n_successful if what == "successful" else result.n_modes  # (Mv,)
+    valid_counts = counts[grid.valid]  # (Mv,)
+    if what == "successful":
+        max_count, name = num_experts, "successful skills"
+        label = f"successful experts, pi(o|c) >= {_threshold_text(num_experts, None)}"
+    else:
+        max_count, name = min(num_experts, len(mode_names)), "solution modes"
+        label = "distinct modes of the successful skills"
+    if valid_counts.size:
+        summary = f"mean {valid_counts.mean():.2f}; >= 2 in {100 * np.mean(valid_counts >= 2):.0f}% of the contexts"
+    else:
+        summary = "no valid context on the grid"
+    title = f"{name} per context, K={num_experts}\n({summary})"
+    return _draw_count_map(ax, env, grid, counts, max_count, label, title, zero_color=ZERO_COLOR)
 
 
 # ------------------------------------------------------------------------- task-space paths hook
@@ -764,7 +863,9 @@ def plot_analysis(
     seed: int = 0,
     n_candidates: int = 64,
 ) -> Figure:
-    """The three analysis panels of Figure 2 side by side (for a single-expert policy only (c)).
+    """The three analysis panels of Figure 2 side by side (for a single-expert policy only (c)). The map of
+    successful skills per context (:func:`plot_successful_skills`) is not among them: it executes up to K episodes
+    per grid context; draw it on its own axes.
 
     :param model: DiSkilL or BBRL model (or policy)
     :param env: black-box env (id, env or VecEnv)

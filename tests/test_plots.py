@@ -10,10 +10,12 @@ import mujoco
 import numpy as np
 import pytest
 import torch as th
+from matplotlib.colors import to_rgba
 from stable_baselines3.common.logger import configure
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_diskill import BBRL, DiSkilL, plots
+from sb3_diskill.common.diversity import evaluate_diversity
 from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback, model_hparams
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
 from sb3_diskill_envs.tasks.reacher import LINK_LENGTHS
@@ -330,3 +332,79 @@ def test_tensorboard_callback_keeps_fixed_trajectory_contexts(tmp_path):
     assert [ax.get_title().split("\n")[0] for ax in fixed.axes] == ["(c) diverse solutions: [0. 0.]"] * 2
     with pytest.raises(ValueError, match="subset"):
         TensorBoardAnalysisCallback(plots=("nope",))
+
+
+def _count_map(fig) -> tuple[np.ndarray, str]:
+    """The counts a count map draws, (ny * nx,) with NaN outside the valid set, and its title."""
+    ax = fig.axes[0]
+    return np.ma.filled(ax.images[0].get_array().astype(float), np.nan).reshape(-1), ax.get_title()
+
+
+def _summary(counts: np.ndarray) -> str:
+    return f"(mean {counts.mean():.2f}; >= 2 in {100 * np.mean(counts >= 2):.0f}% of the contexts)"
+
+
+def test_successful_skills_map_is_evaluate_diversity_on_the_grid(bandit_model):
+    env = gym.make(BANDIT, success_radius=1.2)  # some experts' means within reach, others not
+    grid = plots.context_grid(env, resolution=8)
+    result = evaluate_diversity(bandit_model, env, grid.contexts)  # the bandit's grid is all valid
+    assert grid.valid.all() and len(np.unique(result.n_successful)) >= 2  # not a constant map
+    maps = (("successful", result.n_successful, "successful skills"), ("modes", result.n_modes, "solution modes"))
+    for what, expected, name in maps:
+        fig = plots.plot_successful_skills(bandit_model, env, resolution=8, what=what)
+        counts, title = _count_map(fig)
+        np.testing.assert_array_equal(counts, expected)
+        assert title == f"{name} per context, K=3\n{_summary(expected)}"
+    assert fig.axes[1].get_ylabel() == "distinct modes of the successful skills"
+    # a context has a successful skill exactly where the mean of an active expert solves it
+    np.testing.assert_array_equal(
+        result.n_successful > 0, _solved_by_an_active_mean(bandit_model.policy, env, grid.contexts)
+    )
+    image = fig.axes[0].images[0]
+    assert image.cmap(image.norm(0)) == to_rgba(plots.ZERO_COLOR)  # 0 is grey, apart from the colour scale
+    assert len({image.cmap(image.norm(n)) for n in range(3)}) == 3
+    assert list(fig.axes[1].get_yticks()) == [0, 1, 2]  # modes: at most min(K, 2 labels)
+
+
+def test_successful_skills_title_on_a_constructed_gating(bandit_model, monkeypatch):
+    policy = bandit_model.policy
+
+    def log_gating(contexts):  # x < 0: uniform, all 3 experts active; x >= 0: only expert 0 (0.1 < 1/6)
+        gating = np.where(contexts[:, :1].cpu().numpy() < 0, [1 / 3, 1 / 3, 1 / 3], [0.8, 0.1, 0.1]).T  # (K, M)
+        return th.log(th.as_tensor(gating, dtype=th.float32))
+
+    monkeypatch.setattr(policy, "log_gating", log_gating)
+    grid = plots.context_grid(BANDIT, resolution=8)  # 4 of the 8 columns at x < 0
+    fig = plots.plot_successful_skills(policy, gym.make(BANDIT, success_radius=100.0), resolution=8)
+    counts, title = _count_map(fig)  # every active expert succeeds: the counts are the active ones
+    np.testing.assert_array_equal(counts, np.where(grid.contexts[:, 0] < 0, 3, 1))
+    assert title == "successful skills per context, K=3\n(mean 2.00; >= 2 in 50% of the contexts)"
+    assert fig.axes[1].get_ylabel() == "successful experts, pi(o|c) >= 1/(2K) = 0.167"
+    _, title = _count_map(plots.plot_successful_skills(policy, gym.make(BANDIT, success_radius=1e-9), resolution=8))
+    assert title.endswith("(mean 0.00; >= 2 in 0% of the contexts)")
+
+
+def test_successful_skills_of_bbrl_are_zero_or_one():
+    model = BBRL("MPPolicy", BANDIT, seed=0, samples_per_iteration=10, expert_hidden_sizes=[8])
+    env = gym.make(BANDIT, success_radius=1.2)
+    fig = plots.plot_successful_skills(model, env, resolution=8)
+    counts, title = _count_map(fig)
+    grid = plots.context_grid(env, resolution=8)
+    np.testing.assert_array_equal(counts, evaluate_diversity(model, env, grid.contexts).n_successful)
+    assert set(np.unique(counts)) == {0, 1} and title.startswith("successful skills per context, K=1\n")
+    assert list(fig.axes[1].get_yticks()) == [0, 1]
+
+
+class _BanditWithoutModes(MultimodalBanditEnv):
+    mode_names = ()
+
+
+def test_successful_skills_leave_torch_rng_untouched_and_check_what(bandit_model):
+    state = th.get_rng_state()
+    plots.plot_successful_skills(bandit_model, BANDIT, resolution=6)
+    plots.plot_successful_skills(bandit_model, BANDIT, resolution=6, what="modes")
+    assert th.equal(th.get_rng_state(), state)
+    with pytest.raises(ValueError, match="what must be one of"):
+        plots.plot_successful_skills(bandit_model, BANDIT, resolution=6, what="active")
+    with pytest.raises(ValueError, match="mode labels"):
+        plots.plot_successful_skills(bandit_model, _BanditWithoutModes(), resolution=6, what="modes")

@@ -101,8 +101,8 @@ class BlackBoxAlgorithm(BaseAlgorithm):
     :param tensorboard_analysis_freq: when the run logs to TensorBoard, :meth:`learn` adds a
         :class:`~sb3_diskill.common.tb_callbacks.TensorBoardAnalysisCallback`: the hyperparameters at the start and
         the paper's Figure 2 plots every ``tensorboard_analysis_freq`` iterations (``eval/context_regions``,
-        ``eval/active_experts``, ``eval/trajectories_solved``, ``eval/trajectories_unsolved``); 0 adds none (a callback of that class passed to ``learn``
-        replaces it)
+        ``eval/active_experts``, ``eval/trajectories_solved``, ``eval/trajectories_unsolved``); 0 adds none (a
+        callback of that class passed to ``learn`` replaces it)
     """
 
     #: methods the env must offer (on ``env.unwrapped``); checked at construction
