@@ -156,3 +156,29 @@ def test_render_rgb_array_and_episode_gif(env_id, tmp_path):
     assert save_episode(tmp_path / "episode.gif", env, context, params) >= 2
     assert (tmp_path / "episode.gif").stat().st_size > 0
     env.close()
+
+
+def test_tile_episodes_holds_the_shorter_episode_and_save_episode_tiles(tmp_path):
+    from sb3_diskill_envs.rendering import tile_episodes
+
+    a = np.zeros((3, 2, 2, 3), dtype=np.uint8)
+    b = np.stack([np.full((2, 2, 3), v, dtype=np.uint8) for v in (10, 20, 30, 40, 50)])
+    tiled = tile_episodes([a, b], gap=1)
+    assert tiled.shape == (5, 2, 5, 3)
+    assert np.all(tiled[:, :, 2] == 255)  # the gap
+    assert np.all(tiled[4, :, :2] == 0) and np.all(tiled[4, :, 3:] == 50)  # a held at its last frame
+    with pytest.raises(ValueError, match="one size"):
+        tile_episodes([a, np.zeros((3, 4, 2, 3), dtype=np.uint8)])
+    _offscreen_gl_or_skip()
+    from sb3_diskill_envs.rendering import save_episode
+
+    env = gym.make("diskill/Reacher5L-v0", render_mode="rgb_array", width=32, height=24)
+    contexts = env.unwrapped.sample_contexts(2, np.random.default_rng(0))
+    params = np.zeros((2, env.action_space.shape[0]))
+    assert save_episode(tmp_path / "two.gif", env, contexts, params) >= 2
+    import imageio.v3 as iio
+
+    assert iio.imread(tmp_path / "two.gif").shape[1:3] == (24, 2 * 32 + 4)
+    with pytest.raises(ValueError, match=r"\(B, dc\)"):
+        save_episode(tmp_path / "bad.gif", env, contexts, params[:1])
+    env.close()

@@ -255,3 +255,28 @@ def test_export_trained_best_seed_loads_and_enjoys(tmp_path):
     enjoy += ["--exp-id", "1", "--no-render", "-n", "3"]
     done = subprocess.run(enjoy, capture_output=True, text=True, timeout=300, env=env, cwd=Path(__file__).parents[1])
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+
+
+def test_diverse_episodes_pick_the_context_with_most_modes():
+    import gymnasium as gym
+
+    from sb3_diskill import DiSkilL
+    from sb3_diskill.common.diversity import evaluate_diversity
+    from sb3_diskill.evaluate.export import diverse_episodes
+
+    env = gym.make(BANDIT, success_radius=1.2)
+    model = DiSkilL("MPPolicy", env, seed=0, **TINY)
+    picked = diverse_episodes(model, env, n_candidates=32, seed=1)
+    assert picked is not None
+    contexts, params, description = picked
+    candidates = env.unwrapped.sample_contexts(32, np.random.default_rng(1))
+    result = evaluate_diversity(model, env, candidates)
+    assert len(description["experts"]) == len(params) == len(contexts) >= 2
+    assert np.all(contexts == contexts[0])
+    index = int(np.flatnonzero(np.all(np.isclose(candidates, contexts[0]), axis=1))[0])
+    assert result.n_modes[index] == np.nanmax(result.n_modes)  # the most distinct modes of all candidates
+    assert all(result.successful[index, o] for o in description["experts"])
+    first = description["modes"][: int(result.n_modes[index])]
+    assert len(set(first)) == len(first)  # one skill per mode first
+    tiny_radius = gym.make(BANDIT, success_radius=1e-9)
+    assert diverse_episodes(model, tiny_radius, n_candidates=8) is None  # nothing succeeds: no GIF

@@ -9,7 +9,8 @@ runs it, ``DiSkilL.load(path)`` (or ``load(path, safe=True)``) loads it, and bes
 is: seed, budget, episodes, final return and success, the commits it ran on, the results folder) and
 ``episode.gif``: one evaluation episode by the paper's protocol (expert sampled from the gating, its mean
 executed) in a context the model solves, the first of 64 seeded candidates (if it solves none, the candidate with
-the highest return, and the card says so). Rendering needs an offscreen OpenGL (``MUJOCO_GL=egl`` where there is no
+the highest return, and the card says so); for a mixture with two or more successful skills in some candidate,
+also ``skills.gif``: those skills side by side in one context (:func:`diverse_episodes`). Rendering needs an offscreen OpenGL (``MUJOCO_GL=egl`` where there is no
 display).
 
 "Best" is the seed with the highest mean return at the final checkpoint; only runs with a ``summary.json`` count.
@@ -76,6 +77,52 @@ def solved_episode(model: Any, env: Any, n_candidates: int = 64, seed: int = 0) 
     return result.contexts[index], params.cpu().numpy()[0], bool(len(solved))
 
 
+def diverse_episodes(
+    model: Any, env: Any, n_candidates: int = 64, seed: int = 0, max_skills: int = 4
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]] | None:
+    """The successful skills of the model in one context, for a side-by-side GIF of its diversity.
+
+    Among ``n_candidates`` seeded contexts, the one with the most distinct solution modes among its successful
+    skills (then the most successful skills; :func:`~sb3_diskill.common.diversity.evaluate_diversity`), and the
+    mean parameters of those skills, one skill per mode first.
+
+    :param model: the algorithm
+    :param env: its black-box env
+    :param n_candidates: contexts tried
+    :param seed: seed of the contexts
+    :param max_skills: at most this many episodes
+    :return: contexts (B, dc) (the same context B times), parameters (B, P) and a description; None when no
+        candidate has two successful skills
+    """
+    import torch as th
+
+    from sb3_diskill.common.diversity import evaluate_diversity
+    from sb3_diskill.common.evaluation import black_box_env, expert_params
+
+    bb_env = black_box_env(env)
+    contexts = np.asarray(bb_env.sample_contexts(n_candidates, np.random.default_rng(seed)), dtype=np.float64)
+    result = evaluate_diversity(model, bb_env, contexts)
+    modes = np.nan_to_num(result.n_modes, nan=0.0)  # (n,)
+    best = int(np.lexsort((result.n_successful, modes))[-1])  # most modes, then most skills
+    if result.n_successful[best] < 2:
+        return None
+    experts = np.flatnonzero(result.successful[best])  # (S,)
+    labels = result.modes[best, experts]
+    order = np.argsort([label in labels[:i] for i, label in enumerate(labels)], kind="stable")  # new modes first
+    experts = experts[order][:max_skills]
+    policy = model.policy
+    with th.no_grad():
+        context_t = policy._as_contexts(np.repeat(contexts[best : best + 1], len(experts), axis=0))  # (B, dc)
+        params = expert_params(policy, context_t, th.as_tensor(experts), sample=False)  # (B, P)
+    names = tuple(getattr(bb_env, "mode_names", ()) or ())
+    description = {
+        "context": contexts[best].tolist(),
+        "experts": experts.tolist(),
+        "modes": [names[m] if 0 <= m < len(names) else None for m in result.modes[best, experts].tolist()],
+    }
+    return context_t.cpu().numpy(), params.cpu().numpy(), description
+
+
 def export_trained(
     out: Path, trained: Path, gif: bool = True, log: Callable[[str], None] = print
 ) -> list[dict[str, Any]]:
@@ -121,6 +168,10 @@ def export_trained(
             context, params, solved = solved_episode(model, env)
             frames = save_episode(folder / "episode.gif", env, context, params)
             card["gif"] = {"context": context.tolist(), "solved": solved, "frames": frames}
+            skills = diverse_episodes(model, env) if getattr(model.policy, "num_experts", 1) > 1 else None
+            if skills is not None:
+                save_episode(folder / "skills.gif", env, skills[0], skills[1])
+                card["skills_gif"] = skills[2]
             env.close()
         atomic_write_text(folder / "card.json", json.dumps(card, indent=2, default=str))
         log(
