@@ -10,8 +10,8 @@ is: seed, budget, episodes, final return and success, the commits it ran on, the
 ``episode.gif``: one evaluation episode by the paper's protocol (expert sampled from the gating, its mean
 executed) in a context the model solves, the first of 64 seeded candidates (if it solves none, the candidate with
 the highest return, and the card says so); for a mixture with two or more successful skills in some candidate,
-also ``skills.gif``: those skills side by side in one context (:func:`diverse_episodes`). Rendering needs an offscreen OpenGL (``MUJOCO_GL=egl`` where there is no
-display).
+also ``skills.gif``: those skills side by side in one context (:func:`diverse_episodes`). Rendering needs an
+offscreen OpenGL (``MUJOCO_GL=egl`` where there is no display).
 
 "Best" is the seed with the highest mean return at the final checkpoint; only runs with a ``summary.json`` count.
 """
