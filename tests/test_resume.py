@@ -280,3 +280,22 @@ def test_diverse_episodes_pick_the_context_with_most_modes():
     assert len(set(first)) == len(first)  # one skill per mode first
     tiny_radius = gym.make(BANDIT, success_radius=1e-9)
     assert diverse_episodes(model, tiny_radius, n_candidates=8) is None  # nothing succeeds: no GIF
+
+
+def test_aggregate_finished_only_leaves_unfinished_runs_out(tmp_path):
+    hp = tmp_path / "hp"
+    hp.mkdir()
+    (hp / "diskill.yml").write_text(json.dumps({BANDIT: TINY}))
+    out = tmp_path / "out"
+    argv = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "1", "--budget", "96", "--eval-freq", "48"]
+    argv += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "0"]
+    argv += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200"]
+    assert cli.main(argv) == 0
+    spec = json.loads((cli.run_dir_of(out, "diskill", BANDIT, 0) / "config.json").read_text())
+    spec.update(seed=1, run_dir=str(cli.run_dir_of(out, "diskill", BANDIT, 1)), pause_at=24)
+    assert run_one(spec)["status"] == "paused"
+    assert cli.main([*argv, "--aggregate-only"]) == 0
+    assert "seeds have [3, 1] checkpoints" in (out / "evaluate.log").read_text()  # the unfinished one cuts the curve
+    assert cli.main([*argv, "--aggregate-only", "--finished-only"]) == 0
+    final = [row for row in csv.DictReader(open(out / "results.csv")) if row["algo"] == "diskill"][-1]
+    assert final["seeds"] == "1" and final["episodes"] == "96"

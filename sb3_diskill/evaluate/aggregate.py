@@ -22,13 +22,21 @@ DIVERSITY_METRICS = {
 }
 
 
-def collect_runs(out: Path) -> dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]]:
-    """Every run's evaluations under ``out``: (algo, env id) -> [(seed, load_evaluations(...))] by seed."""
+def collect_runs(
+    out: Path, finished_only: bool = False
+) -> dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]]:
+    """Every run's evaluations under ``out``: (algo, env id) -> [(seed, load_evaluations(...))] by seed.
+
+    :param out: the results folder
+    :param finished_only: only runs with a ``summary.json`` (unfinished runs of a campaign left out)
+    """
     from sb3_diskill.common.evaluation import load_evaluations
 
     runs: dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]] = {}
     for npz in sorted(out.rglob("evaluations.npz")):
         run_dir = npz.parent
+        if finished_only and not (run_dir / "summary.json").is_file():
+            continue
         config = run_dir / "config.json"
         if config.is_file():
             data = json.loads(config.read_text())
@@ -53,6 +61,7 @@ def aggregate(
     envs: Sequence[str] | None = None,
     log: Callable[[str], None] = print,
     backend: str = "auto",
+    finished_only: bool = False,
 ) -> list[dict[str, Any]]:
     """IQM and bootstrap CIs over seeds per (algorithm, task, checkpoint): ``results.md``, ``results.csv``, PNG.
 
@@ -70,6 +79,7 @@ def aggregate(
     :param log: where messages go
     :param backend: bootstrap of :func:`~sb3_diskill.common.evaluation.iqm_interval_estimates`: ``"auto"``
         (rliable where it imports), ``"rliable"`` or ``"numpy"`` (the same bootstrap, vectorised: much faster)
+    :param finished_only: aggregate only finished runs (with a ``summary.json``)
     :return: one row per (task, algorithm, checkpoint)
     """
     from sb3_diskill.common.evaluation import _rliable_library, iqm_interval_estimates
@@ -77,7 +87,7 @@ def aggregate(
 
     runs = {
         key: value
-        for key, value in collect_runs(out).items()
+        for key, value in collect_runs(out, finished_only).items()
         if (algos is None or key[0] in algos) and (envs is None or key[1] in envs)
     }
     if not runs:

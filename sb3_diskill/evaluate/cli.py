@@ -72,6 +72,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--checkpoint-interval", type=float, default=600.0, help="at most this many seconds between two checkpoints"
     )
     parser.add_argument("--aggregate-only", action="store_true", help="only aggregate the runs under --out")
+    parser.add_argument("--finished-only", action="store_true", help="aggregate only runs with a summary.json")
     parser.add_argument(
         "--export-trained",
         metavar="DIR",
@@ -150,7 +151,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"in {time.perf_counter() - start:.1f} s"
         )
     try:
-        aggregate(out, args.reps, args.confidence, algos=args.algos, envs=args.envs, log=log, backend=args.bootstrap)
+        aggregate(
+            out,
+            args.reps,
+            args.confidence,
+            algos=args.algos,
+            envs=args.envs,
+            log=log,
+            backend=args.bootstrap,
+            finished_only=args.finished_only,
+        )
     except SystemExit as error:  # nothing to aggregate
         if not failed and not args.aggregate_only and paused:
             log("nothing to aggregate yet: the runs paused before their first evaluation")
