@@ -12,6 +12,7 @@ Run: ``MUJOCO_GL=egl python benchmarks/results_figures.py --out results/5lr --en
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 from pathlib import Path
 
@@ -41,24 +42,25 @@ def main() -> None:
     runs = {algo: seeds for (algo, env_id), seeds in finished_runs(out).items() if env_id == args.env}
     if not runs:
         raise SystemExit(f"no finished run of {args.env} under {out}")
-    env = gym.make(args.env)
-    best = {}
+    best, envs = {}, {}
     for algo, seeds in runs.items():
         run = max(seeds, key=lambda r: r["final_return"])
-        best[algo] = (load_algo_class(algo).load(run["run_dir"] / "model.zip", safe=True), run)
+        best[algo] = (load_algo_class(algo).load(run["run_dir"] / "model.zip", safe=True, device="cpu"), run)
+        config = json.loads((run["run_dir"] / "config.json").read_text())
+        envs[algo] = gym.make(args.env, **config.get("env_kwargs", {}))  # the run's own task settings
     algos = sorted(best, key=lambda a: (list(ALGOS).index(a) if a in ALGOS else len(ALGOS), a))
     fig = Figure(figsize=(4.6 * len(algos), 4.2), layout="constrained")
     for ax, algo in zip(fig.subplots(1, len(algos), squeeze=False)[0], algos, strict=True):
         model, run = best[algo]
-        plots.plot_successful_skills(model, env, ax=ax, resolution=args.resolution)
+        plots.plot_successful_skills(model, envs[algo], ax=ax, resolution=args.resolution)
         ax.set_title(f"{algo}, seed {run['summary']['seed']}\n" + ax.get_title(), fontsize=9)
     fig.savefig(figures / f"{args.prefix}_successful_skills.png", dpi=110)
     print(f"wrote {figures / f'{args.prefix}_successful_skills.png'}")
     for algo in algos:
         model, run = best[algo]
-        if getattr(model.policy, "num_experts", 1) < 2:
+        if getattr(model.policy, "log_gating", None) is None:  # one expert (BBRL): no mixture to analyse
             continue
-        fig = plots.plot_analysis(model, env, resolution=60)
+        fig = plots.plot_analysis(model, envs[algo], resolution=60)
         fig.suptitle(f"{algo} on {args.env}, seed {run['summary']['seed']}, {run['summary']['num_timesteps']} episodes")
         path = figures / f"{args.prefix}_{algo}_analysis.png"
         fig.savefig(path, dpi=100)

@@ -21,8 +21,9 @@ Figure 2 of the paper (Sec. 4.4, 5-link reacher):
   were solved.
 
 An expert o is *active* in a context c when its gating pi(o|c) >= 1/(2K) (K experts; half the uniform
-gating, :func:`activity_threshold`), unless a ``threshold`` is given: the definition of the "successful
-skills per context" metric too. With it every context has at least one active expert (max_o pi(o|c) >= 1/K).
+gating, :func:`~sb3_diskill.common.mixture.active_threshold`), unless a ``threshold`` is given: the definition
+of the "successful skills per context" metric too. With it every context has at least one active expert
+(max_o pi(o|c) >= 1/K).
 
 Task-space paths come from a *path extractor* (the hook for other tasks): a function
 ``fn(env, contexts (B, dc), params (B, P)) -> TaskPaths``. It is looked up, in this order, from the
@@ -66,7 +67,6 @@ __all__ = [
     "CandidateContexts",
     "ContextGrid",
     "active_expert_mask",
-    "activity_threshold",
     "bandit_param_points",
     "classify_contexts",
     "context_grid",
@@ -122,10 +122,6 @@ def _log_gating(policy: Any, contexts: np.ndarray) -> np.ndarray:
         return policy.log_gating(policy._as_contexts(contexts)).cpu().numpy()
 
 
-#: the gating probability from which an expert is active (1/(2K) unless given): the diversity metrics' definition
-activity_threshold = active_threshold
-
-
 def active_expert_mask(log_gating: np.ndarray | th.Tensor, threshold: float | None = None) -> np.ndarray:
     """Which experts are active in which context: pi(o|c) >= ``threshold`` (default ``1 / (2K)``), up to rounding
     (:func:`sb3_diskill.common.mixture.active_mask`, the definition of the diversity metrics).
@@ -142,7 +138,7 @@ def active_expert_mask(log_gating: np.ndarray | th.Tensor, threshold: float | No
 
 def _threshold_text(num_experts: int, threshold: float | None) -> str:
     """The threshold as the plots print it: ``1/(2K) = 0.05`` for the default."""
-    value = activity_threshold(num_experts, threshold)
+    value = active_threshold(num_experts, threshold)
     return f"1/(2K) = {value:.3g}" if threshold is None else f"{value:g}"
 
 
@@ -305,7 +301,7 @@ def plot_active_experts(
     :param env: black-box env (id, env or VecEnv)
     :param ax: axes to draw into (None: a new figure)
     :param threshold: gating probability from which an expert counts as active (None: 1/(2K), see
-        :func:`activity_threshold`)
+        :func:`~sb3_diskill.common.mixture.active_threshold`)
     :param resolution: grid points per axis
     :param dims: the two plotted context dimensions
     :param base_context: (dc,) values of the other dimensions (see :func:`context_grid`)
@@ -653,7 +649,7 @@ def classify_contexts(
     :param model: DiSkilL or BBRL model (or policy)
     :param env: black-box env (id, env or VecEnv)
     :param n_candidates: N
-    :param threshold: gating threshold (None: 1/(2K), see :func:`activity_threshold`)
+    :param threshold: gating threshold (None: 1/(2K), see :func:`~sb3_diskill.common.mixture.active_threshold`)
     :param seed: seed of the candidates
     :return: the classified candidates
     """

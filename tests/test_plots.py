@@ -16,6 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from sb3_diskill import BBRL, DiSkilL, plots
 from sb3_diskill.common.diversity import evaluate_diversity
+from sb3_diskill.common.mixture import active_threshold
 from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback, model_hparams
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
 from sb3_diskill_envs.tasks.reacher import LINK_LENGTHS
@@ -139,10 +140,10 @@ def _gating_at_the_threshold(num_experts: int) -> np.ndarray:
 
 @pytest.mark.parametrize("dtype", [th.float32, th.float64])
 def test_activity_threshold_is_one_over_2k(dtype):
-    assert [plots.activity_threshold(k) for k in (1, 3, 10)] == [0.5, 1 / 6, 0.05]
-    assert plots.activity_threshold(10, 0.3) == 0.3  # an explicit threshold wins
+    assert [active_threshold(k) for k in (1, 3, 10)] == [0.5, 1 / 6, 0.05]
+    assert active_threshold(10, 0.3) == 0.3  # an explicit threshold wins
     with pytest.raises(ValueError, match="threshold"):
-        plots.activity_threshold(3, 0.0)
+        active_threshold(3, 0.0)
     for k in (3, 4, 5, 10, 12, 13, 17, 20):
         expected = np.array([True, False] + [True] * (k - 2))  # at the threshold: active, below: not
         for scale in (1.0, 7.3, 0.01):  # normalised like the policy's Bayes rule: rounding lands on either side

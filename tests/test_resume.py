@@ -40,6 +40,11 @@ def _progress_steps(run_dir: Path) -> list[int]:
         return [int(float(row["time/total_timesteps"])) for row in csv.DictReader(f) if row["time/total_timesteps"]]
 
 
+def _progress_column(run_dir: Path, column: str) -> list[str]:
+    with open(run_dir / "tb" / "progress.csv") as f:
+        return [row[column] for row in csv.DictReader(f) if row.get(column)]
+
+
 def _paused_then_resumed(tmp_path: Path, algo: str, env_id: str, budget: int, freq: int, hp: dict, pause_at: int):
     straight = run_one(_spec(tmp_path / "straight", algo, env_id, budget, freq, hp))
     assert straight["status"] == "ok", straight
@@ -59,6 +64,7 @@ def _paused_then_resumed(tmp_path: Path, algo: str, env_id: str, budget: int, fr
         ("diskill", TINY, 24 * 6, 24 * 2, 24 * 3),  # paused between two evaluations
         ("diskill", TINY, 24 * 6, 24 * 2, 24 * 2),  # paused right after one
         ("bbrl", TINY_BBRL, 20 * 6, 20 * 2, 20 * 3),
+        ("diskill", {**TINY, "learning_rate": "lin_0.001"}, 24 * 6, 24 * 2, 24 * 3),  # a schedule of the progress
     ],
 )
 def test_resumed_bandit_run_equals_uninterrupted(tmp_path, algo, hp, budget, freq, pause_at):
@@ -68,8 +74,10 @@ def test_resumed_bandit_run_equals_uninterrupted(tmp_path, algo, hp, budget, fre
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     assert len(a["timesteps"]) == budget // freq + 1
-    # progress.csv: one row per iteration, each once, as in the uninterrupted run
+    # progress.csv: one row per iteration, each once, as in the uninterrupted run, with the same counters
     assert _progress_steps(resumed) == _progress_steps(straight)
+    for column in ("train/n_updates", "train/learning_rate"):
+        assert _progress_column(resumed, column) == _progress_column(straight, column), column
     # the final models are the same too
     from sb3_diskill.evaluate.specs import load_algo_class
 
@@ -299,3 +307,47 @@ def test_aggregate_finished_only_leaves_unfinished_runs_out(tmp_path):
     assert cli.main([*argv, "--aggregate-only", "--finished-only"]) == 0
     final = [row for row in csv.DictReader(open(out / "results.csv")) if row["algo"] == "diskill"][-1]
     assert final["seeds"] == "1" and final["episodes"] == "96"
+
+
+def test_stop_requested_before_the_handler_pauses_at_the_first_iteration_end(tmp_path, monkeypatch):
+    """A campaign's SIGTERM that came while the run was being set up (before its own handler) still pauses it."""
+    from sb3_diskill.evaluate import runs
+
+    class LateStop:  # not set when the run starts, set from then on
+        calls = 0
+
+        def is_set(self) -> bool:
+            LateStop.calls += 1
+            return LateStop.calls > 1
+
+    monkeypatch.setattr(runs, "_stop_event", LateStop())
+    summary = run_one(_spec(tmp_path / "run", "diskill", BANDIT, 24 * 10, 24 * 5, TINY))
+    assert summary["status"] == "paused" and summary["reason"] == "SIGTERM" and summary["num_timesteps"] == 24
+    assert read_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)[1]["num_timesteps"] == 24
+
+
+def test_aggregate_diversity_per_checkpoint_where_every_seed_has_a_value(tmp_path):
+    """A checkpoint without diversity (NaN, e.g. from before the metric existed) leaves the others' CIs alone."""
+    out = tmp_path / "out"
+    for seed in (0, 1, 2):
+        run_dir = cli.run_dir_of(out, "diskill", BANDIT, seed)
+        run_dir.mkdir(parents=True)
+        (run_dir / "config.json").write_text(json.dumps({"algo": "diskill", "env_id": BANDIT, "seed": seed}))
+        successful = np.array([[0, 1], [1, 2], [2, 3]]) + seed  # (checkpoints, contexts)
+        modes = np.ones((3, 2))
+        if seed == 0:
+            modes[0] = np.nan  # seed 0's first checkpoint has no modes
+        np.savez(
+            run_dir / "evaluations.npz",
+            timesteps=np.array([0, 10, 20]),
+            results=np.zeros((3, 2)),
+            successes=np.zeros((3, 2), dtype=bool),
+            ep_lengths=np.zeros((3, 2), dtype=np.int64),
+            diversity_active=np.full((3, 2), 3),
+            diversity_successful=successful,
+            diversity_modes=modes,
+        )
+    rows = cli.aggregate(out, reps=200, log=lambda message: None)
+    by_checkpoint = {row["checkpoint"]: row for row in rows}
+    assert np.isnan(by_checkpoint[0]["solution_modes_iqm"]) and by_checkpoint[2]["solution_modes_iqm"] == 1.0
+    assert by_checkpoint[2]["successful_skills_iqm"] == pytest.approx(3.5)  # the middle seed's mean of 2+1, 3+1

@@ -121,7 +121,9 @@ def diversity_from_outcomes(
     :return: the result
     """
     contexts = np.asarray(contexts, dtype=np.float64)
-    gating = np.asarray(gating, dtype=np.float64)
+    gating = np.asarray(gating)
+    if not np.issubdtype(gating.dtype, np.floating):
+        gating = gating.astype(np.float64)
     if gating.ndim != 2 or gating.shape[0] < 1 or gating.shape[1] < 1:
         raise ValueError(f"gating must have shape (n, K) with n, K >= 1, got {gating.shape}")
     n, num_experts = gating.shape

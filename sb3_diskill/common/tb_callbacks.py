@@ -149,6 +149,8 @@ class TensorBoardAnalysisCallback(BaseCallback):
         self.logged: list[tuple[int, str]] = []  # (num_timesteps, plot name) of every plot made
 
     def _init_callback(self) -> None:
+        # the model's iterations so far: a resumed run or a second learn() plots on the same count
+        self.iterations = int(getattr(self.model, "_n_updates", 0))
         self.env = black_box_env(self._env_arg if self._env_arg is not None else self.model.get_env())
         if self.contexts is None and "trajectories" in self.plots:
             self.contexts = np.asarray(self.env.sample_contexts(self.n_contexts, np.random.default_rng(self.seed)))

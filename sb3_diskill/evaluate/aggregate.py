@@ -123,15 +123,16 @@ def aggregate(
             )
             for metric in ("return", "success")
         }
-        for metric in DIVERSITY_METRICS:  # only where every seed has every value (NaN otherwise)
-            finite = {a: v[metric] for a, v in by_algo.items() if np.all(np.isfinite(v[metric]))}
-            point, interval = (
-                iqm_interval_estimates(finite, reps, confidence, seed, backend=backend) if finite else ({}, {})
-            )
+        for metric in DIVERSITY_METRICS:  # per checkpoint, where every seed has a value (NaN elsewhere)
+            point, interval = {}, {}
             for algo, v in by_algo.items():
-                if algo not in point:
-                    t = v[metric].shape[1]
-                    point[algo], interval[algo] = np.full(t, np.nan), np.full((2, t), np.nan)
+                columns = np.all(np.isfinite(v[metric]), axis=0)  # (T,)
+                t = v[metric].shape[1]
+                point[algo], interval[algo] = np.full(t, np.nan), np.full((2, t), np.nan)
+                if columns.any():
+                    scores = {algo: v[metric][:, columns]}
+                    p, i = iqm_interval_estimates(scores, reps, confidence, seed, backend=backend)
+                    point[algo][columns], interval[algo][:, columns] = p[algo], i[algo]
             estimates[metric] = (point, interval)
         for algo in sorted(by_algo, key=_algo_order):
             v = by_algo[algo]

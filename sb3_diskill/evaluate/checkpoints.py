@@ -5,18 +5,21 @@ A checkpoint (``<run folder>/checkpoint.zip``) holds everything the rest of the 
 - ``model.zip``: the model as :meth:`~sb3_diskill.common.black_box_algorithm.BlackBoxAlgorithm.save` writes it
   (networks, optimiser states, the algorithm's torch variables such as ``return_history``, its generator and
   counters);
-- ``state.json``: the random states that live outside the model (torch's and numpy's global generators, Python's
-  ``random``, both envs' ``np_random``, the model's own generator, to be sure), the evaluation callback's history
-  and generator (:meth:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback.state_dict`) and the episode count.
+- ``state.json``: the random states that live outside the model (torch's global generator, CUDA's where it is in
+  use, numpy's global generator, Python's ``random``, both envs' ``np_random``, the model's own generator, to be
+  sure), the evaluation callback's history and generator
+  (:meth:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback.state_dict`), the model's device and the episode
+  count.
 
 Resuming loads the model, puts every random state back once ``learn`` has set itself up (SB3's ``_setup_learn``
 resets the env, which draws from its generator), rewrites ``evaluations.npz`` and ``progress.csv`` as they were at
 the checkpoint (an evaluation or a log row made after it is made again) and trains the remaining episodes. The
-evaluations are then the same as those of a run that was never stopped (tested on the bandit and on 5LR).
+evaluations are then the same as those of a run that was never stopped (tested on the bandit and on 5LR, also
+with a learning-rate schedule). The TensorBoard analysis plots continue on the same iteration count.
 
-Checkpoints are written at iteration ends: after every evaluation, at least every ``interval_s`` seconds of wall
-time, and when the run is paused (a deadline, an episode count, or SIGTERM: the run saves at the end of the
-iteration it is in and stops). The file is replaced atomically, so a run killed at any moment keeps the previous
+Checkpoints are written between iterations: after every iteration that evaluated, at least every ``interval_s``
+seconds of wall time, and when the run is paused (a deadline, an episode count, or SIGTERM: the run finishes the
+iteration it is in, saves and stops). The file is replaced atomically, so a run killed at any moment keeps the previous
 one. Loading a checkpoint unpickles the model's data (SB3's format): it is the run's own file, not one to accept
 from others (use ``load(safe=True)`` on a ``model.zip`` for those).
 """
@@ -30,6 +33,7 @@ import random
 import signal
 import time
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +86,8 @@ def capture_random_state(model: Any, envs: dict[str, Any]) -> dict[str, Any]:
         "python": _to_lists(random.getstate()),
         "envs": {},
     }
+    if th.cuda.is_available() and th.cuda.is_initialized():
+        state["cuda"] = [base64.b64encode(s.numpy().tobytes()).decode("ascii") for s in th.cuda.get_rng_state_all()]
     if isinstance(getattr(model, "_rng", None), np.random.Generator):
         state["model_rng"] = model._rng.bit_generator.state
     for name, env in envs.items():
@@ -102,6 +108,10 @@ def restore_random_state(state: dict[str, Any], model: Any, envs: dict[str, Any]
     mt_name, keys, pos, has_gauss, cached = state["numpy"]
     np.random.set_state((mt_name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
     random.setstate(_to_tuples(state["python"]))
+    if "cuda" in state:
+        th.cuda.set_rng_state_all(
+            [th.from_numpy(np.frombuffer(base64.b64decode(s), dtype=np.uint8).copy()) for s in state["cuda"]]
+        )
     if "model_rng" in state:
         model._rng.bit_generator.state = state["model_rng"]
     for name, env_state in state["envs"].items():
@@ -156,7 +166,7 @@ def read_checkpoint(path: Path) -> tuple[bytes, dict[str, Any]]:
     if state.get("version") != CHECKPOINT_VERSION:
         raise ValueError(
             f"{path}: checkpoint layout version {state.get('version')!r}, this code reads {CHECKPOINT_VERSION}; "
-            "rerun the run without --resume (or with --overwrite)"
+            "start the run anew with --overwrite"
         )
     return model_bytes, state
 
@@ -208,10 +218,12 @@ def restore_progress_csv(logger: Any, content: str) -> None:
 
 # -------------------------------------------------------------------------------------- the callback
 class RunCheckpoint(BaseCallback):
-    """Write the run's checkpoint at iteration ends; on resume, put the random states back before training.
+    """Write the run's checkpoint between iterations; on resume, put the random states back before training.
 
-    Put it after the :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback` in the callback list, so that a
-    checkpoint includes the evaluation of its iteration.
+    A checkpoint is written when an iteration that evaluated, paused or came ``interval_s`` after the last
+    checkpoint is complete: at the start of the next one (or at the end of training), when ``learn`` has counted it
+    and logged it. Put it after the :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback` in the callback
+    list: its ``on_rollout_end`` decides from the evaluation of the same iteration.
 
     :param path: the checkpoint file
     :param eval_callback: the run's evaluation callback (its history goes into the checkpoint)
@@ -222,6 +234,8 @@ class RunCheckpoint(BaseCallback):
     :param deadline: a ``time.time()`` after which the run saves and pauses at the next iteration end (None: none)
     :param pause_at: pause once this many episodes are done (None: never; for tests and time-boxed sittings)
     :param handle_sigterm: pause at the next iteration end on SIGTERM (main thread only)
+    :param stop_requested: polled at every iteration end: True pauses the run (e.g. a campaign's SIGTERM that came
+        before this callback's handler was installed, or a stop flag shared between processes)
     """
 
     def __init__(
@@ -234,6 +248,7 @@ class RunCheckpoint(BaseCallback):
         deadline: float | None = None,
         pause_at: int | None = None,
         handle_sigterm: bool = True,
+        stop_requested: Callable[[], bool] | None = None,
     ) -> None:
         super().__init__()
         if not interval_s > 0:
@@ -246,10 +261,12 @@ class RunCheckpoint(BaseCallback):
         self.deadline = deadline
         self.pause_at = pause_at
         self.handle_sigterm = handle_sigterm
+        self.stop_requested = stop_requested
         self.saves = 0
         self._last_save = _clock()
         self._sigterm = False
         self._paused: str | None = None
+        self._save_pending = False
         self._previous_handler: Any = None
 
     def _init_callback(self) -> None:
@@ -272,7 +289,7 @@ class RunCheckpoint(BaseCallback):
         return True
 
     def _pause_reason(self) -> str | None:
-        if self._sigterm:
+        if self._sigterm or (self.stop_requested is not None and self.stop_requested()):
             return "SIGTERM"
         if self.deadline is not None and time.time() >= self.deadline:
             return "time limit"
@@ -283,16 +300,20 @@ class RunCheckpoint(BaseCallback):
     def _on_rollout_end(self) -> None:
         history = self.eval_callback.evaluations_timesteps
         evaluated = bool(history) and history[-1] == self.model.num_timesteps
-        reason = self._pause_reason()
-        if evaluated or reason is not None or _clock() - self._last_save >= self.interval_s:
-            self.save()
-        self._paused = reason  # raised when the next iteration starts: this one's log row is written first
+        self._paused = self._pause_reason()
+        self._save_pending = evaluated or self._paused is not None or _clock() - self._last_save >= self.interval_s
 
     def _on_rollout_start(self) -> None:
+        # The previous iteration is complete only now: learn counts it (_n_updates, the progress of the learning-rate
+        # schedules) and writes its log row after on_rollout_end.
+        if self._save_pending:
+            self.save()
         if self._paused is not None:
             raise RunPaused(self.model.num_timesteps, self._paused)
 
     def _on_training_end(self) -> None:
+        if self._save_pending:
+            self.save()
         self.close()
 
     def close(self) -> None:
@@ -302,9 +323,11 @@ class RunCheckpoint(BaseCallback):
             self._previous_handler = None
 
     def save(self) -> None:
-        """Write the checkpoint now (at an iteration end)."""
+        """Write the checkpoint now (between two iterations)."""
+        self._save_pending = False
         state = {
             "num_timesteps": int(self.model.num_timesteps),
+            "device": str(self.model.device),
             "random": capture_random_state(self.model, self.envs),
             "eval_callback": self.eval_callback.state_dict(),
             "wall_time": time.time(),

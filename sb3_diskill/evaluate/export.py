@@ -163,12 +163,12 @@ def export_trained(
             "env_kwargs": config.get("env_kwargs"),
         }
         if gif:
-            model = load_algo_class(algo).load(target, safe=True)
+            model = load_algo_class(algo).load(target, safe=True, device="cpu")
             env = gym.make(env_id, render_mode="rgb_array", **config.get("env_kwargs", {}))
             context, params, solved = solved_episode(model, env)
             frames = save_episode(folder / "episode.gif", env, context, params)
             card["gif"] = {"context": context.tolist(), "solved": solved, "frames": frames}
-            skills = diverse_episodes(model, env) if getattr(model.policy, "num_experts", 1) > 1 else None
+            skills = diverse_episodes(model, env)  # None for one expert (BBRL) or fewer than 2 successful skills
             if skills is not None:
                 save_episode(folder / "skills.gif", env, skills[0], skills[1])
                 card["skills_gif"] = skills[2]

@@ -127,6 +127,7 @@ RESUME_KEYS = (
     "policy",
     "hyperparams",
     "env_kwargs",
+    "n_diversity_contexts",
 )
 #: what a run writes into its folder (a fresh start removes them first, so no stale file survives)
 RUN_OUTPUTS = ("evaluations.npz", "model.zip", "summary.json", "error.txt", "attempts.jsonl", CHECKPOINT_NAME, "tb")
@@ -251,7 +252,9 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
         eval_env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
         if resume_state is not None:
-            model = cls.load(io.BytesIO(model_bytes), env=env, verbose=spec["verbose"])
+            model = cls.load(
+                io.BytesIO(model_bytes), env=env, device=resume_state.get("device", "cpu"), verbose=spec["verbose"]
+            )
         else:
             kwargs = _materialize(spec["hyperparams"])
             if "torch_threads" in constructor_keys(cls):
@@ -281,6 +284,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
             resume_state=resume_state,
             deadline=deadline,
             pause_at=spec.get("pause_at"),
+            stop_requested=_stopped,
         )
         label = f"{spec['algo']} on {spec['env_id']} seed {spec['seed']}"
         callbacks = [eval_callback, checkpoint, RunProgress(label, spec["budget"])]
@@ -353,8 +357,13 @@ def _write_files(run_dir: Path, files: dict[str, bytes]) -> None:
     :raises ValueError: a name that is absolute or resolves outside ``run_dir``
     """
     paths = {rel: resolve_inside(run_dir, rel, "a file name sent back by a worker") for rel in files}
-    for rel, content in files.items():
-        atomic_write_bytes(paths[rel], content)
+    for name in RUN_OUTPUTS:  # what the worker's folder no longer has (its error.txt, a finished run's checkpoint)
+        path = run_dir / name
+        if name not in files and path.is_file():
+            path.unlink()
+    done = "summary.json"  # the "done" mark goes last: a driver that dies here leaves the run unfinished
+    for rel in sorted(files, key=lambda rel: rel == done):
+        atomic_write_bytes(paths[rel], files[rel])
     config = run_dir / "config.json"
     if config.is_file():  # the worker's temporary folder -> the run folder here
         data = json.loads(config.read_text())
@@ -423,6 +432,8 @@ def run_experiments(
         values save the process start (imports: seconds) for short runs. Python 3.10 always reuses.
     :return: one summary per run, in completion order
     """
+    global _stop_requested
+    _stop_requested = False  # a SIGTERM of an earlier campaign in this process does not stop this one
     specs = [asdict(spec) for spec in specs]
     summaries: list[dict[str, Any]] = []
     if not specs:
@@ -450,11 +461,9 @@ def run_experiments(
 
         def stop() -> None:  # SIGTERM here: queued runs stay as they are, running ones checkpoint and pause
             log("SIGTERM: the running runs checkpoint at their iteration end and pause; queued runs are not started")
-            stop_event.set()
+            stop_event.set()  # every worker polls it at its iteration ends and before a run starts
             for future in futures:
                 future.cancel()
-            for process in list(getattr(pool, "_processes", {}).values()):  # CPython's pool: forward the signal
-                process.terminate()
 
         with _on_sigterm(stop):
             for future in as_completed(futures):
