@@ -36,7 +36,7 @@ def _evaluations(run_dir: Path) -> dict[str, np.ndarray]:
 
 def _progress_steps(run_dir: Path) -> list[int]:
     with open(run_dir / "tb" / "progress.csv") as f:
-        # rows without a count (the HPARAMS record at each start) are left out
+        # the row without a count (the HPARAMS record of the first start) is left out
         return [int(float(row["time/total_timesteps"])) for row in csv.DictReader(f) if row["time/total_timesteps"]]
 
 
@@ -183,6 +183,31 @@ def test_time_limit_pauses_runs_and_leaves_queued_ones(tmp_path):
     assert summary["status"] == "paused" and summary["reason"] == "time limit", summary
     assert 0 < summary["num_timesteps"] < 2400
     assert read_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)[1]["num_timesteps"] == summary["num_timesteps"]
+
+
+def test_resume_after_a_kill_shows_each_iteration_once(tmp_path):
+    """A kill after the last checkpoint: the iterations it ran are run again on resume. TensorBoard must show them
+    once (the writer purges the steps after the checkpoint), and progress.csv gets no second HPARAMS row."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir = tmp_path / "run"
+    assert run_one(_spec(run_dir, "diskill", BANDIT, 24 * 6, 24 * 2, TINY, pause_at=24))["status"] == "paused"
+    early = (run_dir / CHECKPOINT_NAME).read_bytes()
+    assert run_one(_spec(run_dir, "diskill", BANDIT, 24 * 6, 24 * 2, TINY, resume=True, pause_at=72))["status"] == (
+        "paused"
+    )
+    (run_dir / CHECKPOINT_NAME).write_bytes(early)  # as if killed at 72 with the checkpoint of 24 the last one
+    assert run_one(_spec(run_dir, "diskill", BANDIT, 24 * 6, 24 * 2, TINY, resume=True))["status"] == "ok"
+    with open(run_dir / "tb" / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert sum(not row["time/total_timesteps"] for row in rows) == 1  # the first start's HPARAMS row only
+    straight = tmp_path / "straight"
+    assert run_one(_spec(straight, "diskill", BANDIT, 24 * 6, 24 * 2, TINY))["status"] == "ok"
+    assert _progress_steps(run_dir) == _progress_steps(straight)
+    accumulator = EventAccumulator(str(run_dir / "tb"))  # reads the folder's event files in order, as TensorBoard
+    accumulator.Reload()
+    steps = [event.step for event in accumulator.Scalars("rollout/ep_rew_mean")]
+    assert steps == [24 * k for k in range(1, 7)]  # without the purge: 24, 48, 72, 48, 72, 96, ...
 
 
 def test_trim_progress_csv(tmp_path):

@@ -204,6 +204,24 @@ def _clear_outputs(run_dir: Path) -> None:
             path.unlink(missing_ok=True)
 
 
+def _purge_tensorboard_after(logger: Any, step: int) -> None:
+    """Reopen the logger's TensorBoard writer with ``purge_step=step + 1``: TensorBoard then hides the events a
+    killed attempt wrote after its last checkpoint (steps > ``step``), which the resumed run writes again.
+
+    :param logger: the run's SB3 logger
+    :param step: the checkpoint's ``num_timesteps`` (the logger's step: episodes for black-box algorithms; the
+        checkpoint's own iteration was logged at it before the checkpoint was written)
+    """
+    from stable_baselines3.common.logger import TensorBoardOutputFormat
+    from torch.utils.tensorboard import SummaryWriter
+
+    for output in logger.output_formats:
+        if isinstance(output, TensorBoardOutputFormat):
+            log_dir = output.writer.log_dir
+            output.writer.close()
+            output.writer = SummaryWriter(log_dir=log_dir, purge_step=step + 1)
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     """Train and evaluate one (algorithm, task, seed); returns the summary (also written to summary.json).
 
@@ -263,6 +281,8 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         formats = ["csv"] + (["tensorboard"] if spec["tensorboard"] else []) + (["stdout"] if spec["verbose"] else [])
         logger = configure(str(run_dir / "tb"), formats)  # opens progress.csv anew: the kept rows go back in
         restore_progress_csv(logger, progress)
+        if resume_state is not None:
+            _purge_tensorboard_after(logger, int(resume_state["num_timesteps"]))
         model.set_logger(logger)
         eval_callback = BlackBoxEvalCallback(
             eval_env,
@@ -290,8 +310,10 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         callbacks = [eval_callback, checkpoint, RunProgress(label, spec["budget"])]
         if spec["tensorboard"]:
             hparams = {"seed": spec["seed"], "budget": spec["budget"], "hyperparams_source": spec["hyperparams_source"]}
-            callbacks.append(
-                TensorBoardAnalysisCallback(plot_freq=spec["analysis_freq"], hparams=hparams, env=eval_env)
+            callbacks.append(  # a resumed run's hyperparameters are in its first attempt's events already
+                TensorBoardAnalysisCallback(
+                    plot_freq=spec["analysis_freq"], log_hparams=resume_state is None, hparams=hparams, env=eval_env
+                )
             )
         if resume_state is not None:
             summary["resumed_at"] = int(model.num_timesteps)
