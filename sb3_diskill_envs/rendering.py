@@ -30,7 +30,12 @@ def tile_episodes(episodes: list[np.ndarray], gap: int = 4) -> np.ndarray:
 
 
 def save_episode(
-    path: str | Path, env: gym.Env, context: np.ndarray, params: np.ndarray, fps: int | None = None
+    path: str | Path,
+    env: gym.Env,
+    context: np.ndarray,
+    params: np.ndarray,
+    fps: float | None = None,
+    every: int | None = None,
 ) -> int:
     """Render one episode (context, params) of a MuJoCo black-box env, or several side by side, with imageio.
 
@@ -40,7 +45,9 @@ def save_episode(
     :param env: a ``diskill/...`` MuJoCo black-box env made with ``render_mode="rgb_array"``
     :param context: (dc,), or (B, dc) for B episodes side by side (:func:`tile_episodes`)
     :param params: (P,), or (B, P) with the contexts
-    :param fps: frames per second (default: the env's ``render_fps``)
+    :param fps: frames per second (default: real time, the env's ``render_fps`` or one frame per ``every`` steps)
+    :param every: physics steps between frames (default: about ``render_fps`` frames per second); larger values
+        give smaller files (e.g. the tiled GIFs of :mod:`sb3_diskill.evaluate.export`)
     :return: number of frames written
     """
     import imageio.v3 as iio
@@ -50,14 +57,15 @@ def save_episode(
         raise ValueError("env must be made with render_mode='rgb_array'")
     context, params = np.asarray(context, dtype=np.float64), np.asarray(params, dtype=np.float64)
     if context.ndim == 1 and params.ndim == 1:
-        frames = base.render_episode(context, params)
+        frames = base.render_episode(context, params, every=every)
     elif context.ndim == 2 and params.ndim == 2 and len(context) == len(params):
-        frames = tile_episodes([base.render_episode(c, p) for c, p in zip(context, params, strict=True)])
+        frames = tile_episodes([base.render_episode(c, p, every=every) for c, p in zip(context, params, strict=True)])
     else:
         raise ValueError(
             f"context and params must be (dc,) and (P,) or (B, dc) and (B, P), got {context.shape} and {params.shape}"
         )
-    fps = fps or base.metadata.get("render_fps", 25)
+    if fps is None:
+        fps = base.metadata.get("render_fps", 25) if every is None else 1.0 / (every * base.model.opt.timestep)
     path = Path(path)
     if path.suffix.lower() == ".gif":
         iio.imwrite(path, frames, duration=1000.0 / fps, loop=0)

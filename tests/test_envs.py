@@ -175,10 +175,20 @@ def test_tile_episodes_holds_the_shorter_episode_and_save_episode_tiles(tmp_path
     env = gym.make("diskill/Reacher5L-v0", render_mode="rgb_array", width=32, height=24)
     contexts = env.unwrapped.sample_contexts(2, np.random.default_rng(0))
     params = np.zeros((2, env.action_space.shape[0]))
-    assert save_episode(tmp_path / "two.gif", env, contexts, params) >= 2
+    frames = save_episode(tmp_path / "two.gif", env, contexts, params)
+    assert frames >= 2
     import imageio.v3 as iio
 
     assert iio.imread(tmp_path / "two.gif").shape[1:3] == (24, 2 * 32 + 4)
+    # every other frame, at the same real-time speed: about half the frames, the same length in seconds
+    every = 2 * env.unwrapped.render_every
+    assert save_episode(tmp_path / "half.gif", env, contexts, params, every=every) == frames // 2 + 1
+    from PIL import Image, ImageSequence
+
+    def seconds(name: str) -> float:  # Pillow merges equal frames, adding their durations: sum over what is left
+        return sum(frame.info["duration"] for frame in ImageSequence.Iterator(Image.open(tmp_path / name))) / 1000
+
+    assert seconds("half.gif") == pytest.approx(seconds("two.gif"), abs=0.1)
     with pytest.raises(ValueError, match=r"\(B, dc\)"):
         save_episode(tmp_path / "bad.gif", env, contexts, params[:1])
     env.close()

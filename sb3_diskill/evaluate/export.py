@@ -170,7 +170,8 @@ def export_trained(
             card["gif"] = {"context": context.tolist(), "solved": solved, "frames": frames}
             skills = diverse_episodes(model, env)  # None for one expert (BBRL) or fewer than 2 successful skills
             if skills is not None:
-                save_episode(folder / "skills.gif", env, skills[0], skills[1])
+                # every other frame of episode.gif (at the same real-time speed): K tiles make a large file
+                save_episode(folder / "skills.gif", env, skills[0], skills[1], every=2 * env.unwrapped.render_every)
                 card["skills_gif"] = skills[2]
             env.close()
         atomic_write_text(folder / "card.json", json.dumps(card, indent=2, default=str))

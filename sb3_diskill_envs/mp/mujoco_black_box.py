@@ -355,6 +355,11 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             raise RuntimeError("Call reset() before render().")
         return self._frame(self.initial_states(self._context[None].astype(np.float64))[0])
 
+    @property
+    def render_every(self) -> int:
+        """Physics steps between two frames of :meth:`render_episode` by default: about ``render_fps`` per second."""
+        return max(1, round(1.0 / (self.metadata["render_fps"] * self.model.opt.timestep)))
+
     def render_episode(self, context: np.ndarray, params: np.ndarray, every: int | None = None) -> np.ndarray:
         """Frames of one episode, replayed with the same controls as ``execute`` (for videos; not a hot path).
 
@@ -370,7 +375,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         if not infos["executed"][0]:
             return self._frame(state)[None]
         control = self._physics_controls(*self.desired_trajectories(contexts, params))[0, :-1]
-        every = every or max(1, round(1.0 / (self.metadata["render_fps"] * self.model.opt.timestep)))
+        every = every or self.render_every
         data = mujoco.MjData(self.model)
         mujoco.mj_setState(self.model, data, state, STATE_SPEC)
         frames = [self._frame(state)]
