@@ -16,6 +16,8 @@ from sb3_diskill_envs.execution import EpisodeRecord, pd_controls
 from sb3_diskill_envs.tasks.table_tennis import (
     ROBOT_INIT_QPOS,
     SERVE_LANDING_X,
+    TABLE_HALF_LENGTH,
+    TABLE_HALF_WIDTH,
     TABLE_SURFACE_Z,
     episode_events,
     rejection_return,
@@ -556,6 +558,37 @@ def test_scripted_strike_takes_the_hit_branch(tth):
     assert struck[hit_row, 0] > 1.3
     after = struck[hit_row + 20 : hit_row + 30, 0]
     assert np.all(np.diff(after) < 0)
+
+
+def test_ball_paths_for_analysis_plots(tt):
+    """The top view of the ball for the analysis plots: from the serve start to the episode's end (here the
+    floor: the arm is held still), then held."""
+    from sb3_diskill.plots import plot_trajectories, task_paths
+
+    contexts = tt.sample_contexts(4, np.random.default_rng(2))
+    params = _hold_params(4)
+    tp = task_paths(tt, contexts, params)
+    assert tp.paths.shape == (4, tt.horizon + 1, 2)
+    np.testing.assert_allclose(tp.paths[:, 0], contexts[:, :2])  # the serve starts above the context's (x, y)
+    np.testing.assert_allclose(tp.targets, contexts[:, 2:4])
+    _, infos = tt.execute(contexts, params)
+    ball = tt.record_episodes(contexts, params).physics("ball_pos")[..., :2]  # (B, N + 1, 2)
+    end = infos["trajectory_length"]  # physics rows up to the floor
+    np.testing.assert_allclose(tp.paths[:, -1], ball[np.arange(4), end])  # held at the end
+    last_moving = end // tt.frame_skip  # the last control row at or before the end
+    np.testing.assert_allclose(tp.paths[np.arange(4), last_moving], ball[np.arange(4), last_moving * tt.frame_skip])
+    assert np.all(np.abs(tp.boundary).max(axis=0) == [TABLE_HALF_LENGTH, TABLE_HALF_WIDTH])
+    # a trajectory rejected before simulation (tau outside its bounds has no ProDMP) leaves the arm still
+    rejected = _hold_params(1, tau=5.0)
+    assert not tt.execute(contexts[:1], rejected)[1]["executed"][0]
+    np.testing.assert_allclose(task_paths(tt, contexts[:1], rejected).paths, tp.paths[:1], atol=1e-6)
+    # the analysis callback's trajectory panels draw TT (the paths of a model's experts)
+    from sb3_diskill import DiSkilL
+    from tests.sizes import TINY
+
+    model = DiSkilL("MPPolicy", gym.make(TT), seed=0, **TINY)
+    ax = plot_trajectories(model, gym.make(TT), contexts[:2], n_samples=2).axes[0]
+    assert ax.get_xlabel() == "x (m)" and ax.lines
 
 
 # ------------------------------------------------------------------------------------------- rendering

@@ -296,33 +296,44 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
                 infos[key][valid] = value
         return returns, infos
 
-    def record_sensors(self, contexts: np.ndarray, params: np.ndarray, *names: str) -> np.ndarray:
-        """Named sensors of a batch of episodes at every control step, for analysis (e.g. object paths).
+    def record_executed(self, contexts: np.ndarray, params: np.ndarray) -> EpisodeRecord:
+        """The sensors of a batch of episodes at every physics step, as ``execute`` runs them, for analysis.
 
         The same pipeline as ``execute`` (one batched rollout); episodes that ``execute`` rejects before
         simulation are simulated holding their initial pose.
 
         :param contexts: (B, dc)
         :param params: (B, P)
-        :param names: sensor names of the task's MJCF
-        :return: (B, T + 1, dim); row k is the state at the start of control step k, row T the final state
+        :return: the record of the whole horizon (``record.physics(name)``: (B, T * frame_skip + 1, dim))
         """
         contexts = self._check_contexts(contexts, "contexts")
         params = self._check_params(params, "params", batch=contexts.shape[0])
+        _, infos = self._execute(contexts, params)
+        valid = infos["executed"]
+        # rejected episodes hold the initial pose (zero-velocity target at the initial joint angles); their
+        # desired trajectories are not computed (e.g. a duration outside the ProDMP's bounds has none)
+        states = self.initial_states(contexts)
+        controls = self._physics_controls(
+            np.repeat(states[:, None, self._qpos_adr], self.horizon, axis=1),
+            np.zeros((contexts.shape[0], self.horizon, len(self._qpos_adr))),
+        )
+        if valid.any():
+            controls[valid] = self._physics_controls(*self.desired_trajectories(contexts[valid], params[valid]))
+        return EpisodeRecord(self._rollout.run(states, controls), self._sensors, self.frame_skip)
+
+    def record_sensors(self, contexts: np.ndarray, params: np.ndarray, *names: str) -> np.ndarray:
+        """Named sensors of a batch of episodes at every control step, for analysis (e.g. object paths).
+
+        :param contexts: (B, dc)
+        :param params: (B, P)
+        :param names: sensor names of the task's MJCF
+        :return: (B, T + 1, dim); row k is the state at the start of control step k, row T the final state
+            (:meth:`record_executed`)
+        """
         unknown = [n for n in names if n not in self._sensors]
         if unknown or not names:
             raise ValueError(f"names must be sensors of the model {sorted(self._sensors)}, got {list(names)}")
-        _, infos = self._execute(contexts, params)
-        valid = infos["executed"]
-        controls = self._physics_controls(*self.desired_trajectories(contexts, params))
-        # rejected episodes: hold the initial pose (zero-velocity target at the initial joint angles)
-        states = self.initial_states(contexts)
-        controls[~valid] = self._physics_controls(
-            np.repeat(states[~valid][:, None, self._qpos_adr], self.horizon, axis=1),
-            np.zeros((int((~valid).sum()), self.horizon, len(self._qpos_adr))),
-        )
-        record = EpisodeRecord(self._rollout.run(states, controls), self._sensors, self.frame_skip)
-        return record.control(*names)
+        return self.record_executed(contexts, params).control(*names)
 
     def _physics_controls(self, desired_pos: np.ndarray, desired_vel: np.ndarray) -> np.ndarray:
         """Servo controls of every physics step, (B, T * frame_skip + 1, nu): each control step's target

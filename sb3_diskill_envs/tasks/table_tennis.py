@@ -655,6 +655,26 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
         sensordata = self._rollout.run(states, self._physics_controls(pos.numpy(), vel.numpy()))
         return EpisodeRecord(sensordata, self._sensors, self.frame_skip)
 
+    def task_space_paths(self, contexts: np.ndarray, params: np.ndarray) -> dict[str, Any]:
+        """The ball's path seen from above, for analysis plots (``sb3_diskill.plots``): the serve, the return
+        and where it lands, as ``execute`` runs the episodes.
+
+        :param contexts: (B, dc)
+        :param params: (B, 23)
+        :return: ``paths`` (B, T + 1, 2) the ball's (x, y) at every control step up to the episode's end (the
+            landing after a hit, else the floor; :func:`episode_events`) and held there after it, ``targets``
+            (B, 2) the goals, ``boundary`` (5, 2) the table's outline
+        """
+        record = self.record_executed(contexts, params)
+        racket, table, floor = (record.physics(f"ball_{n}_contact")[..., 0] > 0 for n in ("racket", "table", "floor"))
+        end = episode_events(racket, table, floor)["end_row"]  # (B,) physics rows
+        ball = record.physics("ball_pos")[..., :2]  # (B, N + 1, 2)
+        rows = np.minimum(np.arange(ball.shape[1]), end[:, None])  # (B, N + 1): held after the end
+        paths = np.take_along_axis(ball, rows[..., None], axis=1)[:, :: self.frame_skip]  # (B, T + 1, 2)
+        corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]]) * [TABLE_HALF_LENGTH, TABLE_HALF_WIDTH]
+        _, _, goal = self._split(np.asarray(contexts, dtype=np.float64))
+        return {"paths": paths, "targets": goal, "boundary": corners, "xlabel": "x (m)", "ylabel": "y (m)"}
+
     # --------------------------------------------------------------------------------------- returns
     def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         returns, infos = super()._execute(contexts, params)
