@@ -12,3 +12,6 @@ TINY = dict(
     critic_epochs=5,
     context_epochs=5,
 )
+
+#: BBRL (one expert) at the same scale: 20 episodes per iteration
+TINY_BBRL = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)

@@ -27,11 +27,10 @@ from sb3_diskill_envs.execution import EpisodeRecord
 from sb3_diskill_envs.tasks.box_pushing import BOX_START, box_pushing_modes
 from sb3_diskill_envs.tasks.reacher import reacher_modes
 from sb3_diskill_envs.tasks.table_tennis import ROBOT_INIT_QPOS, stroke_modes, table_tennis_return
-from tests.sizes import TINY
+from tests.sizes import TINY, TINY_BBRL
 from tests.test_table_tennis import _held_pose, _hold_params, _racket_ik
 
 BANDIT = "diskill/MultimodalBandit-v0"
-TINY_BBRL = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
 
 
 # ------------------------------------------------------------------------------------ the counts

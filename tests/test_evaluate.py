@@ -25,10 +25,9 @@ from sb3_diskill.common.evaluation import (
     iqm,
     iqm_interval_estimates,
 )
-from tests.sizes import TINY
+from tests.sizes import TINY, TINY_BBRL
 
 BANDIT = "diskill/MultimodalBandit-v0"
-TINY_BBRL = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
 
 
 def _progress(path: Path) -> list[dict[str, str]]:

@@ -15,11 +15,30 @@ import pytest
 from sb3_diskill import evaluate as cli
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME, read_checkpoint, trim_progress_csv
 from sb3_diskill.evaluate.runs import run_one
-from tests.sizes import TINY
+from tests.sizes import TINY, TINY_BBRL
 
 BANDIT = "diskill/MultimodalBandit-v0"
 REACHER = "diskill/Reacher5L-v0"
-TINY_BBRL = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
+
+
+def _campaign(
+    tmp_path: Path,
+    budget: int,
+    eval_freq: int,
+    seeds: int = 1,
+    workers: int = 0,
+    env: str = BANDIT,
+    hyperparams: dict | None = None,
+) -> tuple[list[str], Path]:
+    """evaluate's arguments for a small Di-SkilL campaign under ``tmp_path`` and its results folder."""
+    hp = tmp_path / "hp"
+    hp.mkdir()
+    (hp / "diskill.yml").write_text(json.dumps({env: hyperparams or TINY}))  # JSON is YAML
+    out = tmp_path / "out"
+    argv = ["--algos", "diskill", "--envs", env, "--seeds", str(seeds), "--budget", str(budget)]
+    argv += ["--eval-freq", str(eval_freq), "--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp)]
+    argv += ["--workers", str(workers), "--no-tensorboard", "--analysis-freq", "0", "--reps", "200"]
+    return argv, out
 
 
 def _spec(run_dir: Path, algo: str, env_id: str, budget: int, eval_freq: int, hyperparams: dict, **extra) -> dict:
@@ -141,13 +160,7 @@ def test_checkpoints_at_least_every_interval(tmp_path, monkeypatch):
 
 
 def test_cli_resume_skips_finished_refuses_without_flag_and_checks_settings(tmp_path):
-    hp = tmp_path / "hp"
-    hp.mkdir()
-    (hp / "diskill.yml").write_text(json.dumps({BANDIT: TINY}))  # JSON is YAML
-    out = tmp_path / "out"
-    base = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "2", "--budget", "96", "--eval-freq", "48"]
-    base += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "0"]
-    base += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200"]
+    base, out = _campaign(tmp_path, 96, 48, seeds=2)
     # seed 0 finishes; seed 1 is left with a checkpoint as a stopped machine would leave it
     assert cli.main([*base, "--seeds", "1"]) == 0
     seed1 = cli.run_dir_of(out, "diskill", BANDIT, 1)
@@ -166,13 +179,8 @@ def test_cli_resume_skips_finished_refuses_without_flag_and_checks_settings(tmp_
 
 
 def test_time_limit_pauses_runs_and_leaves_queued_ones(tmp_path):
-    hp = tmp_path / "hp"
-    hp.mkdir()
-    (hp / "diskill.yml").write_text(json.dumps({BANDIT: TINY}))
-    out = tmp_path / "out"
-    argv = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "1", "--budget", "2400", "--eval-freq", "240"]
-    argv += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "0"]
-    argv += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200", "--time-limit", "1e-6"]
+    argv, out = _campaign(tmp_path, 2400, 240)
+    argv += ["--time-limit", "1e-6"]
     assert cli.main(argv) == 0  # past the limit before it started: left as it was, nothing to aggregate yet
     log = (out / "evaluate.log").read_text()
     assert "0 runs done, 1 paused" in log and "paused before it started" in log
@@ -224,13 +232,7 @@ def test_sigterm_checkpoints_and_pauses_a_local_process_campaign(tmp_path):
     import subprocess
     import sys
 
-    hp = tmp_path / "hp"
-    hp.mkdir()
-    (hp / "diskill.yml").write_text(json.dumps({BANDIT: TINY}))
-    out = tmp_path / "out"
-    argv = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "2", "--budget", "1200", "--eval-freq", "240"]
-    argv += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "1"]
-    argv += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200"]
+    argv, out = _campaign(tmp_path, 1200, 240, seeds=2, workers=1)
     process = subprocess.Popen([sys.executable, "-m", "sb3_diskill.evaluate", *argv], cwd=Path(__file__).parents[1])
     first = cli.run_dir_of(out, "diskill", BANDIT, 0)
     deadline = time.time() + 120
@@ -262,14 +264,10 @@ def test_export_trained_best_seed_loads_and_enjoys(tmp_path):
 
     from sb3_diskill import DiSkilL
 
-    hp = tmp_path / "hp"
-    hp.mkdir()
     tiny = {**TINY, "num_experts": 2, "samples_per_expert": 6, "context_batch_size": 32}
-    (hp / "diskill.yml").write_text(json.dumps({REACHER: tiny}))
-    out, trained = tmp_path / "out", tmp_path / "trained"
-    argv = ["--algos", "diskill", "--envs", REACHER, "--seeds", "2", "--budget", "24", "--eval-freq", "12"]
-    argv += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "0"]
-    argv += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200", "--export-trained", str(trained)]
+    argv, out = _campaign(tmp_path, 24, 12, seeds=2, env=REACHER, hyperparams=tiny)
+    trained = tmp_path / "trained"
+    argv += ["--export-trained", str(trained)]
     assert cli.main(argv) == 0
     folder = trained / "diskill" / "diskill-Reacher5L-v0_1"
     card = json.loads((folder / "card.json").read_text())
@@ -316,13 +314,7 @@ def test_diverse_episodes_pick_the_context_with_most_modes():
 
 
 def test_aggregate_finished_only_leaves_unfinished_runs_out(tmp_path):
-    hp = tmp_path / "hp"
-    hp.mkdir()
-    (hp / "diskill.yml").write_text(json.dumps({BANDIT: TINY}))
-    out = tmp_path / "out"
-    argv = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "1", "--budget", "96", "--eval-freq", "48"]
-    argv += ["--n-eval-contexts", "10", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "0"]
-    argv += ["--no-tensorboard", "--analysis-freq", "0", "--reps", "200"]
+    argv, out = _campaign(tmp_path, 96, 48)
     assert cli.main(argv) == 0
     spec = json.loads((cli.run_dir_of(out, "diskill", BANDIT, 0) / "config.json").read_text())
     spec.update(seed=1, run_dir=str(cli.run_dir_of(out, "diskill", BANDIT, 1)), pause_at=24)
