@@ -243,17 +243,13 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             [self._execute_chunk(contexts[i : i + size], params[i : i + size]) for i in range(0, batch, size)]
         )
 
-    def _execute_chunk(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """The pipeline of :meth:`_execute` on one chunk: desired trajectory, validity, rollout, returns.
+    def _servo_controls(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Servo controls of the desired trajectories and their violation (the validity test of :meth:`_execute`).
 
-        A trajectory is rejected before simulation (``executed=False``, return :meth:`invalid_returns`) if it
-        leaves the joint limits, if its learned duration leaves its bounds, or if a servo control exceeds what
-        MuJoCo executes (:func:`~sb3_diskill_envs.execution.control_bound_violation`: MuJoCo would zero the
-        controls, warning BADCTRL); its ``trajectory_violation`` is the sum of the three, at most
-        :data:`MAX_VIOLATION`.
+        :param contexts: (B, dc)
+        :param params: (B, P)
+        :return: servo controls (B, T, nu) and the violation (B,) in [0, MAX_VIOLATION] (0: executed)
         """
-        batch = contexts.shape[0]
-        duration_violation = self._duration_violation(params)
         # Trajectories with an out-of-bound duration are rejected; their (never executed) desired
         # trajectory is generated with tau/delay (the leading entries) clipped into their bounds.
         n_time = int(self.mp_config.learn_tau) + int(self.mp_config.learn_delay)
@@ -266,10 +262,22 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         with np.errstate(over="ignore", invalid="ignore"):
             violation = (
                 joint_limit_violation(desired_pos, self.joint_low, self.joint_high)
-                + duration_violation
+                + self._duration_violation(params)
                 + control_bound_violation(servo, self.model.actuator_gear[:, 0])
             )  # (B,)
-        violation = np.minimum(np.nan_to_num(violation, nan=MAX_VIOLATION), MAX_VIOLATION)
+        return servo, np.minimum(np.nan_to_num(violation, nan=MAX_VIOLATION), MAX_VIOLATION)
+
+    def _execute_chunk(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The pipeline of :meth:`_execute` on one chunk: desired trajectory, validity, rollout, returns.
+
+        A trajectory is rejected before simulation (``executed=False``, return :meth:`invalid_returns`) if it
+        leaves the joint limits, if its learned duration leaves its bounds, or if a servo control exceeds what
+        MuJoCo executes (:func:`~sb3_diskill_envs.execution.control_bound_violation`: MuJoCo would zero the
+        controls, warning BADCTRL); its ``trajectory_violation`` is the sum of the three, at most
+        :data:`MAX_VIOLATION`.
+        """
+        batch = contexts.shape[0]
+        servo, violation = self._servo_controls(contexts, params)
         valid = violation <= 0.0
 
         returns = np.empty(batch)
@@ -308,17 +316,18 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         """
         contexts = self._check_contexts(contexts, "contexts")
         params = self._check_params(params, "params", batch=contexts.shape[0])
-        _, infos = self._execute(contexts, params)
-        valid = infos["executed"]
-        # rejected episodes hold the initial pose (zero-velocity target at the initial joint angles); their
-        # desired trajectories are not computed (e.g. a duration outside the ProDMP's bounds has none)
+        servo, violation = self._servo_controls(contexts, params)  # execute's validity test, no simulation
+        # rejected episodes: hold the initial pose (zero-velocity target at the initial joint angles)
+        rejected = violation > 0.0
         states = self.initial_states(contexts)
-        controls = self._physics_controls(
-            np.repeat(states[:, None, self._qpos_adr], self.horizon, axis=1),
-            np.zeros((contexts.shape[0], self.horizon, len(self._qpos_adr))),
+        servo[rejected] = pd_controls(
+            self.model,
+            np.repeat(states[rejected][:, None, self._qpos_adr], self.horizon, axis=1),
+            np.zeros((int(rejected.sum()), self.horizon, len(self._qpos_adr))),
+            self.p_gains,
+            self.d_gains,
         )
-        if valid.any():
-            controls[valid] = self._physics_controls(*self.desired_trajectories(contexts[valid], params[valid]))
+        controls = self._hold_for_frame_skip(servo)
         return EpisodeRecord(self._rollout.run(states, controls), self._sensors, self.frame_skip)
 
     def record_sensors(self, contexts: np.ndarray, params: np.ndarray, *names: str) -> np.ndarray:
