@@ -31,9 +31,9 @@ Task-space paths come from a *path extractor* (the hook for other tasks): a func
 plain dict with the :class:`TaskPaths` fields, so that an env needs nothing from this package), and
 from the registry filled by :func:`register_path_extractor`, keyed by env id or env class name. The
 5-link reacher (tip path by forward kinematics of the desired joint trajectory) and the bandit (the
-parameter vector as a point) are registered here; box pushing (the box's (x, y) path) and table tennis
-(the ball's path seen from above, up to the episode's end) have their own ``task_space_paths``. HJ and MG
-have none yet: their trajectory panels raise (the analysis callback warns and draws the rest).
+parameter vector as a point) are registered here; box pushing (the box's (x, y) path), mini golf (the ball's
+(x, y) path), table tennis (the ball's path seen from above, up to the episode's end) and the hopper jump (the
+heel's (x, z) path seen from the side) have their own ``task_space_paths``.
 
 All figures are :class:`matplotlib.figure.Figure` objects made without pyplot (no global state,
 any backend); save them with ``fig.savefig(path)`` or log them with SB3's ``Figure`` logger type.

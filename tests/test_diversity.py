@@ -24,7 +24,9 @@ from sb3_diskill.common.diversity import (
 from sb3_diskill.common.evaluation import BlackBoxEvalCallback, load_evaluations
 from sb3_diskill.evaluate.aggregate import aggregate
 from sb3_diskill_envs.execution import EpisodeRecord
-from sb3_diskill_envs.tasks.box_pushing import BOX_START, box_pushing_modes
+from sb3_diskill_envs.tasks.box_pushing import BOX_START
+from sb3_diskill_envs.tasks.mini_golf import MODE_NAMES as MINI_GOLF_MODES
+from sb3_diskill_envs.tasks.passing_side import passing_side
 from sb3_diskill_envs.tasks.reacher import reacher_modes
 from sb3_diskill_envs.tasks.table_tennis import ROBOT_INIT_QPOS, stroke_modes, table_tennis_return
 from tests.sizes import TINY, TINY_BBRL
@@ -298,7 +300,7 @@ def test_reacher_mode_from_the_simulated_final_pose():
     env.close()
 
 
-def test_box_pushing_modes_on_constructed_paths():
+def test_passing_side_on_constructed_paths():
     t = np.linspace(0.0, 1.0, 11)[:, None]  # (T + 1, 1)
     start, goal, obstacle = np.array([0.4, 0.3]), np.array([0.4, -0.3]), np.array([0.4, 0.0])
 
@@ -314,12 +316,12 @@ def test_box_pushing_modes_on_constructed_paths():
     # travelling -y, +x is the box's left: 0: passes at x = 0.55 (left), 1: at 0.25 (right), 2: straight with
     # the obstacle at +x (the box passes right of it), 3: straight with the obstacle at -x (left), 4: left of the
     # obstacle for -y travel, but the goal behind the start reverses the reference direction: right
-    labels = box_pushing_modes(paths, goals, obstacles)
+    labels = passing_side(paths, goals, obstacles)
     np.testing.assert_array_equal(labels, [0, 1, 1, 0, 1])
-    with pytest.raises(ValueError, match="box_path"):
-        box_pushing_modes(paths[..., :1], goals, obstacles)
+    with pytest.raises(ValueError, match="path must"):
+        passing_side(paths[..., :1], goals, obstacles)
     with pytest.raises(ValueError, match="goal and obstacle"):
-        box_pushing_modes(paths, goals[:2], obstacles)
+        passing_side(paths, goals[:2], obstacles)
 
 
 def test_box_pushing_mode_from_the_recorded_box_path():
@@ -393,7 +395,7 @@ def test_stroke_mode_of_scripted_blocks_with_either_face():
     "env_id, names",
     [
         ("diskill/HopperJump-v0", ()),
-        ("diskill/MiniGolf-v0", ()),
+        ("diskill/MiniGolf-v0", MINI_GOLF_MODES),
         ("diskill/MultimodalBandit-v0", ("m_1", "m_2")),
         ("diskill/Reacher5L-v0", ("bends counter-clockwise", "bends clockwise")),
     ],

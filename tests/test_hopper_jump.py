@@ -211,6 +211,19 @@ def test_scripted_jump_earns_the_height_term(env):
     np.testing.assert_allclose(returns, sum(infos[k] for k in env.reward_terms[:5]))
 
 
+def test_task_space_paths_show_the_jump_and_the_landing(env):
+    contexts = JUMP_CONTEXT[None]
+    paths = env.task_space_paths(contexts, JUMP_PARAMS[None])
+    _, infos = env.execute(contexts, JUMP_PARAMS[None])
+    heel = paths["paths"][0]  # (T + 1, 2): x, z
+    assert paths["paths"].shape == (1, env.horizon + 1, 2) and paths["ylabel"] == "z (m)"
+    np.testing.assert_allclose(paths["targets"], [[JUMP_CONTEXT[3], 0.0]])
+    # the heel leaves the floor by about as much as the torso rises above its standing height, and ends where
+    # execute's final heel-goal distance says
+    assert heel[:, 1].max() > 0.2
+    np.testing.assert_allclose(np.hypot(*(heel[-1] - paths["targets"][0])), infos["goal_distance"], atol=1e-9)
+
+
 def test_joint_limit_check_rejects_with_r_traj():
     strict = HopperJumpEnv(num_threads=1, check_joint_limits=True)
     contexts = np.array([[-0.2, -0.1, 0.3, 0.8], [-0.2, -0.1, 0.3, 0.8]])

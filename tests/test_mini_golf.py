@@ -16,10 +16,14 @@ from sb3_diskill_envs.tasks.mini_golf import (
     CONTEXT_LOW,
     HORIZON,
     INIT_QPOS,
+    LANE_OUTLINE,
+    MODE_NAMES,
     PAPER_CONTEXT_HIGH,
     PAPER_CONTEXT_LOW,
+    STATIC_OBSTACLE_XY,
     invalid_return,
     joint_excess,
+    mini_golf_modes,
     mini_golf_return,
 )
 
@@ -262,6 +266,45 @@ def test_ball_through_the_gate_gets_the_bonus(env):
     assert terms["ball_hit"][0] == 1 and terms["success"][0]
     np.testing.assert_allclose(terms["reward_task"], 6.0)
     np.testing.assert_allclose(returns, 6.0, atol=1e-4)
+    # straight down the lane at x ~ 0.53: the green obstacle (x = 0.3) and the blue post (x = 0.425) lie at -x,
+    # on the right of the travel direction -y, so the ball passes left of both
+    assert 0.5 < context[0] < 0.56
+    np.testing.assert_array_equal(terms["mode"], [0])
+
+
+def test_modes_on_constructed_paths():
+    t = np.linspace(0.0, 1.0, 13)[:, None]  # (T + 1, 1)
+    start = np.array([0.425, 0.5])
+
+    def down_at(x: float) -> np.ndarray:  # start -> (x, 0.2) -> (x, -0.7), piecewise linear
+        bend = np.array([x, 0.2])
+        first = start + 4 * t[:4] * (bend - start)
+        second = bend + (t[4:] - t[4]) / (1 - t[4]) * (np.array([x, -0.7]) - bend)
+        return np.concatenate([first, second])  # (13, 2)
+
+    paths = np.stack([down_at(0.6), down_at(0.45), down_at(0.3), down_at(0.3)])
+    contexts = np.tile([0.425, 0.5, -0.3, 0.45], (4, 1))  # green obstacle at x = 0.5, goal x 0.45
+    hit = np.array([True, True, True, False])
+    # travelling -y, +x is on the ball's left: at x = 0.6 both obstacles lie on the right (the ball passes left of
+    # both: 0); at 0.45 the green one (0.5) lies on the left, the blue post (0.425) on the right: 1; at 0.3 both on
+    # the left: 3; no hit: -1
+    np.testing.assert_array_equal(mini_golf_modes(paths, contexts, hit), [0, 1, 3, -1])
+    assert MODE_NAMES[1].startswith("right of the green") and MODE_NAMES[2].endswith("right of the blue post")
+
+
+def test_task_space_paths_of_a_miss(env):
+    params = np.zeros((2, 29))
+    params[:, 0] = 1.0  # the arm holds its start pose: the ball stays where it starts
+    contexts = np.stack([CONTEXT, [0.3, 0.4, -0.2, 0.6]])
+    paths = env.task_space_paths(contexts, params)
+    assert paths["paths"].shape == (2, HORIZON + 1, 2)
+    np.testing.assert_allclose(
+        paths["paths"], np.broadcast_to(np.array([[[0.425, 0.5]], [[0.3, 0.5]]]), (2, 101, 2)), atol=1e-6
+    )
+    np.testing.assert_allclose(paths["targets"][1], [[0.6, -0.7], [0.4, -0.2], STATIC_OBSTACLE_XY])
+    assert paths["boundary"] is LANE_OUTLINE
+    _, infos = env.execute(contexts, params)
+    np.testing.assert_array_equal(infos["mode"], [-1, -1])  # no hit, no mode
 
 
 def test_ball_off_the_gate_bounces_back(env, paper_env):

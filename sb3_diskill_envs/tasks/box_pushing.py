@@ -25,6 +25,7 @@ from sb3_diskill_envs.tasks.panda import (
     torque_cost,
     yaw_quat,
 )
+from sb3_diskill_envs.tasks.passing_side import passing_side
 
 MODEL_FILE = "box_pushing_obstacle.xml"
 HORIZON = 100  # control steps of 0.002 s x frame skip 10 (2 s)
@@ -66,7 +67,8 @@ BOX_SENSORS = ("box_pos", "box_quat", "tip_pos", "rod_quat")
 JOINT_POS_SENSORS = tuple(f"q{i}" for i in range(1, 8))
 JOINT_VEL_SENSORS = tuple(f"qd{i}" for i in range(1, 8))
 CONTEXT_DISTRIBUTIONS = ("authors", "uniform")
-#: Solution modes (``infos["mode"]``, see :func:`box_pushing_modes`): the side on which the box passes the obstacle.
+#: Solution modes (``infos["mode"]``, see :func:`~sb3_diskill_envs.tasks.passing_side.passing_side`): the side on
+#: which the box passes the obstacle.
 MODE_NAMES = ("passes left of the obstacle", "passes right of the obstacle")
 
 
@@ -236,34 +238,6 @@ def box_pushing_return(
     return returns, terms
 
 
-def box_pushing_modes(box_path: np.ndarray, goal: np.ndarray, obstacle: np.ndarray) -> np.ndarray:
-    """Solution mode of each episode: the side on which the box passes the obstacle.
-
-    With ``d = goal - start`` (start = the path's first point) and ``v = obstacle - p*`` at the box's closest
-    approach ``p*`` to the obstacle centre (first such row), ``s = d_x v_y - d_y v_x``: ``s < 0`` means the
-    obstacle lies to the right of the direction of travel, i.e. the box passes it on the left (label 0,
-    ``MODE_NAMES[0]``); ``s > 0`` on the right (label 1). ``s = 0`` (box centre and obstacle centre on a line
-    parallel to ``d`` at the closest approach, e.g. a box that never moves) gets 0.
-
-    :param box_path: box centre (x, y) at every control step, (B, T + 1, 2)
-    :param goal: goal centre (x, y), (B, 2)
-    :param obstacle: obstacle centre (x, y), (B, 2)
-    :return: labels (B,) int64 in {0, 1}
-    """
-    box_path, goal, obstacle = (np.asarray(a, dtype=np.float64) for a in (box_path, goal, obstacle))
-    if box_path.ndim != 3 or box_path.shape[2] != 2 or box_path.shape[1] < 1:
-        raise ValueError(f"box_path must have shape (B, T + 1, 2), got {box_path.shape}")
-    batch = box_path.shape[0]
-    if goal.shape != (batch, 2) or obstacle.shape != (batch, 2):
-        raise ValueError(f"goal and obstacle must have shape ({batch}, 2), got {goal.shape} and {obstacle.shape}")
-    to_obstacle = obstacle[:, None] - box_path  # (B, T + 1, 2)
-    closest = np.einsum("btk,btk->bt", to_obstacle, to_obstacle).argmin(axis=1)  # (B,)
-    v = to_obstacle[np.arange(batch), closest]  # (B, 2)
-    d = goal - box_path[:, 0]  # (B, 2)
-    side = d[:, 0] * v[:, 1] - d[:, 1] * v[:, 0]  # (B,) > 0: obstacle on the left of the travel direction
-    return (side > 0.0).astype(np.int64)
-
-
 def goal_poses(contexts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Goal centres (B, 3) and orientations (B, 4) of contexts (B, 5)."""
     pos = np.concatenate([contexts[:, :2], np.full((contexts.shape[0], 1), GOAL_Z)], axis=-1)
@@ -355,11 +329,11 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
     between box and goal orientation, ~ the z rotation error) is below 0.5 rad.
 
     ## Solution modes
-    ``info["mode"]`` (:func:`box_pushing_modes`): the side on which the simulated box passes the obstacle, seen
-    along the direction from the box start to the goal: the sign of ``d x v`` (2-D cross product) with
-    ``d = goal - start`` and ``v = obstacle - box`` at the box's closest approach to the obstacle centre over the
-    episode's control steps. 0: ``d x v <= 0`` (obstacle on the right, the box passes left of it); 1:
-    ``d x v > 0`` (passes right). -1 for the (rare) rejected trajectories.
+    ``info["mode"]`` (:func:`~sb3_diskill_envs.tasks.passing_side.passing_side`): the side on which the simulated
+    box passes the obstacle, seen along the direction from the box start to the goal: the sign of ``d x v`` (2-D
+    cross product) with ``d = goal - start`` and ``v = obstacle - box`` at the box's closest approach to the
+    obstacle centre over the episode's control steps. 0: ``d x v <= 0`` (obstacle on the right, the box passes
+    left of it); 1: ``d x v > 0`` (passes right). -1 for the (rare) rejected trajectories.
 
     ## Episode end
     After 100 control steps of 0.02 s (0.002 s x frame skip 10); ``terminated`` is always True.
@@ -500,7 +474,7 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
             self.variant,
         )
         terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
-        terms["mode"] = box_pushing_modes(box_pos[..., :2], contexts[:, 0:2], contexts[:, 3:5])
+        terms["mode"] = passing_side(box_pos[..., :2], contexts[:, 0:2], contexts[:, 3:5])
         return returns, terms
 
 

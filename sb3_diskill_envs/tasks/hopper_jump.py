@@ -307,6 +307,21 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
         states[:, self._goal_adr] = contexts[:, 3]  # the goal marker sits at the goal x
         return states
 
+    def task_space_paths(self, contexts: np.ndarray, params: np.ndarray) -> dict[str, Any]:
+        """The heel's path seen from the side, for analysis plots (``sb3_diskill.plots``), as ``execute`` runs it:
+        the drop, the jump and the landing.
+
+        :param contexts: (B, 4)
+        :param params: (B, 12)
+        :return: ``paths`` (B, T + 1, 2) the heel's (x, z) at every control step, ``targets`` (B, 2) the goal on
+            the floor, ``boundary`` (2, 2) the floor line under the goal range
+        """
+        contexts = np.asarray(contexts, dtype=np.float64)
+        paths = self.record_sensors(contexts, params, "heel_pos")[..., ::2]  # (B, T + 1, 2): x and z
+        targets = np.stack([contexts[:, 3], np.zeros(contexts.shape[0])], axis=-1)  # (B, 2)
+        floor = np.array([[min(0.0, CONTEXT_LOW[3]) - 0.2, 0.0], [CONTEXT_HIGH[3] + 0.2, 0.0]])
+        return {"paths": paths, "targets": targets, "boundary": floor, "xlabel": "x (m)", "ylabel": "z (m)"}
+
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         sd, fs = record.sensordata, record.frame_skip  # (B, N + 1, nsensordata)
 

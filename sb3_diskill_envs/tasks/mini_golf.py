@@ -12,6 +12,7 @@ from sb3_diskill_envs.execution import EpisodeRecord
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
 from sb3_diskill_envs.tasks.panda import ACTION_SENSORS, PANDA_D_GAINS, PANDA_JOINTS, PANDA_P_GAINS, torque_cost
+from sb3_diskill_envs.tasks.passing_side import passing_side
 
 MODEL_FILE = "mini_golf.xml"
 HORIZON = 100  # control steps of 0.002 s x frame skip 10 (2 s)
@@ -44,6 +45,17 @@ INVALID_WEIGHT = 20.0
 INVALID_OFFSET = 5.0
 DURATION_WEIGHT = 3.0
 COND3_VARIANTS = ("authors", "paper")
+STATIC_OBSTACLE_XY = np.array([0.425, -0.0625])  # the blue post of mini_golf.xml
+# The lane seen from above: the walls' inner faces (x = 0.155, 0.695) from the goal line to the walls' far end.
+LANE_OUTLINE = np.array([[0.155, GOAL_Y], [0.155, 0.6], [0.695, 0.6], [0.695, GOAL_Y], [0.155, GOAL_Y]])
+#: Solution modes (``infos["mode"]``, :func:`mini_golf_modes`): the sides on which the ball passes the two
+#: obstacles, label = side of the green (varying) obstacle + 2 x side of the blue (static) post.
+MODE_NAMES = (
+    "left of the green obstacle, left of the blue post",
+    "right of the green obstacle, left of the blue post",
+    "left of the green obstacle, right of the blue post",
+    "right of the green obstacle, right of the blue post",
+)
 
 
 def mini_golf_return(
@@ -103,6 +115,24 @@ def mini_golf_return(
         "success": passed,
     }
     return ctrl + task, terms
+
+
+def mini_golf_modes(ball_path: np.ndarray, contexts: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    """Solution mode of each episode: the sides on which the ball passes the green and the blue obstacle.
+
+    Each side is :func:`~sb3_diskill_envs.tasks.passing_side.passing_side` of the ball's path with respect to
+    the direction from the ball's start to the goal centre (0: the ball passes left of the obstacle, 1: right);
+    the label is ``green + 2 blue`` (:data:`MODE_NAMES`), -1 where the club never hit the ball.
+
+    :param ball_path: the ball's (x, y) at every control step, (B, T + 1, 2)
+    :param contexts: (B, 4) [ball x, obstacle x, obstacle y, goal x]
+    :param hit: whether the club hit the ball, (B,) bool
+    :return: labels (B,) int64 in {-1, 0, 1, 2, 3}
+    """
+    goal = np.stack([contexts[:, 3], np.full(contexts.shape[0], GOAL_Y)], axis=-1)  # (B, 2)
+    green = passing_side(ball_path, goal, contexts[:, 1:3])
+    blue = passing_side(ball_path, goal, np.broadcast_to(STATIC_OBSTACLE_XY, goal.shape))
+    return np.where(hit, green + 2 * blue, -1)
 
 
 def invalid_return(joint_violation: np.ndarray, duration_violation: np.ndarray) -> np.ndarray:
@@ -208,6 +238,11 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     ## Success
     The ball passed the goal (cond. 4).
 
+    ## Solution modes
+    ``info["mode"]`` (:func:`mini_golf_modes`): the sides on which the ball passes the green (varying) obstacle
+    and the blue (static) post, seen along the direction from the ball's start to the goal (label = green side +
+    2 x blue side, 0 = left, 1 = right; :data:`MODE_NAMES`). -1 without a hit and for rejected trajectories.
+
     ## Episode end
     After 100 control steps of 0.02 s (0.002 s x frame skip 10); ``terminated`` is always True.
 
@@ -230,7 +265,7 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     - v0: first version. Changed within v0: the defaults became the authors' released goal range
       [0.18, 0.67] and mean-based rejection penalty (before: the paper's [0.25, 0.6] and summed excess with
       the authors' cond. 3, now ``variant="paper", cond3="authors"``); ``variant`` added, ``cond3`` now
-      defaults to the variant's.
+      defaults to the variant's; ``info["mode"]`` and ``task_space_paths`` added (returns unchanged).
 
     :param variant: ``"release"`` (default: the authors' goal range, rejection penalty and cond. 3) or
         ``"paper"`` (the paper's goal range, the appendix's penalty and cond. 3)
@@ -244,6 +279,7 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     """
 
     render_camera = "overview"
+    mode_names = MODE_NAMES
     model_file = MODEL_FILE
     frame_skip = FRAME_SKIP
     horizon = HORIZON
@@ -337,6 +373,21 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
             returns[rejected] = invalid_return(joint, duration)
         return returns, infos
 
+    def task_space_paths(self, contexts: np.ndarray, params: np.ndarray) -> dict[str, Any]:
+        """The ball's path seen from above, for analysis plots (``sb3_diskill.plots``), as ``execute`` runs it.
+
+        :param contexts: (B, 4)
+        :param params: (B, 29)
+        :return: ``paths`` (B, T + 1, 2) the ball's (x, y) at every control step, ``targets`` (B, 3, 2) the goal
+            centre, the green obstacle and the blue post, ``boundary`` (5, 2) the lane's walls and goal line
+        """
+        contexts = np.asarray(contexts, dtype=np.float64)
+        paths = self.record_sensors(contexts, params, "ball_pos")[..., :2]  # (B, T + 1, 2)
+        goal = np.stack([contexts[:, 3], np.full(contexts.shape[0], GOAL_Y)], axis=-1)  # (B, 2)
+        static = np.broadcast_to(STATIC_OBSTACLE_XY, goal.shape)
+        targets = np.stack([goal, contexts[:, 1:3], static], axis=1)  # (B, 3, 2)
+        return {"paths": paths, "targets": targets, "boundary": LANE_OUTLINE, "xlabel": "x (m)", "ylabel": "y (m)"}
+
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         # (B, T): tau_t averaged over the physics steps of each control step
         action_cost = record.per_control_step_mean(torque_cost(record.physics(*ACTION_SENSORS)))
@@ -352,4 +403,5 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
             self.cond3,
         )
         terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
+        terms["mode"] = mini_golf_modes(record.control("ball_pos")[..., :2], contexts, terms["ball_hit"] > 0)
         return returns, terms
