@@ -277,7 +277,7 @@ class BlackBoxEvalCallback(BaseCallback):
         for path in (self.log_path.parent if self.log_path else None, self.best_model_save_path):
             if path is not None:
                 path.mkdir(parents=True, exist_ok=True)
-        self._next_eval = self._next_multiple(self.model.num_timesteps)
+        self._next_eval = self._next_multiple(self.episodes_done())
 
     def _next_multiple(self, timesteps: int) -> int:
         if self.eval_freq <= 0:
@@ -285,31 +285,40 @@ class BlackBoxEvalCallback(BaseCallback):
         return (timesteps // self.eval_freq + 1) * self.eval_freq
 
     def _on_training_start(self) -> None:
-        if self.eval_at_start and not self._evaluated_now():
+        if self.eval_at_start and not self.evaluated_now():
             self.evaluate()
 
     def _on_step(self) -> bool:
         return True
 
+    def episodes_done(self) -> int:
+        """Episodes the model has trained on: its ``num_timesteps`` (one black-box step is one episode)."""
+        return int(self.model.num_timesteps)
+
     def _on_rollout_end(self) -> None:
-        self.num_timesteps = self.model.num_timesteps
+        self.num_timesteps = self.episodes_done()
         if self.num_timesteps >= self._next_eval:
             self.evaluate()
             self._next_eval = self._next_multiple(self.num_timesteps)
 
     def _on_training_end(self) -> None:
-        self.num_timesteps = self.model.num_timesteps
-        if self.eval_at_end and not self._evaluated_now():
+        self.num_timesteps = self.episodes_done()
+        if self.eval_at_end and not self.evaluated_now():
             self.evaluate()
 
-    def _evaluated_now(self) -> bool:
+    def evaluated_now(self) -> bool:
+        """Whether the last evaluation was made at the current episode count."""
         return bool(self.evaluations_timesteps) and self.evaluations_timesteps[-1] == self.num_timesteps
+
+    def _run_protocol(self) -> EvalResult:
+        """One evaluation of the model (the paper's protocol, :func:`evaluate_black_box`)."""
+        return evaluate_black_box(
+            self.model, self.eval_env, self.n_eval_contexts, self._rng, deterministic=self.deterministic
+        )
 
     def evaluate(self) -> EvalResult:
         """Evaluate now, log, append to the npz and keep the best model."""
-        result = evaluate_black_box(
-            self.model, self.eval_env, self.n_eval_contexts, self._rng, deterministic=self.deterministic
-        )
+        result = self._run_protocol()
         diversity = None
         if self.n_diversity_contexts > 0:
             from sb3_diskill.common.diversity import evaluate_diversity
@@ -339,8 +348,9 @@ class BlackBoxEvalCallback(BaseCallback):
             self.logger.record("eval/mean_active_experts", diversity.active_experts)
             if diversity.has_modes:
                 self.logger.record("eval/solution_modes", diversity.solution_modes)
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(self.num_timesteps)
+        # the logger's step: the model's num_timesteps (episodes here; simulator steps for a step-based subclass)
+        self.logger.record("time/total_timesteps", self.model.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.model.num_timesteps)
         if result.mean_reward > self.best_mean_reward:
             self.best_mean_reward = result.mean_reward
             if self.best_model_save_path is not None:

@@ -9,6 +9,8 @@ every ``--eval-freq`` episodes with :class:`~sb3_diskill.common.evaluation.Black
 (what was run) and ``summary.json`` (when it finished; a run with one is skipped unless ``--overwrite``).
 Each run prints a progress line every 10% of its budget. ``--eval-freq`` is rounded to a multiple of the
 algorithm's episodes per iteration (evaluations happen at iteration ends), so checkpoints are evenly spaced.
+``ppo`` (SB3's PPO, the paper's step-based baseline) runs on the task's step-based twin, counted and evaluated in
+episodes (:mod:`sb3_diskill.evaluate.step_based`; no diversity metrics, no Figure 2 plots).
 
 Runs are executed in parallel local processes (spawned, one run per process, one torch thread and one
 simulation thread each), or on a Ray cluster with ``--ray-address`` (``auto``, ``ray://host:port`` or

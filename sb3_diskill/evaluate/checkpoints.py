@@ -134,12 +134,14 @@ def _to_tuples(value: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------------------- the file
-def write_checkpoint(path: Path, model: Any, state: dict[str, Any]) -> None:
-    """Write ``model`` and ``state`` into one zip, atomically (the previous checkpoint survives a kill).
+def write_checkpoint(path: Path, model: Any, state: dict[str, Any], files: dict[str, bytes] | None = None) -> None:
+    """Write ``model``, ``state`` and further ``files`` into one zip, atomically (the previous checkpoint survives a
+    kill).
 
     :param path: the checkpoint file
     :param model: the algorithm
     :param state: plain data (JSON)
+    :param files: further members, name -> content (e.g. a step-based run's ``VecNormalize`` statistics)
     """
     model_bytes = io.BytesIO()
     model.save(model_bytes)
@@ -147,6 +149,10 @@ def write_checkpoint(path: Path, model: Any, state: dict[str, Any]) -> None:
     with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("model.zip", model_bytes.getvalue())
         zf.writestr("state.json", json.dumps({"version": CHECKPOINT_VERSION, **state}))
+        for name, content in (files or {}).items():
+            if name in ("model.zip", "state.json"):
+                raise ValueError(f"files: {name!r} is the checkpoint's own member")
+            zf.writestr(name, content)
     atomic_write_bytes(path, archive.getvalue())
 
 
@@ -169,6 +175,16 @@ def read_checkpoint(path: Path) -> tuple[bytes, dict[str, Any]]:
             "start the run anew with --overwrite"
         )
     return model_bytes, state
+
+
+def checkpoint_files(path: Path) -> dict[str, bytes]:
+    """The further members of a checkpoint (``files`` of :func:`write_checkpoint`).
+
+    :param path: the checkpoint file
+    :return: name -> content (empty for a checkpoint without any)
+    """
+    with zipfile.ZipFile(path) as zf:
+        return {name: zf.read(name) for name in zf.namelist() if name not in ("model.zip", "state.json")}
 
 
 def trim_progress_csv(path: Path, num_timesteps: int) -> str:
@@ -236,6 +252,11 @@ class RunCheckpoint(BaseCallback):
     :param handle_sigterm: pause at the next iteration end on SIGTERM (main thread only)
     :param stop_requested: polled at every iteration end: True pauses the run (e.g. a campaign's SIGTERM that came
         before this callback's handler was installed, or a stop flag shared between processes)
+    :param ready: polled at every iteration end: False defers a due checkpoint (and a pause) to the next iteration
+        end at which it is True (a step-based run can be resumed exactly only where all its envs start an episode);
+        None: always ready
+    :param extra_state: called at every save: further plain data for ``state.json`` (under ``"extra"``) and further
+        files for the checkpoint (None: none)
     """
 
     def __init__(
@@ -249,6 +270,8 @@ class RunCheckpoint(BaseCallback):
         pause_at: int | None = None,
         handle_sigterm: bool = True,
         stop_requested: Callable[[], bool] | None = None,
+        ready: Callable[[], bool] | None = None,
+        extra_state: Callable[[], tuple[dict[str, Any], dict[str, bytes]]] | None = None,
     ) -> None:
         super().__init__()
         if not interval_s > 0:
@@ -262,6 +285,8 @@ class RunCheckpoint(BaseCallback):
         self.pause_at = pause_at
         self.handle_sigterm = handle_sigterm
         self.stop_requested = stop_requested
+        self.ready = ready
+        self.extra_state = extra_state
         self.saves = 0
         self._last_save = _clock()
         self._sigterm = False
@@ -298,21 +323,23 @@ class RunCheckpoint(BaseCallback):
         return None
 
     def _on_rollout_end(self) -> None:
-        history = self.eval_callback.evaluations_timesteps
-        evaluated = bool(history) and history[-1] == self.model.num_timesteps
+        evaluated = self.eval_callback.evaluated_now()
         self._paused = self._pause_reason()
-        self._save_pending = evaluated or self._paused is not None or _clock() - self._last_save >= self.interval_s
+        due = evaluated or self._paused is not None or _clock() - self._last_save >= self.interval_s
+        self._save_pending = self._save_pending or due  # a deferred save stays due (see ``ready``)
 
     def _on_rollout_start(self) -> None:
         # The previous iteration is complete only now: learn counts it (_n_updates, the progress of the learning-rate
         # schedules) and writes its log row after on_rollout_end.
+        if self.ready is not None and not self.ready():
+            return
         if self._save_pending:
             self.save()
         if self._paused is not None:
             raise RunPaused(self.model.num_timesteps, self._paused)
 
     def _on_training_end(self) -> None:
-        if self._save_pending:
+        if self._save_pending and (self.ready is None or self.ready()):
             self.save()
         self.close()
 
@@ -332,6 +359,9 @@ class RunCheckpoint(BaseCallback):
             "eval_callback": self.eval_callback.state_dict(),
             "wall_time": time.time(),
         }
-        write_checkpoint(self.path, self.model, state)
+        files: dict[str, bytes] = {}
+        if self.extra_state is not None:
+            state["extra"], files = self.extra_state()
+        write_checkpoint(self.path, self.model, state, files)
         self.saves += 1
         self._last_save = _clock()

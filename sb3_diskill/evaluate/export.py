@@ -13,6 +13,11 @@ the highest return, and the card says so); for a mixture with two or more succes
 also ``skills.gif``: those skills side by side in one context (:func:`diverse_episodes`). Rendering needs an
 offscreen OpenGL (``MUJOCO_GL=egl`` where there is no display).
 
+A step-based run (PPO, :mod:`sb3_diskill.evaluate.step_based`) is exported under its step-based twin's name, with
+its ``VecNormalize`` statistics in ``<env name>/vecnormalize.pkl`` where rl-zoo3 looks for them
+(``python -m sb3_diskill.enjoy --algo ppo --env diskill/Reacher5LStep-v0 -f trained --exp-id 1``), and without a
+GIF (``save_episode`` renders black-box episodes).
+
 "Best" is the seed with the highest mean return at the final checkpoint; only runs with a ``summary.json`` count.
 """
 
@@ -137,23 +142,30 @@ def export_trained(
     import gymnasium as gym
 
     import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
+    from sb3_diskill.evaluate import step_based
     from sb3_diskill_envs.rendering import save_episode
 
     cards = []
     for (algo, env_id), runs in sorted(finished_runs(out).items()):
         best = max(runs, key=lambda run: run["final_return"])
-        name = env_name(env_id)
+        is_step_based = algo in step_based.STEP_BASED_ALGOS
+        # a step-based model runs on the twin: rl-zoo3's layout under the twin's name, VecNormalize in <name>/
+        name = env_name(step_based.step_twin(env_id) if is_step_based else env_id)
         folder = trained / algo / f"{name}_1"
         folder.mkdir(parents=True, exist_ok=True)
         target = folder / f"{name}.zip"
         shutil.copyfile(best["run_dir"] / "model.zip", target)
+        statistics = best["run_dir"] / step_based.VEC_NORMALIZE_FILE
+        if is_step_based and statistics.is_file():
+            (folder / name).mkdir(exist_ok=True)
+            shutil.copyfile(statistics, folder / name / step_based.VEC_NORMALIZE_FILE)
         config = json.loads((best["run_dir"] / "config.json").read_text())
         card: dict[str, Any] = {
             "algo": algo,
             "env_id": env_id,
             "seed": best["summary"]["seed"],
             "budget": best["summary"]["budget"],
-            "episodes": best["summary"]["num_timesteps"],
+            "episodes": best["summary"].get("episodes", best["summary"]["num_timesteps"]),
             "final_mean_return": best["final_return"],
             "final_success_rate": best["final_success"],
             "seeds_compared": sorted(run["summary"]["seed"] for run in runs),
@@ -162,7 +174,9 @@ def export_trained(
             "hyperparams": config.get("hyperparams"),
             "env_kwargs": config.get("env_kwargs"),
         }
-        if gif:
+        if gif and is_step_based:
+            log(f"{algo} on {env_id}: no episode.gif (save_episode renders black-box episodes)")
+        elif gif:
             model = load_algo_class(algo).load(target, safe=True, device="cpu")
             env = gym.make(env_id, render_mode="rgb_array", **config.get("env_kwargs", {}))
             context, params, solved = solved_episode(model, env)

@@ -26,10 +26,12 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_diskill.common.safe_io import atomic_write_bytes, atomic_write_text, resolve_inside
+from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.checkpoints import (
     CHECKPOINT_NAME,
     RunCheckpoint,
     RunPaused,
+    checkpoint_files,
     read_checkpoint,
     restore_progress_csv,
     trim_progress_csv,
@@ -82,30 +84,37 @@ class RunProgress(BaseCallback):
     :param label: the run's name in the lines (algorithm, task, seed)
     :param budget: the run's episodes
     :param every: share of the budget between two lines
+    :param episodes: the model's episodes so far (default: its ``num_timesteps``, a black-box algorithm's count)
     """
 
-    def __init__(self, label: str, budget: int, every: float = 0.1) -> None:
+    def __init__(self, label: str, budget: int, every: float = 0.1, episodes: Callable[[], int] | None = None) -> None:
         super().__init__()
         self.label = label
         self.budget = int(budget)
         self.step = max(int(self.budget * every), 1)
+        self.episodes = episodes
         self._next = self.step
         self._start = 0.0
+        self._done_at_start = 0
+
+    def _episodes(self) -> int:
+        return self.episodes() if self.episodes is not None else int(self.model.num_timesteps)
 
     def _on_training_start(self) -> None:
         self._start = time.perf_counter()
-        self._next = self.model.num_timesteps + self.step
+        self._done_at_start = self._episodes()
+        self._next = self._done_at_start + self.step
 
     def _on_step(self) -> bool:
         return True
 
     def _on_rollout_end(self) -> None:
-        done = self.model.num_timesteps
+        done = self._episodes()
         if done < self._next:
             return
         self._next = (done // self.step + 1) * self.step
         elapsed = time.perf_counter() - self._start
-        left = elapsed * max(self.budget - done, 0) / max(done, 1)
+        left = elapsed * max(self.budget - done, 0) / max(done - self._done_at_start, 1)  # at this attempt's pace
         returns = [info["r"] for info in self.model.ep_info_buffer]
         success = self.model.ep_success_buffer
         print(
@@ -128,9 +137,12 @@ RESUME_KEYS = (
     "hyperparams",
     "env_kwargs",
     "n_diversity_contexts",
+    "vec_env",
 )
 #: what a run writes into its folder (a fresh start removes them first, so no stale file survives)
-RUN_OUTPUTS = ("evaluations.npz", "model.zip", "summary.json", "error.txt", "attempts.jsonl", CHECKPOINT_NAME, "tb")
+RUN_OUTPUTS = ("evaluations.npz", "model.zip", "summary.json", "error.txt", "attempts.jsonl", CHECKPOINT_NAME, "tb") + (
+    step_based.VEC_NORMALIZE_FILE,
+)
 
 
 def resume_mismatch(spec: dict[str, Any], run_dir: Path) -> list[str]:
@@ -267,16 +279,34 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         atomic_write_text(run_dir / "config.json", json.dumps(spec, indent=2, default=str))
         (run_dir / "error.txt").unlink(missing_ok=True)
         cls = load_algo_class(spec["algo"])
-        env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
-        eval_env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
-        if resume_state is not None:
-            model = cls.load(
-                io.BytesIO(model_bytes), env=env, device=resume_state.get("device", "cpu"), verbose=spec["verbose"]
+        kwargs = _materialize(spec["hyperparams"])
+        is_step_based = spec["algo"] in step_based.STEP_BASED_ALGOS
+        if is_step_based:  # PPO on the task's step-based twin, counted in episodes (sb3_diskill.evaluate.step_based)
+            twin = step_based.step_twin(spec["env_id"])
+            horizon = step_based.horizon_of(twin)
+            kwargs.setdefault("device", "cpu")
+            env = step_based.make_training_env(
+                twin, spec["vec_env"], spec["seed"], kwargs.get("gamma", 0.99), spec["env_kwargs"]
             )
+            steps_per_episode = horizon
         else:
-            kwargs = _materialize(spec["hyperparams"])
+            env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
+            steps_per_episode = 1  # one black-box step is one episode
             if "torch_threads" in constructor_keys(cls):
                 kwargs.setdefault("torch_threads", spec["threads"])  # --threads, unless the YAML or an override says
+        eval_env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])  # the black-box env: p(c)
+        if resume_state is not None:
+            load_kwargs = {"force_reset": False} if is_step_based else {}  # PPO continues from its saved _last_obs
+            model = cls.load(
+                io.BytesIO(model_bytes),
+                env=env,
+                device=resume_state.get("device", "cpu"),
+                verbose=spec["verbose"],
+                **load_kwargs,
+            )
+            if is_step_based:
+                step_based.restore_env_state(env, resume_state["extra"], checkpoint_files(checkpoint_path))
+        else:
             model = cls(spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **kwargs)
         formats = ["csv"] + (["tensorboard"] if spec["tensorboard"] else []) + (["stdout"] if spec["verbose"] else [])
         logger = configure(str(run_dir / "tb"), formats)  # opens progress.csv anew: the kept rows go back in
@@ -284,31 +314,47 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         if resume_state is not None:
             _purge_tensorboard_after(logger, int(resume_state["num_timesteps"]))
         model.set_logger(logger)
-        eval_callback = BlackBoxEvalCallback(
-            eval_env,
-            n_eval_contexts=spec["n_eval_contexts"],
-            eval_freq=spec["eval_freq"],
-            log_path=run_dir,
-            seed=spec["seed"] + 1_000_003,
-            eval_at_start=resume_state is None,  # a resumed run was evaluated where the first attempt was
-            n_diversity_contexts=spec.get("n_diversity_contexts", 100),
-            verbose=spec["verbose"],
-        )
+        eval_kwargs = {
+            "n_eval_contexts": spec["n_eval_contexts"],
+            "eval_freq": spec["eval_freq"],
+            "log_path": run_dir,
+            "seed": spec["seed"] + 1_000_003,
+            "eval_at_start": resume_state is None,  # a resumed run was evaluated where the first attempt was
+            "verbose": spec["verbose"],
+        }
+        if is_step_based:
+            eval_callback: BlackBoxEvalCallback = step_based.StepBasedEvalCallback(
+                eval_env, twin, env_kwargs=spec["env_kwargs"], **eval_kwargs
+            )
+            random_envs = {**step_based.training_envs(env), "eval_env": eval_env}
+            ready = functools.partial(step_based.at_episode_start, model, horizon)
+            extra_state = functools.partial(step_based.capture_env_state, env)
+        else:
+            eval_callback = BlackBoxEvalCallback(
+                eval_env, n_diversity_contexts=spec.get("n_diversity_contexts", 100), **eval_kwargs
+            )
+            random_envs, ready, extra_state = {"env": env, "eval_env": eval_env}, None, None
         if resume_state is not None:
             eval_callback.load_state_dict(resume_state["eval_callback"])
         checkpoint = RunCheckpoint(
             checkpoint_path,
             eval_callback,
-            {"env": env, "eval_env": eval_env},
+            random_envs,
             interval_s=spec.get("checkpoint_interval", 600.0),
             resume_state=resume_state,
             deadline=deadline,
             pause_at=spec.get("pause_at"),
             stop_requested=_stopped,
+            ready=ready,
+            extra_state=extra_state,
         )
         label = f"{spec['algo']} on {spec['env_id']} seed {spec['seed']}"
-        callbacks = [eval_callback, checkpoint, RunProgress(label, spec["budget"])]
-        if spec["tensorboard"]:
+        callbacks = [
+            eval_callback,
+            checkpoint,
+            RunProgress(label, spec["budget"], episodes=eval_callback.episodes_done),
+        ]
+        if spec["tensorboard"] and not is_step_based:  # the Fig. 2 plots are of mixtures of experts
             hparams = {"seed": spec["seed"], "budget": spec["budget"], "hyperparams_source": spec["hyperparams_source"]}
             callbacks.append(  # a resumed run's hyperparameters are in its first attempt's events already
                 TensorBoardAnalysisCallback(
@@ -318,18 +364,26 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         if resume_state is not None:
             summary["resumed_at"] = int(model.num_timesteps)
         _record_attempt(run_dir, event="start", num_timesteps=int(model.num_timesteps))
-        remaining = spec["budget"] - model.num_timesteps
+        remaining = spec["budget"] * steps_per_episode - model.num_timesteps
         model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=resume_state is None)
         model.save(run_dir / "model")
+        if is_step_based and model.get_vec_normalize_env() is not None:  # rl-zoo3's file name, for enjoy
+            model.get_vec_normalize_env().save(str(run_dir / step_based.VEC_NORMALIZE_FILE))
         summary.update(
             status="ok",
             num_timesteps=int(model.num_timesteps),
+            episodes=eval_callback.episodes_done(),
             checkpoints=len(eval_callback.evaluations_timesteps),
             final_mean_reward=float(np.mean(eval_callback.evaluations_results[-1])),  # the last checkpoint's
             final_success_rate=float(np.mean(eval_callback.evaluations_successes[-1])),
         )
     except RunPaused as paused:
-        summary.update(status="paused", num_timesteps=paused.num_timesteps, reason=paused.reason)
+        summary.update(
+            status="paused",
+            num_timesteps=paused.num_timesteps,
+            episodes=eval_callback.episodes_done(),  # the same as num_timesteps but for a step-based run
+            reason=paused.reason,
+        )
     except Exception as error:  # noqa: BLE001  (one failed run must not take the others down)
         (run_dir / "error.txt").write_text(traceback.format_exc())
         summary.update(status="error", error=f"{type(error).__name__}: {error}")
@@ -423,13 +477,14 @@ def _init_worker(threads: int, stop_event: Any = None) -> None:
 def _describe(summary: dict[str, Any]) -> str:
     head = f"{summary['algo']} on {summary['env_id']} seed {summary['seed']}"
     if summary.get("status") == "paused":
-        done = summary.get("num_timesteps")
+        done = summary.get("episodes", summary.get("num_timesteps"))
         where = f"at {done} of {summary['budget']} episodes" if done is not None else "before it started"
         return f"{head}: paused {where} ({summary.get('reason')}); continue it with --resume"
     if summary.get("status") != "ok":
         return f"{head}: FAILED after {summary.get('wall_s', 0):.1f} s: {summary.get('error')}"
+    episodes = summary.get("episodes", summary["num_timesteps"])
     return (
-        f"{head}: {summary['num_timesteps']} episodes, {summary['checkpoints']} checkpoints, final return "
+        f"{head}: {episodes} episodes, {summary['checkpoints']} checkpoints, final return "
         f"{summary['final_mean_reward']:.4g}, success {summary['final_success_rate']:.3f} ({summary['wall_s']:.1f} s)"
     )
 

@@ -14,6 +14,7 @@ from typing import Any
 import yaml
 
 from sb3_diskill.common.safe_io import resolve_inside
+from sb3_diskill.evaluate.step_based import STEP_BASED_ALGOS, VEC_ENV_KEYS, horizon_of, step_twin
 from sb3_diskill.zoo import ABLATIONS
 
 #: algorithm name -> (class "module:Name", policy; None: the YAML's or the class's first alias)
@@ -25,6 +26,8 @@ ALGOS: dict[str, tuple[str, str | None]] = {
     # the TT ablations of the paper's "ACL Benefits" (sb3_diskill.zoo.ABLATIONS): Di-SkilL's YAML entry, then these
     "diskill_v2": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
     "diskill_v3": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
+    # step-based, on the task's step-based twin (sb3_diskill.evaluate.step_based): hyperparams/ppo.yml's entry of it
+    **STEP_BASED_ALGOS,
 }
 #: YAML files tried per algorithm, in order (hyperparams/<name>.yml)
 HYPERPARAM_FILES: dict[str, tuple[str, ...]] = {
@@ -135,8 +138,10 @@ class RunSpec:
     checkpoint_interval: float = 600.0
     #: ``time.time()`` at which the run checkpoints and pauses (None: no limit)
     deadline: float | None = None
-    #: pause once this many episodes are done (None: never)
+    #: pause once this many episodes are done (None: never; simulator steps for a step-based run)
     pause_at: int | None = None
+    #: a step-based run's training envs (rl-zoo3's ``n_envs``, ``normalize``, ``normalize_kwargs``); {}: black-box
+    vec_env: dict[str, Any] = field(default_factory=dict)
 
 
 def run_dir_of(out: Path, algo: str, env_id: str, seed: int) -> Path:
@@ -205,9 +210,11 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
             if key in valid or key in SPECIAL_KEYS or key == "policy_kwargs":
                 unused.discard(key)
         for env_id in args.envs:
-            hyperparams, source = read_hyperparams(algo, env_id, Path(args.hyperparams_dir))
-            log(f"{algo} on {env_id}: hyperparameters from {source}")
-            dropped = sorted(ZOO_ONLY_KEYS & set(hyperparams))
+            step_based = algo in STEP_BASED_ALGOS
+            yaml_id = step_twin(env_id) if step_based else env_id  # PPO's entry is its twin's
+            hyperparams, source = read_hyperparams(algo, yaml_id, Path(args.hyperparams_dir))
+            log(f"{algo} on {env_id}: hyperparameters from {source}" + (f" (runs on {yaml_id})" if step_based else ""))
+            dropped = sorted((ZOO_ONLY_KEYS - (VEC_ENV_KEYS if step_based else frozenset())) & set(hyperparams))
             if dropped:
                 log(f"{algo} on {env_id}: ignoring rl-zoo3-only keys {dropped}")
             for key in dropped:
@@ -217,7 +224,10 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                 hyperparams.update(ABLATIONS[algo])
             hyperparams.update({k: v for k, v in unscoped.items() if k in valid or k in SPECIAL_KEYS})
             hyperparams.update(overrides.get(algo, {}))
+            vec_env = {key: hyperparams.pop(key) for key in sorted(VEC_ENV_KEYS & set(hyperparams)) if step_based}
             n_timesteps = hyperparams.pop("n_timesteps", None)
+            if step_based and n_timesteps is not None:
+                n_timesteps = int(n_timesteps) // horizon_of(yaml_id)  # the YAML counts steps, budgets count episodes
             budget = args.budget if args.budget is not None else n_timesteps
             if budget is None:
                 raise ValueError(f"{algo} on {env_id}: give --budget (the YAML has no n_timesteps)")
@@ -262,6 +272,7 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                         n_diversity_contexts=int(getattr(args, "n_diversity_contexts", 100)),
                         resume=bool(getattr(args, "resume", False)),
                         checkpoint_interval=float(getattr(args, "checkpoint_interval", 600.0)),
+                        vec_env=vec_env,
                     )
                 )
     if unused:

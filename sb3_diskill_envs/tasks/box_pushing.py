@@ -513,8 +513,8 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
     Every step ``-R_rod - R_rod_rotation - 0.02 tau_t - err(q, qd)`` from the state after the step, with
     ``tau_t = sum_i (10 a_i)^2``; at the 100th step additionally ``-350 R_goal - 200 R_rotation - 50 ||qd_T||``
     (the authors' released reward by default, ``variant="paper"`` for the appendix's; see
-    :class:`BoxPushingObstacleEnv`). ``info`` holds the step's terms; the last step adds ``success`` and the
-    final errors.
+    :class:`BoxPushingObstacleEnv`). ``info`` holds the step's terms; the last step adds ``success`` (also as
+    SB3's ``is_success``) and the final errors.
 
     ## Starting state
     Robot in the authors' initial configuration with the rod in the box at rest; goal and obstacle from
@@ -578,6 +578,7 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
         self._start_state, self._context_adr, self._context_offset = _start_state(self.model, template)
         self._steps = 0
         self._reset_context: np.ndarray | None = None
+        self._context = np.full(5, np.nan)  # set by every reset
         self._goal_pos, self._goal_quat = goal_poses(CONTEXT_LOW[None])
         self._obstacle_pos = np.zeros(3)
 
@@ -612,10 +613,16 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
         state[self._context_adr] = context - self._context_offset
         mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         mujoco.mj_forward(self.model, self.data)
+        self._context = context.copy()
         self._goal_pos, self._goal_quat = goal_poses(context[None])
         self._obstacle_pos = np.array([context[3], context[4], GOAL_Z])
         self._steps = 0
         return self._get_obs()
+
+    @property
+    def context(self) -> np.ndarray:
+        """The current episode's context (5,): ``reset(options={"context": env.context})`` starts it again."""
+        return self._context.copy()
 
     def step(self, action: np.ndarray):
         action = as_real_array(action, "action")  # refuses strings and complex values
@@ -650,6 +657,7 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
             info["success"] = bool(
                 final["box_goal_distance"][0] < SUCCESS_DISTANCE and final["box_goal_rotation"][0] < SUCCESS_ROTATION
             )
+            info["is_success"] = info["success"]  # SB3's key (Monitor, ep_success_buffer, EvalCallback)
         reward = sum(info[name] for name in STEP_TERMS + FINAL_TERMS)
         if self.render_mode == "human":
             self.render()

@@ -266,6 +266,7 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
 
     ## Episode end
     ``terminated`` after 200 steps (the task has a fixed horizon; its last reward depends on it).
+    The last step's ``info`` has ``distance``, ``success`` (also as SB3's ``is_success``) and the reward terms.
 
     ## Version history
     - v0: first version. Changed in place (sb3-diskill 0.2): the model of :class:`Reacher5LEnv` (fingertip
@@ -321,6 +322,11 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
         self._steps = 0
         return self._get_obs()
 
+    @property
+    def context(self) -> np.ndarray:
+        """The current episode's context, the goal (2,): ``reset(options={"context": env.context})`` starts it again."""
+        return self._goal.copy()
+
     def step(self, action: np.ndarray):
         action = as_real_array(action, "action")  # refuses strings and complex values
         if action.shape != (5,) or not np.all(np.isfinite(action)):
@@ -337,6 +343,7 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
             info.update(reward_goal=float(terms["reward_goal"][0]), reward_velocity=float(terms["reward_velocity"][0]))
             info["distance"] = float(terms["distance"][0])
             info["success"] = bool(terms["distance"][0] < SUCCESS_DISTANCE)
+            info["is_success"] = info["success"]  # SB3's key (Monitor, ep_success_buffer, EvalCallback)
         reward = info["reward_ctrl"] + info["reward_goal"] + info["reward_velocity"]
         if self.render_mode == "human":
             self.render()
