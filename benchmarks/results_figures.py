@@ -3,7 +3,8 @@
 For one task: the Figure 2 analysis of the best finished seed of each mixture algorithm (``plot_analysis``: context
 regions, active experts, trajectories at solved and at unsolved contexts), and the map of successful skills per
 context of every algorithm's best finished seed side by side (``plot_successful_skills``). The learning curves
-are ``evaluate``'s own ``learning_curves.png``, copied beside them.
+are ``evaluate``'s own ``learning_curves.png``, copied beside them (step-based runs, PPO, appear only there: the
+maps are of black-box policies).
 
 Run: ``MUJOCO_GL=egl python benchmarks/results_figures.py --out results/5lr --env diskill/Reacher5L-v0
 --figures docs/results --prefix 5lr``
@@ -21,6 +22,7 @@ from matplotlib.figure import Figure
 from sb3_diskill import plots
 from sb3_diskill.evaluate.export import finished_runs
 from sb3_diskill.evaluate.specs import ALGOS, load_algo_class
+from sb3_diskill.evaluate.step_based import STEP_BASED_ALGOS
 
 
 def main() -> None:
@@ -39,7 +41,11 @@ def main() -> None:
     figures.mkdir(parents=True, exist_ok=True)
     if (out / "learning_curves.png").is_file():
         shutil.copyfile(out / "learning_curves.png", figures / f"{args.prefix}_learning_curves.png")
-    runs = {algo: seeds for (algo, env_id), seeds in finished_runs(out).items() if env_id == args.env}
+    runs = {
+        algo: seeds
+        for (algo, env_id), seeds in finished_runs(out).items()
+        if env_id == args.env and algo not in STEP_BASED_ALGOS
+    }
     if not runs:
         raise SystemExit(f"no finished run of {args.env} under {out}")
     best, envs = {}, {}
