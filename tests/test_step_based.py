@@ -89,6 +89,17 @@ def test_evaluation_on_a_constructed_policy():
     assert step_based.eval_batch(500) == 100 and step_based.eval_batch(7) == 7 and step_based.eval_batch(202) == 2
 
 
+def test_evaluation_contexts_are_those_of_a_black_box_run_of_the_seed():
+    callback = step_based.StepBasedEvalCallback(REACHER, "diskill/Reacher5LStep-v0", n_eval_contexts=4, seed=7)
+    callback.model = _StillPolicy()
+    first, second = callback._run_protocol().contexts, callback._run_protocol().contexts
+    # evaluate_black_box's draws from the same seed: the contexts, then one integer (its torch seed), per evaluation
+    rng, env = np.random.default_rng(7), gym.make(REACHER).unwrapped
+    np.testing.assert_array_equal(first, env.sample_contexts(4, rng))
+    rng.integers(2**63)
+    np.testing.assert_array_equal(second, env.sample_contexts(4, rng))
+
+
 def _spec(run_dir: Path, budget: int, eval_freq: int, **extra) -> dict:
     spec = cli.RunSpec(
         "ppo",

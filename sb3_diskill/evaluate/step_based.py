@@ -9,8 +9,9 @@ black-box algorithms':
   ``n_envs`` training envs run in lockstep (every task here has a fixed horizon and no early termination), so
   after ``t`` steps ``n_envs x floor(t / (n_envs x horizon))`` episodes are complete (:func:`episodes_done`).
 - **Evaluation** (:class:`StepBasedEvalCallback`) at the first PPO iteration end at or past every multiple of
-  ``eval_freq`` episodes: contexts drawn from p(c) as for the black-box algorithms
-  (``sample_contexts`` of the black-box env), one episode each with PPO's deterministic (mean) action on the
+  ``eval_freq`` episodes: contexts drawn from p(c) as for the black-box algorithms (``sample_contexts`` of the
+  black-box env, from the same random stream: the k-th evaluation of a seed has the contexts of the k-th evaluation
+  of a black-box run of that seed), one episode each with PPO's deterministic (mean) action on the
   observations normalised with the training statistics (rl-zoo3's ``normalize``), the raw return and the task's
   success flag at the last step. ``evaluations.npz`` has the black-box layout (``timesteps`` in episodes); the
   diversity metrics do not apply (one policy, no experts).
@@ -207,4 +208,7 @@ class StepBasedEvalCallback(BlackBoxEvalCallback):
 
     def _run_protocol(self) -> EvalResult:
         contexts = np.asarray(self.eval_env.sample_contexts(self.n_eval_contexts, self._rng), dtype=np.float64)
+        # the draw with which evaluate_black_box seeds its expert choice: a black-box run with the callback's seed is
+        # then evaluated on the same contexts at every checkpoint
+        self._rng.integers(2**63)
         return evaluate_step_based(self.model, contexts, self._venv)
