@@ -368,3 +368,13 @@ def test_aggregate_diversity_per_checkpoint_where_every_seed_has_a_value(tmp_pat
     by_checkpoint = {row["checkpoint"]: row for row in rows}
     assert np.isnan(by_checkpoint[0]["solution_modes_iqm"]) and by_checkpoint[2]["solution_modes_iqm"] == 1.0
     assert by_checkpoint[2]["successful_skills_iqm"] == pytest.approx(3.5)  # the middle seed's mean of 2+1, 3+1
+
+
+def test_a_run_folder_from_before_a_new_setting_stays_resumable(tmp_path):
+    from sb3_diskill.evaluate.runs import resume_mismatch
+
+    spec = _spec(tmp_path, "diskill", BANDIT, 48, 24, TINY)
+    saved = {key: value for key, value in spec.items() if key != "vec_env"}  # config.json of an older version
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert resume_mismatch(spec, tmp_path) == []  # the missing key is the field's default
+    assert resume_mismatch({**spec, "vec_env": {"n_envs": 2}}, tmp_path) == ["vec_env: {} -> {'n_envs': 2}"]

@@ -155,9 +155,22 @@ def resume_mismatch(spec: dict[str, Any], run_dir: Path) -> list[str]:
     config = run_dir / "config.json"
     if not config.is_file():
         return ["config.json missing"]
-    saved = json.loads(config.read_text())
+    saved = {**_spec_defaults(), **json.loads(config.read_text())}  # a key added since the run started: its default
     now = json.loads(json.dumps(spec, default=str))  # as it would be saved
     return [f"{key}: {saved.get(key)!r} -> {now.get(key)!r}" for key in RESUME_KEYS if saved.get(key) != now.get(key)]
+
+
+def _spec_defaults() -> dict[str, Any]:
+    """The defaults of :class:`~sb3_diskill.evaluate.specs.RunSpec`'s fields, as ``config.json`` would hold them."""
+    import dataclasses
+
+    defaults = {}
+    for spec_field in dataclasses.fields(RunSpec):
+        if spec_field.default is not dataclasses.MISSING:
+            defaults[spec_field.name] = spec_field.default
+        elif spec_field.default_factory is not dataclasses.MISSING:
+            defaults[spec_field.name] = spec_field.default_factory()
+    return json.loads(json.dumps(defaults, default=str))
 
 
 @functools.cache
