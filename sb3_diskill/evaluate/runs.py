@@ -140,8 +140,9 @@ RESUME_KEYS = (
     "vec_env",
 )
 #: what a run writes into its folder (a fresh start removes them first, so no stale file survives)
-RUN_OUTPUTS = ("evaluations.npz", "model.zip", "summary.json", "error.txt", "attempts.jsonl", CHECKPOINT_NAME, "tb") + (
-    step_based.VEC_NORMALIZE_FILE,
+RUN_OUTPUTS = (
+    *("evaluations.npz", "model.zip", step_based.VEC_NORMALIZE_FILE, "summary.json", "error.txt", "attempts.jsonl"),
+    *(CHECKPOINT_NAME, "tb"),
 )
 
 
