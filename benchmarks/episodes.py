@@ -21,6 +21,7 @@ import time
 import gymnasium as gym
 import mujoco
 import numpy as np
+from machine import describe_machine  # benchmarks/machine.py (the script's folder is on sys.path)
 
 import sb3_diskill_envs
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv, load_asset
@@ -122,6 +123,7 @@ def main() -> None:
     ids = args.ids or [
         i for i in sorted(sb3_diskill_envs.BLACK_BOX_IDS) if isinstance(gym.make(i).unwrapped, MuJoCoBlackBoxEnv)
     ]
+    print(describe_machine())
     print(f"batch {args.batch}, best of {args.repeats}; ms per episode; peak MB per episode of {args.memory_batch}")
     print(
         "| task | physics alone | one step | batch 1 thread | batch 2 threads | batch1/physics | 2t speed-up "

@@ -16,6 +16,7 @@ import argparse
 import gymnasium as gym
 import numpy as np
 import torch as th
+from machine import describe_machine  # benchmarks/machine.py (the script's folder is on sys.path)
 
 from sb3_diskill import DiSkilL
 from sb3_diskill.zoo import load_hyperparams
@@ -36,6 +37,7 @@ def main() -> None:
         th.set_num_threads(args.threads_torch)
     table = load_hyperparams("diskill")
     threads = f"torch threads {th.get_num_threads()} (expert and critic updates: 1)"
+    print(describe_machine())
     print(f"seconds per iteration (mean of {args.iterations}, after one warm-up); {threads}")
     print("| task | K x n | " + " | ".join(PHASES) + " | iteration | updates share | whole run (h) |")
     print("|---" * (len(PHASES) + 5) + "|")

@@ -15,6 +15,7 @@ import argparse
 import time
 
 import torch as th
+from machine import describe_machine  # benchmarks/machine.py (the script's folder is on sys.path)
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
@@ -35,6 +36,7 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(args.threads_torch)
     table = load_hyperparams("ppo")
+    print(describe_machine())
     print(f"PPO, seconds per iteration (mean of {args.iterations} after a warm-up); torch threads {args.threads_torch}")
     print("| task | steps per iteration | iteration (s) | steps/s | quarter budget (steps, h) | full (steps, h) |")
     print("|---|---|---|---|---|---|")

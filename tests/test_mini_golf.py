@@ -20,7 +20,6 @@ from sb3_diskill_envs.tasks.mini_golf import (
     MODE_NAMES,
     PAPER_CONTEXT_HIGH,
     PAPER_CONTEXT_LOW,
-    STATIC_OBSTACLE_XY,
     invalid_return,
     joint_excess,
     mini_golf_modes,
@@ -288,7 +287,7 @@ def test_modes_on_constructed_paths():
     # travelling -y, +x is on the ball's left: at x = 0.6 both obstacles lie on the right (the ball passes left of
     # both: 0); at 0.45 the green one (0.5) lies on the left, the blue post (0.425) on the right: 1; at 0.3 both on
     # the left: 3; no hit: -1
-    np.testing.assert_array_equal(mini_golf_modes(paths, contexts, hit), [0, 1, 3, -1])
+    np.testing.assert_array_equal(mini_golf_modes(paths, contexts, hit, np.array([0.425, -0.0625])), [0, 1, 3, -1])
     assert MODE_NAMES[1].startswith("right of the green") and MODE_NAMES[2].endswith("right of the blue post")
 
 
@@ -301,7 +300,7 @@ def test_task_space_paths_of_a_miss(env):
     np.testing.assert_allclose(
         paths["paths"], np.broadcast_to(np.array([[[0.425, 0.5]], [[0.3, 0.5]]]), (2, 101, 2)), atol=1e-6
     )
-    np.testing.assert_allclose(paths["targets"][1], [[0.6, -0.7], [0.4, -0.2], STATIC_OBSTACLE_XY])
+    np.testing.assert_allclose(paths["targets"][1], [[0.6, -0.7], [0.4, -0.2], [0.425, -0.0625]])
     assert paths["boundary"] is LANE_OUTLINE
     _, infos = env.execute(contexts, params)
     np.testing.assert_array_equal(infos["mode"], [-1, -1])  # no hit, no mode

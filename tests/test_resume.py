@@ -235,12 +235,17 @@ def test_sigterm_checkpoints_and_pauses_a_local_process_campaign(tmp_path):
     argv, out = _campaign(tmp_path, 1200, 240, seeds=2, workers=1)
     process = subprocess.Popen([sys.executable, "-m", "sb3_diskill.evaluate", *argv], cwd=Path(__file__).parents[1])
     first = cli.run_dir_of(out, "diskill", BANDIT, 0)
-    deadline = time.time() + 120
-    while not (first / CHECKPOINT_NAME).is_file():  # the first checkpoint (after the evaluation at 0... at 240)
-        assert time.time() < deadline and process.poll() is None, "no checkpoint within 120 s"
-        time.sleep(0.05)
-    process.send_signal(signal.SIGTERM)
-    assert process.wait(timeout=120) == 0
+    try:
+        deadline = time.time() + 120
+        while not (first / CHECKPOINT_NAME).is_file():  # the first checkpoint (after the evaluation at 0... at 240)
+            assert time.time() < deadline and process.poll() is None, "no checkpoint within 120 s"
+            time.sleep(0.05)
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=120) == 0
+    finally:  # a failed wait must not leave the campaign running beside the rest of the suite
+        if process.poll() is None:
+            process.kill()
+            process.wait()
     log = (out / "evaluate.log").read_text()
     assert "0 runs done, 2 paused" in log, log
     assert not (first / "summary.json").exists() and (first / CHECKPOINT_NAME).is_file()

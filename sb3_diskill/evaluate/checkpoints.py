@@ -50,6 +50,8 @@ CHECKPOINT_NAME = "checkpoint.zip"
 _clock = time.monotonic
 #: bump when the layout changes; older checkpoints are refused with a clear error
 CHECKPOINT_VERSION = 1
+# The checkpoint zip's own members: the algorithm's SB3 zip and the run's state (JSON)
+_MODEL_MEMBER, _STATE_MEMBER = "model.zip", "state.json"
 
 
 class RunPaused(Exception):
@@ -147,10 +149,10 @@ def write_checkpoint(path: Path, model: Any, state: dict[str, Any], files: dict[
     model.save(model_bytes)
     archive = io.BytesIO()
     with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        zf.writestr("model.zip", model_bytes.getvalue())
-        zf.writestr("state.json", json.dumps({"version": CHECKPOINT_VERSION, **state}))
+        zf.writestr(_MODEL_MEMBER, model_bytes.getvalue())
+        zf.writestr(_STATE_MEMBER, json.dumps({"version": CHECKPOINT_VERSION, **state}))
         for name, content in (files or {}).items():
-            if name in ("model.zip", "state.json"):
+            if name in (_MODEL_MEMBER, _STATE_MEMBER):
                 raise ValueError(f"files: {name!r} is the checkpoint's own member")
             zf.writestr(name, content)
     atomic_write_bytes(path, archive.getvalue())
@@ -165,8 +167,8 @@ def read_checkpoint(path: Path) -> tuple[bytes, dict[str, Any]]:
     """
     try:
         with zipfile.ZipFile(path) as zf:
-            model_bytes = zf.read("model.zip")
-            state = json.loads(zf.read("state.json"))
+            model_bytes = zf.read(_MODEL_MEMBER)
+            state = json.loads(zf.read(_STATE_MEMBER))
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as error:
         raise ValueError(f"{path} is not a run checkpoint (model.zip + state.json): {error}") from error
     if state.get("version") != CHECKPOINT_VERSION:
@@ -184,7 +186,7 @@ def checkpoint_files(path: Path) -> dict[str, bytes]:
     :return: name -> content (empty for a checkpoint without any)
     """
     with zipfile.ZipFile(path) as zf:
-        return {name: zf.read(name) for name in zf.namelist() if name not in ("model.zip", "state.json")}
+        return {name: zf.read(name) for name in zf.namelist() if name not in (_MODEL_MEMBER, _STATE_MEMBER)}
 
 
 def trim_progress_csv(path: Path, num_timesteps: int) -> str:
@@ -322,6 +324,9 @@ class RunCheckpoint(BaseCallback):
             return f"pause_at={self.pause_at}"
         return None
 
+    def _ready(self) -> bool:
+        return self.ready is None or self.ready()
+
     def _on_rollout_end(self) -> None:
         evaluated = self.eval_callback.evaluated_now()
         self._paused = self._pause_reason()
@@ -331,7 +336,7 @@ class RunCheckpoint(BaseCallback):
     def _on_rollout_start(self) -> None:
         # The previous iteration is complete only now: learn counts it (_n_updates, the progress of the learning-rate
         # schedules) and writes its log row after on_rollout_end.
-        if self.ready is not None and not self.ready():
+        if not self._ready():
             return
         if self._save_pending:
             self.save()
@@ -339,7 +344,7 @@ class RunCheckpoint(BaseCallback):
             raise RunPaused(self.model.num_timesteps, self._paused)
 
     def _on_training_end(self) -> None:
-        if self._save_pending and (self.ready is None or self.ready()):
+        if self._save_pending and self._ready():
             self.save()
         self.close()
 

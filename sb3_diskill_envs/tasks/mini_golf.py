@@ -45,7 +45,6 @@ INVALID_WEIGHT = 20.0
 INVALID_OFFSET = 5.0
 DURATION_WEIGHT = 3.0
 COND3_VARIANTS = ("authors", "paper")
-STATIC_OBSTACLE_XY = np.array([0.425, -0.0625])  # the blue post of mini_golf.xml
 # The lane seen from above: the walls' inner faces (x = 0.155, 0.695) from the goal line to the walls' far end.
 LANE_OUTLINE = np.array([[0.155, GOAL_Y], [0.155, 0.6], [0.695, 0.6], [0.695, GOAL_Y], [0.155, GOAL_Y]])
 #: Solution modes (``infos["mode"]``, :func:`mini_golf_modes`): the sides on which the ball passes the two
@@ -117,7 +116,19 @@ def mini_golf_return(
     return ctrl + task, terms
 
 
-def mini_golf_modes(ball_path: np.ndarray, contexts: np.ndarray, hit: np.ndarray) -> np.ndarray:
+def goal_centre(contexts: np.ndarray) -> np.ndarray:
+    """The goal's centre on the goal line, at the resting ball's height.
+
+    :param contexts: (B, 4) [ball x, obstacle x, obstacle y, goal x]
+    :return: (B, 3) [goal x, GOAL_Y, BALL_Z]
+    """
+    n = contexts.shape[0]
+    return np.stack([contexts[:, 3], np.full(n, GOAL_Y), np.full(n, BALL_Z)], axis=-1)
+
+
+def mini_golf_modes(
+    ball_path: np.ndarray, contexts: np.ndarray, hit: np.ndarray, static_obstacle_xy: np.ndarray
+) -> np.ndarray:
     """Solution mode of each episode: the sides on which the ball passes the green and the blue obstacle.
 
     Each side is :func:`~sb3_diskill_envs.tasks.passing_side.passing_side` of the ball's path with respect to
@@ -127,11 +138,12 @@ def mini_golf_modes(ball_path: np.ndarray, contexts: np.ndarray, hit: np.ndarray
     :param ball_path: the ball's (x, y) at every control step, (B, T + 1, 2)
     :param contexts: (B, 4) [ball x, obstacle x, obstacle y, goal x]
     :param hit: whether the club hit the ball, (B,) bool
+    :param static_obstacle_xy: (2,) the blue post's (x, y), ``MiniGolfEnv.static_obstacle_xy``
     :return: labels (B,) int64 in {-1, 0, 1, 2, 3}
     """
-    goal = np.stack([contexts[:, 3], np.full(contexts.shape[0], GOAL_Y)], axis=-1)  # (B, 2)
+    goal = goal_centre(contexts)[:, :2]  # (B, 2)
     green = passing_side(ball_path, goal, contexts[:, 1:3])
-    blue = passing_side(ball_path, goal, np.broadcast_to(STATIC_OBSTACLE_XY, goal.shape))
+    blue = passing_side(ball_path, goal, np.broadcast_to(static_obstacle_xy, goal.shape))
     return np.where(hit, green + 2 * blue, -1)
 
 
@@ -346,6 +358,8 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
         )
         obstacle, goal = model.body("obstacle").pos, model.body("goal").pos
         self._context_offset = np.array([0.0, obstacle[0], obstacle[1], goal[0]])
+        #: (2,) the blue post's (x, y): a worldbody geom, so its ``pos`` is in world coordinates
+        self.static_obstacle_xy = model.geom("static_obstacle").pos[:2].copy()
 
     def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(self._context_low, self._context_high, size=(n, 4))
@@ -383,17 +397,15 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
         """
         contexts = np.asarray(contexts, dtype=np.float64)
         paths = self.record_sensors(contexts, params, "ball_pos")[..., :2]  # (B, T + 1, 2)
-        goal = np.stack([contexts[:, 3], np.full(contexts.shape[0], GOAL_Y)], axis=-1)  # (B, 2)
-        static = np.broadcast_to(STATIC_OBSTACLE_XY, goal.shape)
+        goal = goal_centre(contexts)[:, :2]  # (B, 2)
+        static = np.broadcast_to(self.static_obstacle_xy, goal.shape)
         targets = np.stack([goal, contexts[:, 1:3], static], axis=1)  # (B, 3, 2)
         return {"paths": paths, "targets": targets, "boundary": LANE_OUTLINE, "xlabel": "x (m)", "ylabel": "y (m)"}
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         # (B, T): tau_t averaged over the physics steps of each control step
         action_cost = record.per_control_step_mean(torque_cost(record.physics(*ACTION_SENSORS)))
-        goal_pos = np.stack(
-            [contexts[:, 3], np.full(contexts.shape[0], GOAL_Y), np.full(contexts.shape[0], BALL_Z)], axis=-1
-        )
+        goal_pos = goal_centre(contexts)  # (B, 3)
         returns, terms = mini_golf_return(
             record.physics("ball_pos"),
             record.physics("tip_pos"),
@@ -403,5 +415,7 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
             self.cond3,
         )
         terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
-        terms["mode"] = mini_golf_modes(record.control("ball_pos")[..., :2], contexts, terms["ball_hit"] > 0)
+        terms["mode"] = mini_golf_modes(
+            record.control("ball_pos")[..., :2], contexts, terms["ball_hit"] > 0, self.static_obstacle_xy
+        )
         return returns, terms
