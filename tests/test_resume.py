@@ -139,6 +139,17 @@ def test_checkpoint_holds_model_and_states_and_is_written_atomically(tmp_path, m
     assert not [p for p in run_dir.iterdir() if p.name.startswith(".") or p.suffix == ".tmp"]
 
 
+def test_read_checkpoint_names_the_layout_of_a_file_that_is_not_one(tmp_path):
+    path = tmp_path / CHECKPOINT_NAME
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("model.zip", b"")  # no state.json
+    with pytest.raises(ValueError, match=r"not a run checkpoint \(model.zip \+ state.json\)"):
+        read_checkpoint(path)
+    path.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a run checkpoint"):
+        read_checkpoint(path)
+
+
 def test_checkpoints_at_least_every_interval(tmp_path, monkeypatch):
     import sb3_diskill.evaluate.checkpoints as checkpoints
 

@@ -170,7 +170,7 @@ def read_checkpoint(path: Path) -> tuple[bytes, dict[str, Any]]:
             model_bytes = zf.read(_MODEL_MEMBER)
             state = json.loads(zf.read(_STATE_MEMBER))
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as error:
-        raise ValueError(f"{path} is not a run checkpoint (model.zip + state.json): {error}") from error
+        raise ValueError(f"{path} is not a run checkpoint ({_MODEL_MEMBER} + {_STATE_MEMBER}): {error}") from error
     if state.get("version") != CHECKPOINT_VERSION:
         raise ValueError(
             f"{path}: checkpoint layout version {state.get('version')!r}, this code reads {CHECKPOINT_VERSION}; "
