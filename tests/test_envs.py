@@ -158,6 +158,20 @@ def test_render_rgb_array_and_episode_gif(env_id, tmp_path):
     env.close()
 
 
+def test_render_without_an_opengl_context_names_mujoco_gl(monkeypatch):
+    import mujoco
+
+    def no_gl(*args, **kwargs):
+        raise mujoco.FatalError("an OpenGL platform library has not been loaded into this process")
+
+    env = gym.make("diskill/Reacher5L-v0", render_mode="rgb_array", width=32, height=24)
+    context, _ = env.reset(seed=0)
+    monkeypatch.setattr(mujoco, "Renderer", no_gl)
+    with pytest.raises(RuntimeError, match="MUJOCO_GL=egl"):
+        env.render()
+    env.close()
+
+
 def test_tile_episodes_holds_the_shorter_episode_and_save_episode_tiles(tmp_path):
     from sb3_diskill_envs.rendering import tile_episodes
 

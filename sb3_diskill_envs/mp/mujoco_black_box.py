@@ -359,7 +359,13 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     # --------------------------------------------------------------------------------- rendering
     def _frame(self, state: np.ndarray) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, *self._render_size)
+            try:
+                self._renderer = mujoco.Renderer(self.model, *self._render_size)
+            except mujoco.FatalError as error:  # the usual cause: a headless machine without an offscreen GL
+                raise RuntimeError(
+                    f"render_mode='rgb_array' could not create an OpenGL context ({error}); without a display, set "
+                    "MUJOCO_GL=egl (or osmesa) before mujoco is imported"
+                ) from error
             self._render_data = mujoco.MjData(self.model)
         assert self._render_data is not None
         mujoco.mj_setState(self.model, self._render_data, state, STATE_SPEC)
