@@ -10,7 +10,7 @@ import torch as th
 from torch import nn
 
 from sb3_diskill.common.critics import ExpertCritics
-from sb3_diskill.common.networks import BatchedMLP, BoxNormalizer, get_activation_class
+from sb3_diskill.common.networks import BatchedMLP, BoxNormalizer, Tanh, get_activation_class
 
 
 def _member_as_sequential(net: BatchedMLP, k: int) -> nn.Sequential:
@@ -46,6 +46,19 @@ def test_equals_separate_sequential_mlps(activation, hidden_sizes):
         seq = _member_as_sequential(net, k)
         th.testing.assert_close(out_per_member[k], seq(x_per_member[k]), rtol=1e-5, atol=1e-6)
         th.testing.assert_close(out_shared[k], seq(x_shared), rtol=1e-5, atol=1e-6)
+
+
+def test_tanh_equals_torch_tanh_in_value_and_gradient():
+    assert get_activation_class("tanh") is Tanh
+    x = th.cat([th.linspace(-30.0, 30.0, 100_001), th.tensor([0.0, -0.0, 1e-30, float("inf"), -float("inf")])])
+    th.testing.assert_close(Tanh()(x), th.tanh(x), rtol=0, atol=2.5e-7)  # float32 rounding of 2 sigmoid(2x) - 1
+    assert Tanh()(x).abs().max() <= 1 and th.isnan(Tanh()(th.tensor([float("nan")]))).all()
+    xd = th.linspace(-8.0, 8.0, 2001, dtype=th.float64, requires_grad=True)
+    y = Tanh()(xd)
+    th.testing.assert_close(y, th.tanh(xd), rtol=0, atol=1e-15)
+    (grad,) = th.autograd.grad(y.sum(), xd)
+    th.testing.assert_close(grad, 1 - th.tanh(xd.detach()) ** 2, rtol=0, atol=1e-15)
+    assert th.autograd.gradcheck(Tanh(), (th.randn(5, 3, dtype=th.float64, requires_grad=True),))
 
 
 def test_linear_map_without_hidden_layers():

@@ -10,16 +10,49 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from math import sqrt
+from typing import Any
 
 import numpy as np
 import torch as th
 from torch import nn
 
-__all__ = ["ACTIVATIONS", "BatchedMLP", "BoxNormalizer", "get_activation_class"]
+__all__ = ["ACTIVATIONS", "BatchedMLP", "BoxNormalizer", "Tanh", "get_activation_class"]
+
+
+class _SigmoidTanh(th.autograd.Function):
+    """tanh(x) = 2 sigmoid(2x) - 1 forward, tanh's own backward ``grad * (1 - y^2)``."""
+
+    @staticmethod
+    def forward(ctx: Any, x: th.Tensor) -> th.Tensor:
+        y = th.sigmoid(x * 2).mul_(2).sub_(1)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor) -> th.Tensor:
+        (y,) = ctx.saved_tensors
+        return th.ops.aten.tanh_backward(grad, y)
+
+
+class Tanh(nn.Module):
+    """
+    The hyperbolic tangent, computed as ``2 sigmoid(2x) - 1``: the activation of every network named ``"tanh"``.
+
+    Why not ``nn.Tanh``: on the CPU builds this project runs on (torch 2.13, AVX2), torch's float32 ``tanh`` kernel
+    takes about 3.4 times as long as its ``sigmoid`` (2.8 ms against 0.85 ms for 800,000 values, one thread). The
+    context update's energy networks spend a third of their time in it; with this identity an MG iteration's context
+    update takes 20-35% less time (``benchmarks/iteration_cost.py``). The values differ from ``torch.tanh`` by at most
+    2e-7 in float32 (rounding; 1e-16 in float64), and the gradient is tanh's, ``1 - tanh(x)^2``, of the value
+    computed. Not twice differentiable (nothing here needs it).
+    """
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return _SigmoidTanh.apply(x)
+
 
 #: Activation functions that can be chosen by name.
 ACTIVATIONS: dict[str, type[nn.Module]] = {
-    "tanh": nn.Tanh,
+    "tanh": Tanh,
     "relu": nn.ReLU,
     "elu": nn.ELU,
     "leaky_relu": nn.LeakyReLU,
