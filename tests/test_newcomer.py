@@ -15,7 +15,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from sb3_diskill import BBRL, DiSkilL, evaluate, zoo
 from sb3_diskill.common.black_box_algorithm import DEFAULT_TORCH_THREADS
 from sb3_diskill.enjoy import display_available, headless_argv
-from sb3_diskill.plots import _rate_limits
+from sb3_diskill.plots.learning_curves import _rate_limits
 from sb3_diskill.svsl import SVSL
 
 BANDIT = "diskill/MultimodalBandit-v0"

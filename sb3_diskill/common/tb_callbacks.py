@@ -180,6 +180,7 @@ class TensorBoardAnalysisCallback(BaseCallback):
     def make_figures(self) -> dict[str, Any]:
         """The selected analysis figures of the current policy: name -> matplotlib Figure."""
         from sb3_diskill import plots
+        from sb3_diskill.plots._common import has_gating
 
         policy = self.model.policy
         figures = {}
@@ -187,7 +188,7 @@ class TensorBoardAnalysisCallback(BaseCallback):
         seed = self.seed
         panel_kwargs = {"n_samples": self.n_samples, "threshold": self.threshold, "seed": seed}
         for name in self.plots:
-            if name in _MOE_PLOTS and not plots._has_gating(policy):
+            if name in _MOE_PLOTS and not has_gating(policy):
                 if self.verbose >= 1:
                     print(f"TensorBoardAnalysisCallback: {name} skipped ({type(policy).__name__} has no gating)")
                 continue

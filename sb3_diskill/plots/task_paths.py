@@ -1,0 +1,136 @@
+"""Task-space paths of episodes for the trajectory panels (Fig. 2c): the path-extractor hook and the extractors
+of the 5-link reacher and the bandit (the other tasks have their own ``task_space_paths``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sb3_diskill.common.evaluation import black_box_env
+
+
+@dataclass
+class TaskPaths:
+    """What a path extractor returns for B episodes, in a 2-D task-space plane.
+
+    :param paths: (B, T, 2) paths (T = 1: points)
+    :param poses: (B, J, 2) a polyline per episode drawn at the end of the path (e.g. the arm's links), or None
+    :param targets: (B, m, 2) or (B, 2) target points of each episode's context (e.g. the goal), or None
+    :param boundary: (P, 2) polyline drawn in red (e.g. the reachable set), or None
+    :param limits: ((xmin, xmax), (ymin, ymax)) of the axes, or None (automatic)
+    :param xlabel: label of the horizontal axis
+    :param ylabel: label of the vertical axis
+    """
+
+    paths: np.ndarray
+    poses: np.ndarray | None = None
+    targets: np.ndarray | None = None
+    boundary: np.ndarray | None = None
+    limits: tuple[tuple[float, float], tuple[float, float]] | None = None
+    xlabel: str = "x"
+    ylabel: str = "y"
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+PathExtractor = Callable[[Any, np.ndarray, np.ndarray], TaskPaths]
+_PATH_EXTRACTORS: dict[str, PathExtractor] = {}
+
+
+def register_path_extractor(key: str, fn: PathExtractor) -> None:
+    """Register how to turn (contexts, params) of a task into task-space paths for :func:`plot_trajectories`.
+
+    :param key: env id (``"diskill/BoxPushingObstacle-v0"``) or env class name (``"Reacher5LEnv"``)
+    :param fn: ``fn(env, contexts (B, dc), params (B, P)) -> TaskPaths``; ``env`` is the unwrapped env
+    """
+    _PATH_EXTRACTORS[key] = fn
+
+
+def find_path_extractor(env: Any, path_fn: PathExtractor | None) -> PathExtractor:
+    if path_fn is not None:
+        return path_fn
+    own = getattr(env, "task_space_paths", None)
+    if callable(own):
+        return lambda env_, contexts, params: TaskPaths(**own(contexts, params))
+    spec = getattr(env, "spec", None)
+    for key in (getattr(spec, "id", None), type(env).__name__):
+        if key in _PATH_EXTRACTORS:
+            return _PATH_EXTRACTORS[key]
+    raise ValueError(
+        f"no task-space path extractor for {type(env).__name__} (id {getattr(spec, 'id', None)}): pass path_fn, "
+        "give the env a task_space_paths(contexts, params) method or call register_path_extractor"
+    )
+
+
+def task_paths(env: Any, contexts: np.ndarray, params: np.ndarray, path_fn: PathExtractor | None = None) -> TaskPaths:
+    """Task-space paths of B episodes through the registered (or given) path extractor.
+
+    :param env: black-box env (id, env or VecEnv)
+    :param contexts: (B, dc)
+    :param params: (B, P)
+    :param path_fn: explicit extractor (overrides the lookup)
+    :return: the paths
+    """
+    env = black_box_env(env)
+    return find_path_extractor(env, path_fn)(env, np.asarray(contexts), np.asarray(params))
+
+
+def planar_arm_fk(joint_angles: np.ndarray, link_lengths: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Forward kinematics of a planar serial arm rooted at the origin, links along +x at zero angles.
+
+    :param joint_angles: (..., D) relative joint angles
+    :param link_lengths: (D,)
+    :return: (..., D + 1, 2) positions of the base, every joint and the tip
+    """
+    lengths = np.asarray(link_lengths, dtype=np.float64)
+    if joint_angles.shape[-1] != lengths.shape[0]:
+        raise ValueError(f"joint_angles must end with {lengths.shape[0]} joints, got shape {joint_angles.shape}")
+    phi = np.cumsum(joint_angles, axis=-1)  # (..., D) absolute link angles
+    steps = lengths * np.stack([np.cos(phi), np.sin(phi)], axis=-1).swapaxes(-1, -2)  # (..., 2, D)
+    joints = np.cumsum(steps, axis=-1).swapaxes(-1, -2)  # (..., D, 2)
+    base = np.zeros((*joints.shape[:-2], 1, 2))
+    return np.concatenate([base, joints], axis=-2)
+
+
+def reacher_tip_paths(env: Any, contexts: np.ndarray, params: np.ndarray) -> TaskPaths:
+    """5-link reacher: tip path of the desired ProDMP joint trajectory (forward kinematics of ``LINK_LENGTHS``).
+
+    The path starts at the straight initial arm; the pose is the arm at the end of the desired
+    trajectory. (The executed path differs from the desired one by the PD tracking error.)
+    """
+    from sb3_diskill_envs.tasks.reacher import GOAL_RADIUS, LINK_LENGTHS
+
+    pos, _ = env.desired_trajectories(contexts, params)  # (B, T, 5)
+    pos = np.concatenate([np.zeros_like(pos[:, :1]), pos], axis=1)  # (B, T + 1, 5) from the initial state
+    joints = planar_arm_fk(pos, LINK_LENGTHS)  # (B, T + 1, 6, 2)
+    phi = np.linspace(0, 2 * np.pi, 200)
+    reach = GOAL_RADIUS + 0.05
+    return TaskPaths(
+        paths=joints[:, :, -1],
+        poses=joints[:, -1],
+        targets=contexts[:, :2],
+        boundary=GOAL_RADIUS * np.stack([np.cos(phi), np.sin(phi)], axis=-1),
+        limits=((-reach, reach), (-reach, reach)),
+        xlabel="x (m)",
+        ylabel="y (m)",
+    )
+
+
+def bandit_param_points(env: Any, contexts: np.ndarray, params: np.ndarray) -> TaskPaths:
+    """Multimodal bandit: the 2-D parameter vector as a point, the two optimal parameters as targets."""
+    bound = float(env.action_space.high[0])
+    return TaskPaths(
+        paths=params[:, None, :2],
+        targets=env.mode_centers(contexts),
+        limits=((-bound, bound), (-bound, bound)),
+        xlabel="theta[0]",
+        ylabel="theta[1]",
+    )
+
+
+register_path_extractor("diskill/Reacher5L-v0", reacher_tip_paths)
+register_path_extractor("Reacher5LEnv", reacher_tip_paths)
+register_path_extractor("diskill/MultimodalBandit-v0", bandit_param_points)
+register_path_extractor("MultimodalBanditEnv", bandit_param_points)

@@ -1,0 +1,311 @@
+"""Figure 2c: the paths of the active experts' means and of mixture samples at fixed contexts, or at candidate
+contexts classified by whether the model solves them."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+
+from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
+from sb3_diskill.plots._common import active_expert_mask, expert_colors, log_gating_of, new_axes, threshold_text
+from sb3_diskill.plots.task_paths import PathExtractor, find_path_extractor
+
+#: How :func:`plot_trajectories` chooses its contexts among the candidates of :func:`classify_contexts`.
+CONTEXT_KINDS = ("solved", "unsolved", "random")
+
+
+def _active_rows(log_gating: np.ndarray, threshold: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """(context, expert) of every active expert, at least the most probable one per context.
+
+    :param log_gating: (K, B) log pi(o|c)
+    :param threshold: gating threshold (None: 1/(2K))
+    :return: context indices (R,) and experts (R,), sorted by context, then expert
+    """
+    mask = active_expert_mask(log_gating, threshold)  # (K, B)
+    mask[np.argmax(log_gating, axis=0), np.arange(log_gating.shape[1])] = True  # an explicit threshold > 1/K
+    ctx_idx, experts = np.nonzero(mask.T)
+    return ctx_idx, experts
+
+
+def _expert_params(
+    policy: Any, contexts: np.ndarray, experts: np.ndarray, is_mean: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Means (``is_mean``) or samples of the given experts, under a forked torch RNG seeded from ``rng``.
+
+    :param policy: the policy
+    :param contexts: (R, dc)
+    :param experts: (R,)
+    :param is_mean: (R,) bool
+    :param rng: seeds the samples (the training run's torch generator stays untouched)
+    :return: (R, dtheta)
+    """
+    with th.random.fork_rng(devices=[]), th.no_grad():
+        th.manual_seed(int(rng.integers(2**63)))
+        c = policy._as_contexts(contexts)  # (R, dc)
+        e = th.as_tensor(experts, device=c.device)
+        params = expert_params(policy, c, e, sample=False)  # (R, dtheta)
+        if not is_mean.all():
+            sample = expert_params(policy, c, e, sample=True)
+            params = th.where(th.as_tensor(is_mean, device=c.device)[:, None], params, sample)
+        return params.cpu().numpy()
+
+
+@dataclass
+class CandidateContexts:
+    """Candidate contexts of the trajectory panel, classified by whether the model solves them.
+
+    :param contexts: (N, dc) the candidates, in the order drawn
+    :param solved: (N,) whether the mean of at least one active expert succeeds there
+    :param threshold: gating threshold of the active experts (None: 1/(2K))
+    """
+
+    contexts: np.ndarray
+    solved: np.ndarray
+    threshold: float | None = None
+
+    @property
+    def n_solved(self) -> int:
+        return int(self.solved.sum())
+
+    def indices(self, kind: str, n: int) -> np.ndarray:
+        """The first ``n`` candidates of a kind (fewer where fewer qualify; the candidates are random draws).
+
+        :param kind: ``"solved"``, ``"unsolved"`` or ``"random"`` (any candidate)
+        :param n: how many
+        :return: (m,) candidate indices, m <= n
+        """
+        if kind not in CONTEXT_KINDS:
+            raise ValueError(f"kind must be one of {CONTEXT_KINDS}, got {kind!r}")
+        pool = {"solved": self.solved, "unsolved": ~self.solved, "random": np.ones_like(self.solved)}[kind]
+        return np.flatnonzero(pool)[: int(n)]
+
+    def title(self, kind: str) -> str:
+        """What a panel of this kind shows, for its title."""
+        return (
+            f"(c) {kind} contexts: {self.n_solved}/{len(self.solved)} candidates solved\n"
+            "(solved: the mean of an active expert succeeds)"
+        )
+
+    def none_text(self, kind: str) -> str:
+        """What a panel says when no candidate is of its kind."""
+        return f"no {kind} context among\nthe {len(self.solved)} candidates"
+
+
+def classify_contexts(
+    model: Any,
+    env: Any,
+    n_candidates: int = 64,
+    threshold: float | None = None,
+    seed: int = 0,
+) -> CandidateContexts:
+    """Draw candidate contexts and mark those the model solves: the mean of an active expert succeeds there.
+
+    Active: gating pi(o|c) >= ``threshold`` (default 1/(2K)), at least the most probable expert. The means of
+    all active experts at all candidates run in one batched ``execute``; success is the env's ``success``
+    info. Torch's global random state is left untouched, the candidates come from a generator of ``seed``.
+
+    :param model: DiSkilL or BBRL model (or policy)
+    :param env: black-box env (id, env or VecEnv)
+    :param n_candidates: N
+    :param threshold: gating threshold (None: 1/(2K), see :func:`~sb3_diskill.common.mixture.active_threshold`)
+    :param seed: seed of the candidates
+    :return: the classified candidates
+    """
+    policy, env = _policy_of(model), black_box_env(env)
+    if int(n_candidates) != n_candidates or n_candidates < 1:
+        raise ValueError(f"n_candidates must be a positive integer, got {n_candidates}")
+    rng = np.random.default_rng(seed)
+    contexts = np.asarray(env.sample_contexts(int(n_candidates), rng), dtype=np.float64)  # (N, dc)
+    ctx_idx, experts = _active_rows(log_gating_of(policy, contexts), threshold)  # (R,), (R,)
+    params = _expert_params(policy, contexts[ctx_idx], experts, np.ones(ctx_idx.size, dtype=bool), rng)
+    _, infos = env.execute(contexts[ctx_idx], params)
+    if "success" not in infos:
+        raise ValueError(f"{type(env).__name__}.execute reports no `success`: cannot tell solved contexts")
+    solved = np.zeros(contexts.shape[0], dtype=bool)  # (N,)
+    np.logical_or.at(solved, ctx_idx, np.asarray(infos["success"], dtype=bool))
+    return CandidateContexts(contexts, solved, threshold)
+
+
+def _candidates(
+    policy: Any, env: Any, candidates: CandidateContexts | None, n_candidates: int, threshold: float | None, seed: int
+) -> CandidateContexts:
+    if candidates is None:
+        return classify_contexts(policy, env, n_candidates, threshold, seed)
+    if candidates.threshold != threshold:
+        raise ValueError(f"candidates were classified with threshold {candidates.threshold}, not {threshold}")
+    return candidates
+
+
+def _say_none(ax: Axes, text: str, title: str) -> None:
+    """An empty panel that says why it is empty."""
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize="large")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize="medium")
+
+
+def plot_trajectories(
+    model: Any,
+    env: Any,
+    contexts: np.ndarray | str,
+    ax: Axes | None = None,
+    n_samples: int = 5,
+    threshold: float | None = None,
+    path_fn: PathExtractor | None = None,
+    seed: int = 0,
+    n_contexts: int = 2,
+    n_candidates: int = 64,
+    candidates: CandidateContexts | None = None,
+) -> Figure:
+    """Figure 2c: task-space paths of the active experts' means (thick) and of mixture samples (thin).
+
+    For every context, every active expert (gating pi(o|c) >= ``threshold``, default 1/(2K); at least the most
+    probable one) contributes the path of its mean parameters; ``n_samples`` further episodes draw the expert
+    from the gating and the parameters from that expert. Colour = expert (the colours of
+    :func:`plot_context_regions`). The contexts are given, or ``n_contexts`` of a kind (``"solved"``,
+    ``"unsolved"``, ``"random"``) among the candidates of :func:`classify_contexts`; the title then says the
+    kind and how many candidates were solved, and a panel with no context of its kind says so. Torch's global
+    random state is left untouched.
+
+    :param model: DiSkilL or BBRL model (or policy)
+    :param env: black-box env (id, env or VecEnv)
+    :param contexts: (B, dc) fixed contexts, all drawn into the same axes, or a kind of :data:`CONTEXT_KINDS`
+    :param ax: axes to draw into (None: a new figure)
+    :param n_samples: sampled episodes per context
+    :param threshold: gating probability from which an expert's mean is drawn (None: 1/(2K))
+    :param path_fn: path extractor (default: the env's, see the module docstring)
+    :param seed: seed of the samples (and of the candidates)
+    :param n_contexts: number of contexts of a kind
+    :param n_candidates: number of candidates drawn for a kind (when ``candidates`` is None)
+    :param candidates: classified candidates to choose from (classified with the same ``threshold``)
+    :return: the figure
+    """
+    policy, env = _policy_of(model), black_box_env(env)
+    title = None
+    if isinstance(contexts, str):
+        kind, candidates = contexts, _candidates(policy, env, candidates, n_candidates, threshold, seed)
+        contexts, title = candidates.contexts[candidates.indices(kind, n_contexts)], candidates.title(kind)
+        if contexts.shape[0] == 0:
+            fig, ax = new_axes(ax)
+            _say_none(ax, candidates.none_text(kind), title)
+            return fig
+    contexts = np.atleast_2d(np.asarray(contexts, dtype=np.float64))  # (B, dc)
+    fig, ax = new_axes(ax)
+    _draw_trajectories(policy, env, contexts, ax, n_samples, threshold, path_fn, seed, title)
+    return fig
+
+
+def _context_text(contexts: np.ndarray) -> str:
+    return ", ".join(np.array2string(ci, precision=2) for ci in contexts)
+
+
+def _draw_trajectories(
+    policy: Any,
+    env: Any,
+    contexts: np.ndarray,
+    ax: Axes,
+    n_samples: int,
+    threshold: float | None,
+    path_fn: PathExtractor | None,
+    seed: int,
+    title: str | None,
+) -> None:
+    """Draw :func:`plot_trajectories` at (B, dc) contexts; the title (default: the contexts) gets the threshold."""
+    if not np.all(env.contexts_valid(contexts)):
+        raise ValueError(f"contexts must lie in {env.context_set_description()}, got {contexts}")
+    rng = np.random.default_rng(seed)
+    if n_samples and not callable(getattr(policy, "expert_params", None)):
+        warnings.warn(f"{type(policy).__name__} cannot sample experts (no expert_params): means only", stacklevel=3)
+        n_samples = 0
+    log_g = log_gating_of(policy, contexts)  # (K, B)
+    num_experts = log_g.shape[0]
+    colors = expert_colors(num_experts)
+    mean_ctx, mean_experts = _active_rows(log_g, threshold)  # (Rm,), (Rm,)
+    probs = np.exp(log_g - log_g.max(axis=0))
+    probs /= probs.sum(axis=0)  # (K, B)
+    sample_ctx = np.repeat(np.arange(contexts.shape[0]), n_samples)  # (Rs,)
+    sample_experts = [rng.choice(num_experts, size=n_samples, p=probs[:, b]) for b in range(contexts.shape[0])]
+    ctx_idx = np.concatenate([mean_ctx, sample_ctx])  # (R,)
+    experts = np.concatenate([mean_experts, *sample_experts]).astype(np.int64)  # (R,)
+    is_mean = np.arange(ctx_idx.size) < mean_ctx.size  # (R,)
+    params = _expert_params(policy, contexts[ctx_idx], experts, is_mean, rng)  # (R, dtheta)
+    tp = find_path_extractor(env, path_fn)(env, contexts[ctx_idx], params)
+    if tp.boundary is not None:
+        ax.plot(tp.boundary[:, 0], tp.boundary[:, 1], color="red", lw=1.0)
+    order = np.argsort(is_mean, kind="stable")  # samples first, means on top
+    for r in order:
+        color, path = colors[experts[r]], tp.paths[r]
+        if path.shape[0] == 1:
+            ax.scatter(*path[0], color=color, s=40 if is_mean[r] else 10, marker="o" if is_mean[r] else ".", zorder=3)
+        else:
+            ax.plot(
+                path[:, 0], path[:, 1], color=color, lw=2.0 if is_mean[r] else 0.7, alpha=1.0 if is_mean[r] else 0.5
+            )
+        if is_mean[r] and tp.poses is not None:
+            ax.plot(tp.poses[r, :, 0], tp.poses[r, :, 1], color=color, lw=1.5, marker="o", ms=2.5)
+    if tp.targets is not None:
+        targets = np.asarray(tp.targets).reshape(-1, 2)
+        ax.scatter(targets[:, 0], targets[:, 1], marker="*", s=160, color="red", edgecolor="k", zorder=4)
+    if tp.limits is not None:
+        ax.set_xlim(*tp.limits[0])
+        ax.set_ylim(*tp.limits[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel(tp.xlabel)
+    ax.set_ylabel(tp.ylabel)
+    title = title if title is not None else f"(c) diverse solutions: {_context_text(contexts)}"
+    ax.set_title(f"{title}\nmeans: experts with pi(o|c) >= {threshold_text(num_experts, threshold)}", fontsize=9)
+
+
+def plot_trajectory_panels(
+    model: Any,
+    env: Any,
+    contexts: np.ndarray | str = "solved",
+    n_contexts: int = 3,
+    n_samples: int = 5,
+    threshold: float | None = None,
+    path_fn: PathExtractor | None = None,
+    seed: int = 0,
+    n_candidates: int = 64,
+    candidates: CandidateContexts | None = None,
+) -> Figure:
+    """Figure 2c with one panel per context (:func:`plot_trajectories` each), what TensorBoard shows.
+
+    :param model: DiSkilL or BBRL model (or policy)
+    :param env: black-box env (id, env or VecEnv)
+    :param contexts: (B, dc) fixed contexts, or a kind of :data:`CONTEXT_KINDS`: ``n_contexts`` of the
+        candidates of :func:`classify_contexts`, the kind and the number of solved candidates in the figure's
+        title, each panel saying whether its context is solved, and a single panel saying so where none is of
+        the kind
+    :param n_contexts: number of contexts of a kind
+    :param n_samples: sampled episodes per context
+    :param threshold: gating threshold of the active experts (None: 1/(2K))
+    :param path_fn: path extractor
+    :param seed: seed of the samples and of the candidates
+    :param n_candidates: number of candidates drawn for a kind (when ``candidates`` is None)
+    :param candidates: classified candidates to choose from (classified with the same ``threshold``)
+    :return: the figure
+    """
+    policy, env = _policy_of(model), black_box_env(env)
+    if isinstance(contexts, str):
+        kind, candidates = contexts, _candidates(policy, env, candidates, n_candidates, threshold, seed)
+        chosen = candidates.indices(kind, n_contexts)
+        contexts, solved = candidates.contexts[chosen], candidates.solved[chosen]  # (B, dc), (B,)
+    else:
+        kind, contexts, solved = None, np.atleast_2d(np.asarray(contexts, dtype=np.float64)), None
+    ncols = max(contexts.shape[0], 1)
+    fig = Figure(figsize=(4.3 * ncols, 4.4), layout="constrained")
+    axes = fig.subplots(1, ncols, squeeze=False)[0]
+    for i, context in enumerate(contexts):  # no context of the kind: one empty panel
+        title = None if solved is None else f"{'solved' if solved[i] else 'unsolved'}: {_context_text(context[None])}"
+        _draw_trajectories(policy, env, context[None], axes[i], n_samples, threshold, path_fn, seed, title)
+    if kind is not None:
+        fig.suptitle(candidates.title(kind))
+        if contexts.shape[0] == 0:
+            _say_none(axes[0], candidates.none_text(kind), "")
+    return fig
