@@ -432,7 +432,7 @@ def test_resolve_inside_refuses_escapes(tmp_path):
 
 def test_evaluate_writes_nothing_outside_out(tmp_path):
     from sb3_diskill import evaluate
-    from sb3_diskill.evaluate import runs
+    from sb3_diskill.evaluate import launch
 
     out = tmp_path / "deep" / "out"
     for env_id in ("../../x", str(tmp_path / "abs")):
@@ -447,9 +447,9 @@ def test_evaluate_writes_nothing_outside_out(tmp_path):
     run_dir = out / "bbrl" / "env" / "seed_0"
     for name in ("../../escape.txt", "/tmp/escape.txt"):
         with pytest.raises(ValueError):
-            runs._write_files(run_dir, {"model.zip": b"ok", name: b"x"})
+            launch._write_files(run_dir, {"model.zip": b"ok", name: b"x"})
     assert not (out / "bbrl" / "escape.txt").exists() and not run_dir.exists()  # refused before any write
-    runs._write_files(run_dir, {"tb/progress.csv": b"a,b\n"})
+    launch._write_files(run_dir, {"tb/progress.csv": b"a,b\n"})
     assert (run_dir / "tb" / "progress.csv").read_bytes() == b"a,b\n"
 
 

@@ -37,13 +37,8 @@ Example::
 
 from sb3_diskill.evaluate.aggregate import aggregate, collect_runs
 from sb3_diskill.evaluate.cli import RunLog, main, parse_args
-from sb3_diskill.evaluate.runs import (
-    RunProgress,
-    make_env,
-    run_experiments,
-    run_one,
-    run_one_collect,
-)
+from sb3_diskill.evaluate.launch import run_experiments, run_one_collect
+from sb3_diskill.evaluate.runs import RunProgress, make_env, run_one
 from sb3_diskill.evaluate.specs import (
     ALGOS,
     DEFAULT_HYPERPARAMS_DIR,

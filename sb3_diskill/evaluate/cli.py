@@ -10,7 +10,8 @@ from pathlib import Path
 
 from sb3_diskill.evaluate.aggregate import aggregate
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
-from sb3_diskill.evaluate.runs import resume_mismatch, run_experiments
+from sb3_diskill.evaluate.launch import run_experiments
+from sb3_diskill.evaluate.runs import resume_mismatch
 from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, build_specs
 
 

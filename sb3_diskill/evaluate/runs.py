@@ -1,31 +1,26 @@
-"""Running runs: one (algorithm, task, seed) trained and evaluated in a process, many in local processes or on Ray."""
+"""One run: an (algorithm, task, seed) trained and evaluated in a process, with its checkpoints and resume.
+
+Many runs at once (local processes, Ray, SIGTERM): :mod:`sb3_diskill.evaluate.launch`.
+"""
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import importlib
 import inspect
 import io
 import json
-import multiprocessing as mp
 import os
 import shutil
-import signal
-import sys
-import tempfile
 import time
 import traceback
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_diskill.common.safe_io import atomic_write_bytes, atomic_write_text, resolve_inside
+from sb3_diskill.common.safe_io import atomic_write_text
 from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.checkpoints import (
     CHECKPOINT_NAME,
@@ -39,7 +34,8 @@ from sb3_diskill.evaluate.checkpoints import (
 from sb3_diskill.evaluate.specs import RunSpec, constructor_keys, load_algo_class
 
 
-def _limit_threads(threads: int) -> None:
+def limit_threads(threads: int) -> None:
+    """Cap the BLAS/OpenMP threads of this process and the processes it starts (where not set already)."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
 
@@ -221,7 +217,8 @@ def _record_attempt(run_dir: Path, **entry: Any) -> None:
         f.write(json.dumps(entry, default=str) + "\n")
 
 
-def _clear_outputs(run_dir: Path) -> None:
+def clear_outputs(run_dir: Path) -> None:
+    """Remove what an earlier attempt of a run left in its folder (:data:`RUN_OUTPUTS`), before it starts afresh."""
     for name in RUN_OUTPUTS:
         path = run_dir / name
         if path.is_dir():
@@ -248,6 +245,30 @@ def _purge_tensorboard_after(logger: Any, step: int) -> None:
             output.writer = SummaryWriter(log_dir=log_dir, purge_step=step + 1)
 
 
+#: set by SIGTERM (:func:`request_stop`): runs not started yet are left as they are
+_stop_requested = False
+#: a local-process campaign's stop flag, shared by its worker processes (each run may get a fresh one)
+_stop_event: Any = None
+
+
+def request_stop() -> None:
+    """Ask the running run to checkpoint at its iteration end and pause (SIGTERM's handler)."""
+    global _stop_requested
+    _stop_requested = True
+    if _stop_event is not None:
+        _stop_event.set()
+
+
+def reset_stop(stop_event: Any = None) -> None:
+    """Forget an earlier stop request and watch ``stop_event`` (a campaign's shared ``Event``; None: none)."""
+    global _stop_requested, _stop_event
+    _stop_requested, _stop_event = False, stop_event
+
+
+def _stopped() -> bool:
+    return _stop_requested or (_stop_event is not None and _stop_event.is_set())
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     """Train and evaluate one (algorithm, task, seed); returns the summary (also written to summary.json).
 
@@ -256,7 +277,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     A run that pauses (``deadline``, ``pause_at``, SIGTERM) returns ``status="paused"`` and keeps its checkpoint;
     a finished one writes ``model.zip`` and ``summary.json`` and removes its checkpoint.
     """
-    _limit_threads(spec["threads"])
+    limit_threads(spec["threads"])
     import torch as th
 
     th.set_num_threads(spec["threads"])
@@ -288,7 +309,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
             model_bytes, resume_state = read_checkpoint(checkpoint_path)
             progress = trim_progress_csv(run_dir / "tb" / "progress.csv", resume_state["num_timesteps"])
         else:
-            _clear_outputs(run_dir)
+            clear_outputs(run_dir)
             resume_state, progress = None, ""
         atomic_write_text(run_dir / "config.json", json.dumps(spec, indent=2, default=str))
         (run_dir / "error.txt").unlink(missing_ok=True)
@@ -416,221 +437,3 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))  # the "done" mark: whole or none
         checkpoint_path.unlink(missing_ok=True)  # finished: the final model and the evaluations are what stays
     return summary
-
-
-def run_one_collect(spec: dict[str, Any]) -> dict[str, Any]:
-    """:func:`run_one` in a temporary folder; the run folder's files come back in the result (for Ray).
-
-    ``spec["files"]`` (relative name -> bytes), where given, is written into the folder first: a run to resume
-    takes its checkpoint, evaluations and logs along. (A worker's periodic checkpoints stay on its node until the
-    task ends, paused or finished: a killed Ray task resumes from the checkpoint this machine last received.)
-    """
-    spec = dict(spec)
-    files = spec.pop("files", None) or {}
-    with tempfile.TemporaryDirectory(prefix="sb3_diskill_run_") as tmp:
-        for rel, content in files.items():
-            target = resolve_inside(Path(tmp), rel, "a file name sent to a worker")
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_bytes(content)
-        summary = run_one({**spec, "run_dir": tmp})
-        summary["files"] = {
-            str(path.relative_to(tmp)): path.read_bytes() for path in Path(tmp).rglob("*") if path.is_file()
-        }
-    return summary
-
-
-def _write_files(run_dir: Path, files: dict[str, bytes]) -> None:
-    """Write a Ray worker's files into ``run_dir``; every name must stay inside it (checked before any write).
-
-    :param run_dir: the run folder here
-    :param files: relative name -> content, from :func:`run_one_collect`
-    :raises ValueError: a name that is absolute or resolves outside ``run_dir``
-    """
-    paths = {rel: resolve_inside(run_dir, rel, "a file name sent back by a worker") for rel in files}
-    for name in RUN_OUTPUTS:  # what the worker's folder no longer has (its error.txt, a finished run's checkpoint)
-        path = run_dir / name
-        if name not in files and path.is_file():
-            path.unlink()
-    done = "summary.json"  # the "done" mark goes last: a driver that dies here leaves the run unfinished
-    for rel in sorted(files, key=lambda rel: rel == done):
-        atomic_write_bytes(paths[rel], files[rel])
-    config = run_dir / "config.json"
-    if config.is_file():  # the worker's temporary folder -> the run folder here
-        data = json.loads(config.read_text())
-        data["run_dir"] = str(run_dir)
-        atomic_write_text(config, json.dumps(data, indent=2, default=str))
-
-
-#: set by SIGTERM (:func:`_request_stop`): runs not started yet are left as they are
-_stop_requested = False
-#: a local-process campaign's stop flag, shared by its worker processes (each run may get a fresh one)
-_stop_event: Any = None
-
-
-def _request_stop() -> None:
-    global _stop_requested
-    _stop_requested = True
-    if _stop_event is not None:
-        _stop_event.set()
-
-
-def _stopped() -> bool:
-    return _stop_requested or (_stop_event is not None and _stop_event.is_set())
-
-
-def _init_worker(threads: int, stop_event: Any = None) -> None:
-    global _stop_event
-    _stop_event = stop_event
-    signal.signal(signal.SIGTERM, lambda signum, frame: _request_stop())  # a run's RunCheckpoint chains to it
-    _limit_threads(threads)
-    import torch as th
-
-    th.set_num_threads(threads)
-
-
-def _describe(summary: dict[str, Any]) -> str:
-    head = f"{summary['algo']} on {summary['env_id']} seed {summary['seed']}"
-    if summary.get("status") == "paused":
-        done = summary.get("episodes", summary.get("num_timesteps"))
-        where = f"at {done} of {summary['budget']} episodes" if done is not None else "before it started"
-        return f"{head}: paused {where} ({summary.get('reason')}); continue it with --resume"
-    if summary.get("status") != "ok":
-        return f"{head}: FAILED after {summary.get('wall_s', 0):.1f} s: {summary.get('error')}"
-    episodes = summary.get("episodes", summary["num_timesteps"])
-    return (
-        f"{head}: {episodes} episodes, {summary['checkpoints']} checkpoints, final return "
-        f"{summary['final_mean_reward']:.4g}, success {summary['final_success_rate']:.3f} ({summary['wall_s']:.1f} s)"
-    )
-
-
-def run_experiments(
-    specs: Sequence[RunSpec],
-    workers: int | None = None,
-    ray_address: str | None = None,
-    log: Callable[[str], None] = print,
-    runs_per_process: int = 1,
-) -> list[dict[str, Any]]:
-    """Run every spec: in local spawned processes, in this process (``workers=0``) or on Ray.
-
-    :param specs: the runs
-    :param workers: parallel processes (None: one per CPU core; 0: in this process, sequentially);
-        with Ray and ``ray_address="local"``, the CPUs of the local Ray
-    :param ray_address: Ray address (``auto``, ``ray://host:port``, ``local``); None: local processes.
-        If Ray is already initialised, that Ray is used as it is.
-    :param log: where progress goes
-    :param runs_per_process: runs a local worker process executes (one after another) before it is
-        replaced by a fresh one; 1 (default): every run in a fresh process, nothing carried over. Larger
-        values save the process start (imports: seconds) for short runs. Python 3.10 always reuses.
-    :return: one summary per run, in completion order
-    """
-    global _stop_requested
-    _stop_requested = False  # a SIGTERM of an earlier campaign in this process does not stop this one
-    specs = [asdict(spec) for spec in specs]
-    summaries: list[dict[str, Any]] = []
-    if not specs:
-        return summaries
-    if ray_address is not None:
-        return _run_ray(specs, workers, ray_address, log)
-    if workers == 0:
-        with _on_sigterm(_request_stop):  # the running run pauses itself (RunCheckpoint chains to this)
-            for spec in specs:
-                summaries.append(run_one(spec))
-                log(_describe(summaries[-1]))
-        return summaries
-    workers = min(len(specs), workers or os.cpu_count() or 1)
-    threads = max(spec["threads"] for spec in specs)
-    context = mp.get_context("spawn")
-    stop_event = context.Event()
-    kwargs: dict[str, Any] = dict(max_workers=workers, mp_context=context)
-    if sys.version_info >= (3, 11):
-        kwargs["max_tasks_per_child"] = int(runs_per_process)
-    log(f"running {len(specs)} runs in {workers} local processes")
-    # By module path, not through __main__ (``python -m sb3_diskill.evaluate``), for the spawned workers.
-    worker = importlib.import_module("sb3_diskill.evaluate.runs").run_one
-    with ProcessPoolExecutor(initializer=_init_worker, initargs=(threads, stop_event), **kwargs) as pool:
-        futures = {pool.submit(worker, spec): spec for spec in specs}
-
-        def stop() -> None:  # SIGTERM here: queued runs stay as they are, running ones checkpoint and pause
-            log("SIGTERM: the running runs checkpoint at their iteration end and pause; queued runs are not started")
-            stop_event.set()  # every worker polls it at its iteration ends and before a run starts
-            for future in futures:
-                future.cancel()
-
-        with _on_sigterm(stop):
-            for future in as_completed(futures):
-                spec = futures[future]
-                if future.cancelled():
-                    summary = {**{k: spec[k] for k in ("algo", "env_id", "seed", "budget")}, "status": "paused"}
-                    summary["reason"] = "SIGTERM before start"
-                else:
-                    try:
-                        summary = future.result()
-                    except Exception as error:  # noqa: BLE001  (the worker process itself died)
-                        summary = {**{k: spec[k] for k in ("algo", "env_id", "seed")}, "status": "error"}
-                        summary["error"] = repr(error)
-                summaries.append(summary)
-                log(_describe(summary))
-    return summaries
-
-
-@contextlib.contextmanager
-def _on_sigterm(handler: Callable[[], None]) -> Iterator[None]:
-    """Call ``handler`` on SIGTERM while inside (main thread only; elsewhere nothing changes).
-
-    :param handler: what to do
-    """
-    try:
-        previous = signal.getsignal(signal.SIGTERM)
-        signal.signal(signal.SIGTERM, lambda signum, frame: handler())
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log: Callable[[str], None]) -> list:
-    try:
-        import ray
-    except ImportError as error:
-        raise SystemExit(
-            f"--ray-address needs Ray, an optional extra: pip install 'sb3-diskill[ray]' ({error})"
-        ) from error
-    if not ray.is_initialized():
-        if address == "local":
-            ray.init(num_cpus=workers or None)
-        else:
-            try:
-                ray.init(address=address)
-            except ConnectionError as error:
-                raise SystemExit(
-                    f"--ray-address {address}: no Ray cluster there ({error}). Start one with `ray start --head` "
-                    "(then --ray-address auto), or use --ray-address local to start one inside this command"
-                ) from error
-    log(f"running {len(specs)} runs on Ray ({ray.cluster_resources().get('CPU', 0):g} CPUs)")
-    task = ray.remote(num_cpus=1)(importlib.import_module("sb3_diskill.evaluate.runs").run_one_collect)
-    pending = {}
-    for spec in specs:
-        run_dir = Path(spec["run_dir"])
-        if spec.get("resume") and (run_dir / CHECKPOINT_NAME).is_file():  # the worker starts from this folder
-            files = {str(p.relative_to(run_dir)): p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
-            pending[task.remote({**spec, "files": files})] = spec
-        else:
-            _clear_outputs(run_dir)  # the worker starts afresh: nothing of an earlier attempt may stay here
-            pending[task.remote(spec)] = spec
-    summaries = []
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1)
-        spec = pending.pop(done[0])
-        try:
-            summary = ray.get(done[0])
-        except Exception as error:  # noqa: BLE001  (a task or its node died)
-            summary = {**{k: spec[k] for k in ("algo", "env_id", "seed")}, "status": "error", "error": repr(error)}
-        _write_files(Path(spec["run_dir"]), summary.pop("files", {}))
-        if summary.get("status") == "ok":
-            (Path(spec["run_dir"]) / CHECKPOINT_NAME).unlink(missing_ok=True)
-        summaries.append(summary)
-        log(_describe(summary))
-    return summaries
