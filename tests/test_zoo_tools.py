@@ -19,6 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill import BBRL, DiSkilL, hyperparams_opt, zoo
+from sb3_diskill.common.monitor_rows import episode_monitor, record_monitor_rows
 from sb3_diskill.hyperparams_opt import HIDDEN_SIZES, SEARCH_SPACES, BlackBoxTrialEvalCallback
 
 BANDIT = "diskill/MultimodalBandit-v0"
@@ -173,6 +174,20 @@ def test_monitor_rows_vec_monitor_and_sim_steps(tmp_path: Path) -> None:
     model.env.close()
 
 
+def test_episode_monitor_in_another_process_warns_and_records_nothing() -> None:
+    """A Monitor inside a SubprocVecEnv cannot get the rows from this process: said, not silently dropped."""
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    env = SubprocVecEnv([lambda: Monitor(gym.make(BANDIT))], start_method="fork")
+    try:
+        with pytest.warns(UserWarning, match="DiSkilL writes monitor rows only through a Monitor in this process"):
+            assert episode_monitor(env, "DiSkilL") is None
+        record_monitor_rows(None, np.zeros(3), {"success": np.zeros(3, bool)})  # no monitor: nothing to write
+    finally:
+        env.close()
+    assert episode_monitor(DummyVecEnv([lambda: gym.make(BANDIT)]), "DiSkilL") is None  # no Monitor at all
+
+
 def test_monitor_write_is_cheap(tmp_path: Path) -> None:
     """A 5LR-sized batch (250 episodes) is one write of well under 1% of a 5LR iteration (~1.5 s)."""
     model = DiSkilL("MPPolicy", _monitored(tmp_path), **TINY_DISKILL)
@@ -182,7 +197,7 @@ def test_monitor_write_is_cheap(tmp_path: Path) -> None:
     times = []
     for _ in range(20):
         start = time.perf_counter()
-        model._record_monitor_rows(returns, infos)
+        record_monitor_rows(episode_monitor(model.env, "DiSkilL"), returns, infos)
         times.append(time.perf_counter() - start)
     assert np.median(times) < 0.01 * 1.5, times
     assert len(load_results(str(tmp_path))) == 20 * 250

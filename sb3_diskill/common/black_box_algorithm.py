@@ -26,13 +26,13 @@ from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import TensorBoardOutputFormat
-from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import open_path, recursive_getattr
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecMonitor
+from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_diskill.common.monitor_rows import episode_monitor, record_monitor_rows
 from sb3_diskill.common.safe_io import (
     SPEC_KEY,
     atomic_path,
@@ -264,7 +264,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self._sim_steps += int(np.sum(infos.get("trajectory_length", 0)))
         self.ep_info_buffer.extend({"r": float(r), "l": 1} for r in returns[-self._stats_window_size :])
         self.ep_success_buffer.extend(np.asarray(infos["success"], dtype=bool)[-self._stats_window_size :].tolist())
-        self._record_monitor_rows(returns, infos)
+        record_monitor_rows(episode_monitor(self.env, type(self).__name__), returns, infos)
         continue_training = True
         for _ in range(len(returns)):
             self.num_timesteps += 1
@@ -272,70 +272,6 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             if not callback.on_step():
                 continue_training = False
         return continue_training
-
-    def _episode_monitor(self) -> Monitor | VecMonitor | None:
-        """The monitor that records this env's episodes: a ``VecMonitor`` around the VecEnv, else the ``Monitor``
-        around the first env of a ``DummyVecEnv`` (rl-zoo3's ``make_vec_env`` and SB3's ``_wrap_env`` put one
-        there). None when there is none or it lives in another process (``SubprocVecEnv``: warned about)."""
-        env = self.env
-        while isinstance(env, VecEnvWrapper):  # VecNormalize, VecMonitor, ... around the VecEnv
-            if isinstance(env, VecMonitor):
-                return env
-            env = env.venv
-        if not isinstance(env, DummyVecEnv):
-            if env is not None and any(env.env_is_wrapped(Monitor, indices=[0])):
-                warnings.warn(
-                    f"{type(self).__name__} writes monitor rows only through a Monitor in this process: the one in "
-                    f"{type(env).__name__} gets none (use a DummyVecEnv, rl-zoo3's default, or a VecMonitor)",
-                    UserWarning,
-                    stacklevel=2,
-                )
-            return None
-        wrapper = env.envs[0]
-        while isinstance(wrapper, gym.Wrapper):
-            if isinstance(wrapper, Monitor):
-                return wrapper
-            wrapper = wrapper.env
-        return None
-
-    def _record_monitor_rows(self, returns: np.ndarray, infos: dict[str, np.ndarray]) -> None:
-        """Record a batch of episodes in the env's monitor, one row each, as ``Monitor.step`` does at an episode end.
-
-        The row is SB3's: ``r`` (return, rounded to 6 digits), ``l`` (length: simulator steps, ``trajectory_length``;
-        0 for episodes rejected or punished before simulation, and on the bandit), ``t`` (seconds since the
-        monitor was made; one time for the whole batch) and the monitor's ``info_keywords`` (``is_success`` reads
-        ``success``). The monitor file (``<n>.monitor.csv``, rl-zoo3's ``0.monitor.csv``) gets the batch through
-        SB3's ``ResultsWriter`` in one write and one flush, so ``rl_zoo3.plots.plot_train`` and SB3's
-        ``load_results`` read it. A ``Monitor``'s in-memory lists (``get_episode_rewards`` ...) are left alone: runs
-        have millions of episodes; a ``VecMonitor`` counts them (``episode_count``).
-
-        :param returns: (M,) episode returns
-        :param infos: name -> (M,) per-episode arrays
-        """
-        monitor = self._episode_monitor()
-        if monitor is None:
-            return
-        num = len(returns)
-        lengths = np.asarray(infos.get("trajectory_length", np.zeros(num)), dtype=np.int64).reshape(num)  # (M,)
-        elapsed = round(time.time() - monitor.t_start, 6)
-        if isinstance(monitor, VecMonitor):
-            monitor.episode_count += num
-        writer = monitor.results_writer
-        if writer is None:  # a Monitor without a file (SB3 wraps a plain env in one)
-            return
-        columns: dict[str, list[Any]] = {
-            "r": [round(value, 6) for value in np.asarray(returns, dtype=np.float64).tolist()],
-            "l": lengths.tolist(),
-            "t": [elapsed] * num,
-        }
-        for key in writer.logger.fieldnames[3:]:  # the monitor's info_keywords
-            source = "success" if key == "is_success" and key not in infos else key
-            if source not in infos:
-                raise KeyError(f"the monitor records info keyword {key!r}; the episodes' infos have {sorted(infos)}")
-            columns[key] = np.asarray(infos[source]).tolist()
-        names = list(columns)
-        writer.logger.writerows(dict(zip(names, row, strict=True)) for row in zip(*columns.values(), strict=True))
-        writer.file_handler.flush()
 
     @_in_torch_threads
     def learn(
