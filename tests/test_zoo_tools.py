@@ -6,7 +6,6 @@ import importlib
 import inspect
 import os
 import pickle
-import time
 from pathlib import Path
 from typing import Any
 
@@ -188,19 +187,34 @@ def test_episode_monitor_in_another_process_warns_and_records_nothing() -> None:
     assert episode_monitor(DummyVecEnv([lambda: gym.make(BANDIT)]), "DiSkilL") is None  # no Monitor at all
 
 
-def test_monitor_write_is_cheap(tmp_path: Path) -> None:
-    """A 5LR-sized batch (250 episodes) is one write of well under 1% of a 5LR iteration (~1.5 s)."""
+def test_monitor_rows_are_one_write_and_one_flush_per_batch(tmp_path: Path) -> None:
+    """A 5LR-sized batch (250 episodes) goes to the file in one ``writerows`` and one flush, not one per episode
+    (its time: ``benchmarks/monitor_rows.py``)."""
     model = DiSkilL("MPPolicy", _monitored(tmp_path), **TINY_DISKILL)
+    monitor = episode_monitor(model.env, "DiSkilL")
+    writer = monitor.results_writer
+    calls = {"writerows": 0, "writerow": 0, "flush": 0}
+
+    class Counting:
+        def __init__(self, inner: Any, names: tuple[str, ...]) -> None:
+            self.inner, self.names = inner, names
+
+        def __getattr__(self, name: str) -> Any:
+            attr = getattr(self.inner, name)
+            if name in self.names:
+                calls[name] += 1
+            return attr
+
+    writer.logger = Counting(writer.logger, ("writerows", "writerow"))
+    writer.file_handler = Counting(writer.file_handler, ("flush",))
     rng = np.random.default_rng(0)
     returns = rng.normal(size=250)  # (250,)
     infos = {"success": rng.random(250) < 0.5, "trajectory_length": np.full(250, 500), "executed": np.ones(250, bool)}
-    times = []
-    for _ in range(20):
-        start = time.perf_counter()
-        record_monitor_rows(episode_monitor(model.env, "DiSkilL"), returns, infos)
-        times.append(time.perf_counter() - start)
-    assert np.median(times) < 0.01 * 1.5, times
-    assert len(load_results(str(tmp_path))) == 20 * 250
+    for _ in range(3):
+        record_monitor_rows(monitor, returns, infos)
+    assert calls == {"writerows": 3, "writerow": 0, "flush": 3}
+    writer.file_handler.inner.flush()
+    assert len(load_results(str(tmp_path))) == 3 * 250
 
 
 # ---------------------------------------------------------------------------------------------- plots
