@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 
 import pytest
 import torch
@@ -399,66 +398,3 @@ def test_bad_inputs_raise_value_error_naming_the_argument() -> None:
 def test_bad_config_raises(changes: dict, field: str) -> None:
     with pytest.raises(ValueError, match=f"ProDMPConfig.{field}"):
         dataclasses.replace(BOX_PUSHING, **changes)
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Timing (printed, not asserted): `python tests/test_prodmp.py`
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-def benchmark_1000_trajectories(repeats: int = 40) -> dict[str, tuple[float, float]]:
-    """
-    Print (min, median) milliseconds per call for 1000 trajectories of 5 DoF and 201 time steps in float32, for fixed
-    and for learned tau/delay, next to mp_pytorch's ProDMP (``update_inputs`` + ``get_trajs``, object built once)
-    timed interleaved on the same inputs when it is installed. The machine load affects both alike.
-    """
-    times = 0.01 * torch.arange(201, dtype=torch.float32)
-    fixed = ProDMPConfig(num_dof=5, duration=2.0, num_basis=5, relative_goal=True, auto_scale_basis=True)
-    learned = dataclasses.replace(fixed, learn_tau=True, tau_bound=(0.5, 2.0), learn_delay=True, delay_bound=(0.0, 0.5))
-    try:
-        from mp_pytorch.mp import MPFactory
-    except ImportError:
-        MPFactory = None  # noqa: N806
-    results = {}
-    for name, config in (("fixed tau", fixed), ("learned tau+delay", learned)):
-        params, init_pos, init_vel = random_inputs(config, (1000,), torch.float32, zero_vel=config.learn_delay)
-        candidates = {"sb3_diskill": lambda c=config, a=(params, init_pos, init_vel): prodmp_trajectory(c, *a, times)}
-        if MPFactory is not None:
-            root_logger = logging.getLogger()
-            old_level = root_logger.level
-            root_logger.setLevel(logging.ERROR)
-            mp_args = dict(
-                num_basis=5, basis_bandwidth_factor=3.0, num_basis_outside=0, alpha=25.0, alpha_phase=2.0, dt=0.01,
-                weights_scale=1.0, goal_scale=1.0, auto_scale_basis=True, relative_goal=True, disable_goal=False,
-            )  # fmt: skip
-            mp = MPFactory.init_mp(
-                "prodmp", mp_args, num_dof=5, tau=2.0, learn_tau=config.learn_tau, learn_delay=config.learn_delay
-            )
-            root_logger.setLevel(old_level)
-
-            def reference(mp=mp, params=params, init_pos=init_pos, init_vel=init_vel):
-                mp.update_inputs(times.expand(1000, -1), params, None, torch.zeros(1000), init_pos, init_vel)
-                return mp.get_trajs(get_pos_cov=False, get_pos_std=False, get_vel_cov=False, get_vel_std=False)
-
-            candidates["mp_pytorch"] = reference
-        samples = {key: [] for key in candidates}
-        for _ in range(5):
-            for fn in candidates.values():
-                fn()
-        for _ in range(repeats):
-            for key, fn in candidates.items():
-                start = time.perf_counter()
-                fn()
-                samples[key].append((time.perf_counter() - start) * 1e3)
-        for key, values in samples.items():
-            values.sort()
-            results[f"{key}, {name}"] = (values[0], values[len(values) // 2])
-            print(
-                f"{key:>11}: 1000 x (5 DoF, 201 steps), float32, {name}: "
-                f"min {values[0]:.2f} ms, median {values[len(values) // 2]:.2f} ms"
-            )
-    return results
-
-
-if __name__ == "__main__":
-    benchmark_1000_trajectories()

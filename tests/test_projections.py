@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import pytest
 import torch
 from torch.nn import functional as F
@@ -317,36 +315,3 @@ def test_bad_inputs_raise_value_error():
         TrustRegionProjection("kl", 0.1, True)
     with pytest.raises(ValueError, match="mean_proj"):
         trust_region_loss(mean, eye, mean[:, :2], eye)
-
-
-if __name__ == "__main__":
-    # Wall time of one KL projection (mean + covariance) forward + backward at K = 10, d = 35.
-    torch.manual_seed(0)
-    gen_ = torch.Generator().manual_seed(0)
-    k_, n_, d_ = 10, 50, 35
-    default_threads = torch.get_num_threads()
-    for threads_, dtype_ in [(t, dt) for t in sorted({1, default_threads}) for dt in (torch.float64, torch.float32)]:
-        torch.set_num_threads(threads_)
-        chol_old_ = _rand_chol(k_, d_, gen_).to(dtype_)
-        chol_ = _perturb(chol_old_.double(), 0.05, gen_).to(dtype_).requires_grad_()
-        mean_old_ = torch.randn(k_, n_, d_, dtype=dtype_)
-        mean_ = (mean_old_ + 0.1 * torch.randn(k_, n_, d_, dtype=dtype_)).requires_grad_()
-        layer_ = TrustRegionProjection("kl", 0.05, 0.005)
-        times = {"cov": [], "layer": []}
-        for rep in range(25):
-            for key in times:
-                t0 = time.perf_counter()
-                if key == "cov":
-                    project_cov_kl(chol_, chol_old_, 0.005).square().sum().backward()
-                else:
-                    mp, cp = layer_(mean_, chol_, mean_old_, chol_old_)
-                    trust_region_loss(mean_, chol_, mp, cp).backward()
-                if rep >= 5:  # warm-up
-                    times[key].append(time.perf_counter() - t0)
-        for key, vals in times.items():
-            vals.sort()
-            what = "project_cov_kl" if key == "cov" else "TrustRegionProjection('kl') + trust_region_loss (n=50)"
-            print(
-                f"{dtype_}, K={k_}, d={d_}: {what} forward+backward: median {1e3 * vals[len(vals) // 2]:.2f} ms, "
-                f"min {1e3 * vals[0]:.2f} ms ({torch.get_num_threads()} threads)"
-            )
