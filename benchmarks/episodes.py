@@ -59,14 +59,15 @@ def bench(env_id: str, batch: int, repeats: int) -> dict[str, float]:
     params = np.clip(
         rng.normal(size=(batch, env1.action_space.shape[0])) * 0.3, env1.action_space.low, env1.action_space.high
     )
-    row = {"physics": physics_ms(env1, 20, repeats)}
+    singles = min(20, batch)  # episodes of the per-episode timings
+    row = {"physics": physics_ms(env1, singles, repeats)}
 
     def steps():
-        for i in range(20):
+        for i in range(singles):
             env1.reset(options={"context": contexts[i]})
             env1.step(params[i])
 
-    row["step"] = 1e3 * _best_of(steps, repeats) / 20
+    row["step"] = 1e3 * _best_of(steps, repeats) / singles
     for name, env in (("batch_1t", env1), ("batch_2t", env2)):
         env.execute(contexts, params)  # warm-up: thread pool and caches
         row[name] = 1e3 * _best_of(lambda env=env: env.execute(contexts, params), repeats) / batch
