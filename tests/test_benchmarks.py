@@ -66,3 +66,30 @@ def test_iteration_cost_benchmark_one_task() -> None:
 def test_ppo_cost_benchmark_one_task() -> None:
     out = run_benchmark("ppo_cost.py", "--iterations", "1", "--ids", "diskill/Reacher5LStep-v0", timeout=900)
     assert re.search(r"\| diskill/Reacher5LStep-v0 \| 16384 \|", out), out
+
+
+def test_learning_benchmark_reports_the_committed_5lr_table() -> None:
+    """``--report`` prints the tables from the per-run files alone: those of the README's 5LR learning table."""
+    out = run_benchmark(
+        "learning.py", "--report", "--out", "benchmarks/results/learning_5lr_bd0d489", "--budget", "45000",
+        "--eval-every", "5000", "--algos", "diskill", "lindiskill",
+    )  # fmt: skip
+    first_table = out.split("IQM evaluation success")[0]
+    assert re.search(r"\| diskill \| -112\.0 \| .* \| -11\.5 \| \d+ \|", first_table), out
+    assert re.search(r"\| lindiskill \| -112\.0 \| .* \| -36\.2 \| \d+ \|", first_table), out
+
+
+def test_threads_benchmark_one_measurement() -> None:
+    out = run_benchmark("threads.py", "--episodes", "25", "--threads", "1", "--busy", "0", "--repeats", "1")
+    assert re.search(r"\| 0 \| 1 \| [0-9.]+ \| [0-9.]+ \| [0-9.]+ -> [0-9.]+ \|", out), out
+
+
+@pytest.mark.slow
+def test_results_figures_from_the_5lr_campaign(tmp_path: Path) -> None:
+    run_benchmark(
+        "results_figures.py", "--out", "results/5lr", "--env", "diskill/Reacher5L-v0", "--figures", str(tmp_path),
+        "--prefix", "5lr", "--resolution", "4", timeout=1800,
+    )  # fmt: skip
+    drawn = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert "5lr_learning_curves.png" in drawn and "5lr_successful_skills.png" in drawn, drawn
+    assert "5lr_diskill_analysis.png" in drawn, drawn
