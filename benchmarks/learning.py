@@ -168,6 +168,8 @@ def main() -> None:
     if args.env != "diskill/Reacher5L-v0":
         raise SystemExit("only the reacher's hyperparameters are wired in here; use python -m sb3_diskill.evaluate")
     out = Path(args.out)
+    if args.report and not any(out.glob("*_seed*.json")):
+        raise SystemExit(f"--report: no result files (<algo>_seed<k>.json) in --out {out}")
     out.mkdir(parents=True, exist_ok=True)
     wanted = [(a, s) for a in args.algos for s in range(args.seeds)]
     done = {(a, s): out / f"{a}_seed{s}.json" for a, s in wanted if (out / f"{a}_seed{s}.json").exists()}

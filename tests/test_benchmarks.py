@@ -93,3 +93,12 @@ def test_results_figures_from_the_5lr_campaign(tmp_path: Path) -> None:
     drawn = sorted(p.name for p in tmp_path.glob("*.png"))
     assert "5lr_learning_curves.png" in drawn and "5lr_successful_skills.png" in drawn, drawn
     assert "5lr_diskill_analysis.png" in drawn, drawn
+
+
+def test_learning_benchmark_report_without_results_says_so(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "learning.py"), "--report", "--out", str(tmp_path / "none")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode != 0 and "no result files" in result.stderr, result.stderr
+    assert not (tmp_path / "none").exists()
