@@ -177,6 +177,35 @@ def test_hyperparams_yaml_entry_default_and_overrides(tmp_path):
         specs("--budget", "10", "--hyperparams-overrides", "bbrl.num_experts=3")
 
 
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--seeds", "0"], "--seeds must be >= 1, got 0"),
+        (["--budget", "0"], "--budget must be >= 1, got 0"),
+        (["--eval-freq", "0"], "--eval-freq must be >= 1, got 0"),  # SB3's EvalCallback would never evaluate
+        (["--eval-freq", "-25"], "--eval-freq must be >= 1, got -25"),
+        (["--workers", "-1"], "--workers must be >= 0 (0: in this process), got -1"),
+        (["--time-limit", "0"], "--time-limit must be > 0 seconds, got 0.0"),
+        (["--confidence", "1"], "--confidence must be in (0, 1), got 1.0"),
+        (["--resume", "--overwrite"], "--resume continues runs and --overwrite starts them anew"),
+    ],
+)
+def test_cli_rejects_bad_arguments_naming_them(tmp_path, capsys, extra, message):
+    argv = ["--algos", "diskill", "--envs", "diskill/MultimodalBandit-v0", "--out", str(tmp_path / "out"), *extra]
+    with pytest.raises(SystemExit) as error:
+        cli.parse_args(argv)
+    assert error.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # nothing started, nothing written
+
+
+def test_cli_workers_zero_is_allowed(tmp_path):
+    args = cli.parse_args(
+        ["--algos", "bbrl", "--envs", "diskill/MultimodalBandit-v0", "--out", str(tmp_path), "--workers", "0"]
+    )
+    assert args.workers == 0
+
+
 def test_failed_run_is_reported_not_raised(tmp_path):
     spec = cli.RunSpec("diskill", BANDIT, 0, 10, 5, 5, str(tmp_path / "run"), "MPPolicy", {"num_experts": 0})
     (summary,) = cli.run_experiments([spec], workers=0, log=lambda message: None)

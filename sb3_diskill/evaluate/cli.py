@@ -94,8 +94,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     for name in ("seeds", "threads", "n_eval_contexts", "reps", "runs_per_process"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.budget is not None and args.budget < 1:
-        parser.error(f"--budget must be >= 1, got {args.budget}")
+    for name in ("budget", "eval_freq"):  # None: the YAML's n_timesteps / budget // 10
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.workers is not None and args.workers < 0:
+        parser.error(f"--workers must be >= 0 (0: in this process), got {args.workers}")
     if args.resume and args.overwrite:
         parser.error("--resume continues runs and --overwrite starts them anew: give one of them")
     for name in ("time_limit", "checkpoint_interval"):
