@@ -19,6 +19,8 @@ from sb3_diskill import DiSkilL
 #: iterations between the Figure 2 plots in TensorBoard (the default budget has 48 iterations: 3 sets of plots)
 ANALYSIS_FREQ = 16
 DEFAULT_EPISODES = 6000
+#: the demo's task: its hyperparameters (below) and its printed evaluation (tip distance, success) are the reacher's
+ENV_ID = "diskill/Reacher5L-v0"
 #: the demo's evaluation at its defaults (6000 episodes, seed 0), measured on the 2-core development machine with
 #: torch 2.13 (CPU); another machine's floating point may shift it a little
 REFERENCE = {"return": -77.1, "distance": 0.385, "success": 0.07}
@@ -26,7 +28,6 @@ REFERENCE = {"return": -77.1, "distance": 0.385, "success": 0.07}
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="diskill/Reacher5L-v0")
     parser.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="training budget in episodes")
     parser.add_argument("--experts", type=int, default=5)
     parser.add_argument("--samples-per-expert", type=int, default=25)
@@ -40,7 +41,7 @@ def main(argv: list[str] | None = None) -> None:
     # The paper's 5LR table (tab:Reacher_bbrl_ours), with fewer experts and a smaller context batch.
     model = DiSkilL(
         "MPPolicy",
-        args.env,
+        ENV_ID,
         num_experts=args.experts,
         samples_per_expert=args.samples_per_expert,
         context_batch_size=1000,
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     iterations = -(-args.episodes // (args.experts * args.samples_per_expert))
     print(
-        f"training Di-SkilL on {args.env}: {args.episodes} episodes ({iterations} iterations of {args.experts} "
+        f"training Di-SkilL on {ENV_ID}: {args.episodes} episodes ({iterations} iterations of {args.experts} "
         f"experts x {args.samples_per_expert}); TensorBoard: {args.tensorboard_log}/diskill_reacher_<n>",
         flush=True,
     )
