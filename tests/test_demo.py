@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sb3_diskill import DiSkilL
@@ -30,3 +32,16 @@ def test_demo_has_no_env_option():
     """The demo's hyperparameters and printed metrics are the reacher's: another task is `train` or `evaluate`."""
     with pytest.raises(SystemExit):
         main(["--env", "diskill/TableTennis-v0"])
+
+
+def test_readme_example_runs():
+    """The README's first Python block, run as written but with a one-iteration budget instead of 5000 episodes."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = readme.split("```python\n", 1)[1].split("```", 1)[0]
+    assert "total_timesteps=5000" in code, code
+    namespace: dict = {}
+    exec(code.replace("total_timesteps=5000", "total_timesteps=125").replace("progress_bar=True", "progress_bar=False"),
+         namespace)  # fmt: skip
+    params = namespace["params"]
+    assert params.shape == namespace["model"].action_space.shape and np.all(np.isfinite(params))
+    assert namespace["model"].num_timesteps == 125
