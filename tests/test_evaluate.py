@@ -199,6 +199,13 @@ def test_cli_rejects_bad_arguments_naming_them(tmp_path, capsys, extra, message)
     assert not (tmp_path / "out").exists()  # nothing started, nothing written
 
 
+def test_cli_aggregate_only_needs_an_existing_out(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--aggregate-only", "--out", str(tmp_path / "missing")])
+    assert f"--out {tmp_path / 'missing'}: no such folder" in capsys.readouterr().err
+    assert not (tmp_path / "missing").exists()
+
+
 def test_cli_workers_zero_is_allowed(tmp_path):
     args = cli.parse_args(
         ["--algos", "bbrl", "--envs", "diskill/MultimodalBandit-v0", "--out", str(tmp_path), "--workers", "0"]

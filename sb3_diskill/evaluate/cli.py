@@ -89,6 +89,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not args.aggregate_only and (not args.algos or not args.envs):
         parser.error("--algos and --envs are required unless --aggregate-only")
+    if args.aggregate_only and not Path(args.out).is_dir():
+        parser.error(f"--out {args.out}: no such folder (--aggregate-only reads the runs in it)")
     if args.n_diversity_contexts < 0:
         parser.error(f"--n-diversity-contexts must be >= 0, got {args.n_diversity_contexts}")
     for name in ("seeds", "threads", "n_eval_contexts", "reps", "runs_per_process"):
