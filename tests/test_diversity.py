@@ -28,7 +28,8 @@ from sb3_diskill_envs.tasks.box_pushing import BOX_START
 from sb3_diskill_envs.tasks.mini_golf import MODE_NAMES as MINI_GOLF_MODES
 from sb3_diskill_envs.tasks.passing_side import passing_side
 from sb3_diskill_envs.tasks.reacher import reacher_modes
-from sb3_diskill_envs.tasks.table_tennis import ROBOT_INIT_QPOS, stroke_modes, table_tennis_return
+from sb3_diskill_envs.tasks.table_tennis import ROBOT_INIT_QPOS
+from sb3_diskill_envs.tasks.table_tennis_rules import stroke_modes, table_tennis_return
 from tests.sizes import TINY, TINY_BBRL
 from tests.test_table_tennis import _held_pose, _hold_params, _racket_ik
 

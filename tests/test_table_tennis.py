@@ -13,8 +13,8 @@ import pytest
 
 import sb3_diskill_envs  # noqa: F401  (registers the ids)
 from sb3_diskill_envs.execution import EpisodeRecord, pd_controls
-from sb3_diskill_envs.tasks.table_tennis import (
-    ROBOT_INIT_QPOS,
+from sb3_diskill_envs.tasks.table_tennis import ROBOT_INIT_QPOS
+from sb3_diskill_envs.tasks.table_tennis_rules import (
     SERVE_LANDING_X,
     TABLE_HALF_LENGTH,
     TABLE_HALF_WIDTH,
