@@ -8,8 +8,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+TILE_GAP = 4  # white pixels between two tiled episodes
 
-def tile_episodes(episodes: list[np.ndarray], gap: int = 4) -> np.ndarray:
+
+def tile_episodes(episodes: list[np.ndarray], gap: int = TILE_GAP) -> np.ndarray:
     """Frames of several episodes side by side, each held at its last frame until the longest one ends.
 
     :param episodes: per episode (F_i, H, W, 3) uint8 frames, all of one H x W

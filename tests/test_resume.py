@@ -304,6 +304,27 @@ def test_export_trained_best_seed_loads_and_enjoys(tmp_path):
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
 
 
+@pytest.mark.parametrize("n_skills", [3, 5])
+def test_skills_gif_tiles_fill_its_width(tmp_path, n_skills):
+    """skills.gif: one square tile per skill, side by side within SKILLS_GIF_WIDTH, at every other frame."""
+    import gymnasium as gym
+    from PIL import Image
+
+    from sb3_diskill.evaluate.export import SKILLS_GIF_WIDTH, save_skills_gif
+
+    env = gym.make(REACHER).unwrapped
+    rng = np.random.default_rng(0)
+    contexts = env.sample_contexts(n_skills, rng)  # (S, 2)
+    params = rng.normal(0.0, 1.0, (n_skills, env.action_space.shape[-1]))  # moving arms (Pillow merges equal frames)
+    frames = save_skills_gif(tmp_path / "skills.gif", REACHER, {}, contexts, params)
+    side = min(480, (SKILLS_GIF_WIDTH - 4 * (n_skills - 1)) // n_skills)
+    with Image.open(tmp_path / "skills.gif") as gif:
+        assert gif.size == (n_skills * side + 4 * (n_skills - 1), side) and gif.size[0] <= SKILLS_GIF_WIDTH
+        assert gif.n_frames == frames
+    episode_frames = env.horizon * env.frame_skip // env.render_every + 1
+    assert frames == pytest.approx(episode_frames / 2, abs=1)
+
+
 def test_diverse_episodes_pick_the_context_with_most_modes():
     import gymnasium as gym
 

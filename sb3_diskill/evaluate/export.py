@@ -34,6 +34,10 @@ import numpy as np
 from sb3_diskill.common.safe_io import atomic_write_text
 from sb3_diskill.evaluate.specs import load_algo_class
 
+#: Width (px) of the tiled frames of ``skills.gif``: GitHub shows a README image about 880 px wide, and a GIF's size
+#: grows with its pixels (the first 5LR ``skills.gif``, three 480 px tiles, was 2.6 MB).
+SKILLS_GIF_WIDTH = 960
+
 
 def env_name(env_id: str) -> str:
     """rl-zoo3's folder name of an env id (``diskill/Reacher5L-v0`` -> ``diskill-Reacher5L-v0``)."""
@@ -128,6 +132,31 @@ def diverse_episodes(
     return context_t.cpu().numpy(), params.cpu().numpy(), description
 
 
+def save_skills_gif(
+    path: Path, env_id: str, env_kwargs: dict[str, Any], contexts: np.ndarray, params: np.ndarray
+) -> int:
+    """Several skills side by side in one GIF, in square tiles that fill :data:`SKILLS_GIF_WIDTH` (at most the
+    env's default 480 px), at every other frame of ``episode.gif`` (the same real-time speed).
+
+    :param path: the GIF
+    :param env_id: a MuJoCo black-box task
+    :param env_kwargs: its keyword arguments (the run's)
+    :param contexts: (S, dc), one per skill
+    :param params: (S, P), one per skill
+    :return: number of frames written
+    """
+    import gymnasium as gym
+
+    from sb3_diskill_envs.rendering import TILE_GAP, save_episode
+
+    side = min(480, (SKILLS_GIF_WIDTH - TILE_GAP * (len(contexts) - 1)) // len(contexts))
+    env = gym.make(env_id, render_mode="rgb_array", **{**env_kwargs, "width": side, "height": side})
+    try:
+        return save_episode(path, env, contexts, params, every=2 * env.unwrapped.render_every)
+    finally:
+        env.close()
+
+
 def export_trained(
     out: Path, trained: Path, gif: bool = True, log: Callable[[str], None] = print
 ) -> list[dict[str, Any]]:
@@ -184,8 +213,7 @@ def export_trained(
             card["gif"] = {"context": context.tolist(), "solved": solved, "frames": frames}
             skills = diverse_episodes(model, env)  # None for one expert (BBRL) or fewer than 2 successful skills
             if skills is not None:
-                # every other frame of episode.gif (at the same real-time speed): K tiles make a large file
-                save_episode(folder / "skills.gif", env, skills[0], skills[1], every=2 * env.unwrapped.render_every)
+                save_skills_gif(folder / "skills.gif", env_id, config.get("env_kwargs", {}), skills[0], skills[1])
                 card["skills_gif"] = skills[2]
             env.close()
         atomic_write_text(folder / "card.json", json.dumps(card, indent=2, default=str))
