@@ -50,6 +50,7 @@ MODE_NAMES = ("forehand", "backhand")
 
 
 def check_variant(variant: str, name: str = "variant") -> str:
+    """``variant`` if it is one of :data:`VARIANTS`, else a ``ValueError`` naming the argument ``name``."""
     if variant not in VARIANTS:
         raise ValueError(f"{name} must be one of {VARIANTS}, got {variant!r}")
     return variant
