@@ -9,13 +9,10 @@ import pytest
 
 import sb3_diskill_envs  # noqa: F401  (registers the ids)
 from sb3_diskill_envs.execution import STATE_SPEC, EpisodeRecord
-from sb3_diskill_envs.tasks.box_pushing import (
+from sb3_diskill_envs.tasks.box_pushing import HORIZON, INIT_QPOS, JOINT_POS_SENSORS, JOINT_VEL_SENSORS
+from sb3_diskill_envs.tasks.box_pushing_rules import (
     BOX_START,
     CLEARANCE,
-    HORIZON,
-    INIT_QPOS,
-    JOINT_POS_SENSORS,
-    JOINT_VEL_SENSORS,
     box_pushing_final_terms,
     box_pushing_return,
     box_pushing_step_terms,

@@ -24,7 +24,7 @@ from sb3_diskill.common.diversity import (
 from sb3_diskill.common.evaluation import BlackBoxEvalCallback, load_evaluations
 from sb3_diskill.evaluate.aggregate import aggregate
 from sb3_diskill_envs.execution import EpisodeRecord
-from sb3_diskill_envs.tasks.box_pushing import BOX_START
+from sb3_diskill_envs.tasks.box_pushing_rules import BOX_START
 from sb3_diskill_envs.tasks.mini_golf import MODE_NAMES as MINI_GOLF_MODES
 from sb3_diskill_envs.tasks.passing_side import passing_side
 from sb3_diskill_envs.tasks.reacher import reacher_modes
