@@ -18,13 +18,8 @@ from stable_baselines3.common.logger import configure
 
 from sb3_diskill import BBRL, DiSkilL
 from sb3_diskill import evaluate as cli
-from sb3_diskill.common.evaluation import (
-    BlackBoxEvalCallback,
-    _rliable_library,
-    evaluate_black_box,
-    iqm,
-    iqm_interval_estimates,
-)
+from sb3_diskill.common.aggregation import _rliable_library, iqm, iqm_interval_estimates
+from sb3_diskill.common.evaluation import BlackBoxEvalCallback, evaluate_black_box
 from tests.sizes import TINY, TINY_BBRL
 
 BANDIT = "diskill/MultimodalBandit-v0"

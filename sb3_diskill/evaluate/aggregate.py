@@ -77,12 +77,12 @@ def aggregate(
     :param algos: only these algorithms (None: all found)
     :param envs: only these tasks (None: all found)
     :param log: where messages go
-    :param backend: bootstrap of :func:`~sb3_diskill.common.evaluation.iqm_interval_estimates`: ``"auto"``
+    :param backend: bootstrap of :func:`~sb3_diskill.common.aggregation.iqm_interval_estimates`: ``"auto"``
         (rliable where it imports), ``"rliable"`` or ``"numpy"`` (the same bootstrap, vectorised: much faster)
     :param finished_only: aggregate only finished runs (with a ``summary.json``)
     :return: one row per (task, algorithm, checkpoint)
     """
-    from sb3_diskill.common.evaluation import _rliable_library, iqm_interval_estimates
+    from sb3_diskill.common.aggregation import _rliable_library, iqm_interval_estimates
     from sb3_diskill.plots import plot_learning_curves
 
     runs = {
