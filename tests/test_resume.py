@@ -304,6 +304,42 @@ def test_export_trained_best_seed_loads_and_enjoys(tmp_path):
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
 
 
+def _finished_run(out: Path, algo: str, env_id: str, seed: int, final_return: float) -> None:
+    """A finished run's folder as ``evaluate`` leaves it (summary, model, evaluations, config), made by hand."""
+    run_dir = cli.run_dir_of(out, algo, env_id, seed)
+    run_dir.mkdir(parents=True)
+    summary = {"status": "ok", "algo": algo, "env_id": env_id, "seed": seed, "budget": 10, "num_timesteps": 10}
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+    (run_dir / "config.json").write_text(json.dumps({"hyperparams": {}, "env_kwargs": {}}))
+    (run_dir / "model.zip").write_bytes(f"{algo} {seed}".encode())
+    np.savez(run_dir / "evaluations.npz", timesteps=[10], results=[[final_return - 1.0, final_return + 1.0]])
+
+
+def test_export_trained_only_the_algos_and_envs_asked_for(tmp_path):
+    """--aggregate-only --algos A --export-trained: only A's models (a campaign's finished algorithm goes out first)."""
+    from sb3_diskill.evaluate.export import export_trained
+
+    out, bandit = tmp_path / "out", "diskill/MultimodalBandit-v0"
+    for algo, env_id, seed, final in [("diskill", REACHER, 0, -2.0), ("diskill", REACHER, 1, -1.0),
+                                      ("bbrl", REACHER, 0, -0.5), ("diskill", bandit, 0, 3.0)]:  # fmt: skip
+        _finished_run(out, algo, env_id, seed, final)
+    lines: list[str] = []
+    (card,) = export_trained(out, tmp_path / "trained", gif=False, log=lines.append, algos=["diskill"], envs=[REACHER])
+    assert (card["algo"], card["env_id"], card["seed"], card["seeds_compared"]) == ("diskill", REACHER, 1, [0, 1])
+    assert card["final_mean_return"] == pytest.approx(-1.0)
+    assert sorted(p.name for p in (tmp_path / "trained").rglob("*.zip")) == ["diskill-Reacher5L-v0.zip"]
+    assert (
+        tmp_path / "trained" / "diskill" / "diskill-Reacher5L-v0_1" / "diskill-Reacher5L-v0.zip"
+    ).read_bytes() == b"diskill 1"
+    assert [c["algo"] for c in export_trained(out, tmp_path / "all", gif=False, log=lines.append)] == [
+        "bbrl",
+        "diskill",
+        "diskill",
+    ]
+    assert export_trained(out, tmp_path / "none", gif=False, log=lines.append, algos=["lindiskill"]) == []
+    assert "no finished run of --algos ['lindiskill']" in lines[-1]
+
+
 @pytest.mark.parametrize("n_skills", [3, 5])
 def test_skills_gif_tiles_fill_its_width(tmp_path, n_skills):
     """skills.gif: one square tile per skill, side by side within SKILLS_GIF_WIDTH, at every other frame."""

@@ -37,7 +37,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         prog="python -m sb3_diskill.evaluate",
         description="Multi-seed training + evaluation (paper protocol) and IQM/bootstrap-CI aggregation.",
     )
-    parser.add_argument("--algos", nargs="+", choices=sorted(ALGOS), help="algorithms to run")
+    parser.add_argument(
+        "--algos", nargs="+", choices=sorted(ALGOS), help="algorithms to run (with --aggregate-only: to aggregate)"
+    )
     parser.add_argument("--envs", nargs="+", help="black-box env ids, e.g. diskill/Reacher5L-v0")
     parser.add_argument("--seeds", type=int, default=3, help="number of seeds per (algorithm, task)")
     parser.add_argument("--seed-offset", type=int, default=0, help="first seed")
@@ -77,7 +79,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--export-trained",
         metavar="DIR",
-        help="copy each (algorithm, task)'s best finished seed to DIR, rl-zoo3 layout",
+        help="copy each (algorithm, task)'s best finished seed to DIR, rl-zoo3 layout (only --algos / --envs if given)",
     )
     parser.add_argument("--no-gif", action="store_true", help="with --export-trained: no episode.gif")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications")
@@ -179,5 +181,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.export_trained:
         from sb3_diskill.evaluate.export import export_trained
 
-        export_trained(out, Path(args.export_trained), gif=not args.no_gif, log=log)
+        export_trained(out, Path(args.export_trained), gif=not args.no_gif, log=log, algos=args.algos, envs=args.envs)
     return 1 if failed else 0

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -158,7 +158,12 @@ def save_skills_gif(
 
 
 def export_trained(
-    out: Path, trained: Path, gif: bool = True, log: Callable[[str], None] = print
+    out: Path,
+    trained: Path,
+    gif: bool = True,
+    log: Callable[[str], None] = print,
+    algos: Sequence[str] | None = None,
+    envs: Sequence[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Copy the best seed's model of every (algorithm, task) under ``out`` into ``trained`` (see the module).
 
@@ -166,6 +171,9 @@ def export_trained(
     :param trained: where the models go
     :param gif: also render ``episode.gif`` (needs an offscreen OpenGL without a display)
     :param log: where messages go
+    :param algos: only these algorithms (None: all found), as ``evaluate``'s ``--algos``: an algorithm whose seeds
+        have all finished can be exported while the others of its campaign still run
+    :param envs: only these tasks (None: all found)
     :return: the cards written
     """
     import gymnasium as gym
@@ -176,6 +184,8 @@ def export_trained(
 
     cards = []
     for (algo, env_id), runs in sorted(finished_runs(out).items()):
+        if (algos is not None and algo not in algos) or (envs is not None and env_id not in envs):
+            continue
         best = max(runs, key=lambda run: run["final_return"])
         is_step_based = algo in step_based.STEP_BASED_ALGOS
         # a step-based model runs on the twin: rl-zoo3's layout under the twin's name, VecNormalize in <name>/
@@ -223,7 +233,8 @@ def export_trained(
         )
         cards.append(card)
     if not cards:
-        log(f"no finished run (summary.json and model.zip) under {out}: nothing exported")
+        which = "" if algos is None and envs is None else f" of --algos {algos} --envs {envs}"
+        log(f"no finished run{which} (summary.json and model.zip) under {out}: nothing exported")
     return cards
 
 
