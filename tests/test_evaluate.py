@@ -18,7 +18,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_diskill import BBRL, DiSkilL
 from sb3_diskill import evaluate as cli
-from sb3_diskill.common.aggregation import _rliable_library, iqm, iqm_interval_estimates
+from sb3_diskill.common.aggregation import iqm, iqm_interval_estimates, rliable_available
 from sb3_diskill.common.evaluation import BlackBoxEvalCallback, evaluate_black_box
 from tests.sizes import TINY, TINY_BBRL
 
@@ -121,7 +121,7 @@ def test_iqm_and_bootstrap_intervals():
 
 
 def test_numpy_bootstrap_matches_rliable():
-    if _rliable_library() is None:
+    if not rliable_available():
         pytest.skip("rliable.library does not import here (arch/pandas versions); numpy bootstrap only")
     rng = np.random.default_rng(0)
     scores = {"a": rng.normal(size=(10, 4))}

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["iqm", "iqm_interval_estimates"]
+__all__ = ["iqm", "iqm_interval_estimates", "rliable_available"]
 
 
 def iqm(scores: np.ndarray) -> np.ndarray:
@@ -48,6 +48,11 @@ def _rliable_library() -> Any | None:
             )
             _RLIABLE_LIBRARY.append(None)
     return _RLIABLE_LIBRARY[0]
+
+
+def rliable_available() -> bool:
+    """Whether ``rliable.library`` imports here (else the bootstrap runs in numpy; see :func:`_rliable_library`)."""
+    return _rliable_library() is not None
 
 
 def _numpy_interval_estimates(

@@ -82,7 +82,7 @@ def aggregate(
     :param finished_only: aggregate only finished runs (with a ``summary.json``)
     :return: one row per (task, algorithm, checkpoint)
     """
-    from sb3_diskill.common.aggregation import _rliable_library, iqm_interval_estimates
+    from sb3_diskill.common.aggregation import iqm_interval_estimates, rliable_available
     from sb3_diskill.plots import plot_learning_curves
 
     runs = {
@@ -93,7 +93,7 @@ def aggregate(
     if not runs:
         raise SystemExit(f"no evaluations.npz under {out}")
     if backend == "auto":
-        backend = "rliable" if _rliable_library() is not None else "numpy"
+        backend = "rliable" if rliable_available() else "numpy"
     scores: dict[str, dict[str, dict[str, Any]]] = {}  # env -> algo -> arrays
     for (algo, env_id), seeds in runs.items():
         lengths = [len(data["timesteps"]) for _, data in seeds]
