@@ -11,7 +11,7 @@ from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.utils import EzPickle
 
-from sb3_diskill_envs.execution import EpisodeRecord
+from sb3_diskill_envs.execution import EpisodeRecord, sensor_slices
 from sb3_diskill_envs.mp.black_box import as_real_array
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
@@ -396,9 +396,20 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
         self._context = np.full(5, np.nan)  # set by every reset
         self._goal_pos, self._goal_quat = goal_poses(CONTEXT_LOW[None])
         self._obstacle_pos = np.zeros(3)
+        # sensordata indices per tuple of sensor names, built on first use: looking sensors up by name at
+        # every step cost a fifth of a step
+        self._sensor_slices = sensor_slices(self.model)
+        self._sensor_indices: dict[tuple[str, ...], np.ndarray] = {}
 
     def _sensor(self, *names: str) -> np.ndarray:
-        return np.concatenate([self.data.sensor(name).data for name in names])
+        """The named sensors of the current state, concatenated (a copy)."""
+        index = self._sensor_indices.get(names)
+        if index is None:
+            index = np.concatenate(
+                [np.arange(self._sensor_slices[n].start, self._sensor_slices[n].stop) for n in names]
+            )
+            self._sensor_indices[names] = index
+        return self.data.sensordata[index]
 
     def _get_obs(self) -> np.ndarray:
         q, qd = self._sensor(*JOINT_POS_SENSORS), self._sensor(*JOINT_VEL_SENSORS)
