@@ -6,12 +6,18 @@ rl-zoo3 YAML (``sb3_diskill/hyperparams/diskill.yml``: the paper's tables), e.g.
 samples and TT-H's 10 x 50, env batch 5000 and 100 epochs each. The last column extrapolates one whole run
 (``n_timesteps`` of the YAML) on this machine.
 
-Run: ``python benchmarks/iteration_cost.py [--iterations 3] [--ids diskill/Reacher5L-v0 ...]``
+Threads: ``--threads-torch N`` sets torch's threads and, unless ``--sim-threads`` says otherwise, the simulation
+threads of the env's batched execution too, as ``python -m sb3_diskill.evaluate --threads N`` does for every run of a
+campaign. Without either, torch and the simulation use every core (their defaults), which is not how a campaign runs:
+execution on 2 threads takes about half the time it takes on the one core a campaign run has.
+
+Run: ``python benchmarks/iteration_cost.py [--iterations 3] [--threads-torch 1] [--ids diskill/Reacher5L-v0 ...]``
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -19,6 +25,7 @@ import torch as th
 from machine import describe_machine  # benchmarks/machine.py (the script's folder is on sys.path)
 
 from sb3_diskill import DiSkilL
+from sb3_diskill.evaluate.runs import make_env
 from sb3_diskill.zoo import load_hyperparams
 
 PHASES = ("sample_contexts", "execute", "expert_update", "critic_update", "context_update")
@@ -31,12 +38,22 @@ def main() -> None:
     parser.add_argument(
         "--threads-torch", type=int, default=None, help="torch threads (default: torch's own, all cores)"
     )
+    parser.add_argument(
+        "--sim-threads",
+        type=int,
+        default=None,
+        help="simulation threads of the env's execute (default: --threads-torch if given, else every core)",
+    )
     parser.add_argument("--ids", nargs="*", default=list(DEFAULT_IDS))
     args = parser.parse_args()
     if args.threads_torch is not None:
         th.set_num_threads(args.threads_torch)
+    sim_threads = args.sim_threads if args.sim_threads is not None else args.threads_torch
+    if sim_threads is not None and sim_threads < 1:
+        parser.error(f"--sim-threads must be >= 1, got {sim_threads}")
     table = load_hyperparams("diskill")
-    threads = f"torch threads {th.get_num_threads()} (expert and critic updates: 1)"
+    sim = sim_threads if sim_threads is not None else f"every core ({os.cpu_count()})"
+    threads = f"torch threads {th.get_num_threads()} (expert and critic updates: 1), simulation threads {sim}"
     print(describe_machine())
     print(f"seconds per iteration (mean of {args.iterations}, after one warm-up); {threads}")
     print("| task | K x n | " + " | ".join(PHASES) + " | iteration | updates share | whole run (h) |")
@@ -46,9 +63,8 @@ def main() -> None:
             print(f"| {env_id} | (not registered: skipped) |")
             continue
         cfg = {k: v for k, v in table[env_id].items() if k not in ("n_timesteps", "policy")}
-        model = DiSkilL(
-            table[env_id]["policy"], env_id, seed=0, num_reference_contexts=cfg["context_batch_size"], **cfg
-        )
+        env = gym.make(env_id) if sim_threads is None else make_env(env_id, {}, sim_threads)
+        model = DiSkilL(table[env_id]["policy"], env, seed=0, num_reference_contexts=cfg["context_batch_size"], **cfg)
         per_it = cfg["num_experts"] * cfg["samples_per_expert"]
         model.learn(per_it)  # warm-up (thread pools, caches)
         rows = []
