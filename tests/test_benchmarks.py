@@ -58,7 +58,10 @@ def test_episodes_benchmark_one_task() -> None:
 
 @pytest.mark.slow
 def test_iteration_cost_benchmark_one_task() -> None:
-    out = run_benchmark("iteration_cost.py", "--iterations", "1", "--ids", "diskill/Reacher5L-v0", timeout=900)
+    out = run_benchmark(
+        "iteration_cost.py", "--iterations", "1", "--threads-torch", "1", "--ids", "diskill/Reacher5L-v0", timeout=900
+    )
+    assert "torch threads 1 (expert and critic updates: 1), simulation threads 1" in out, out  # as evaluate --threads 1
     assert re.search(r"\| diskill/Reacher5L-v0 \| 10 x 25 \|", out), out
 
 
