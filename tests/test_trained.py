@@ -28,7 +28,7 @@ CARD_CONTEXTS = 500  # evaluate's --n-eval-contexts default, with which the card
 
 
 def test_trained_models_are_there():
-    assert len(CARDS) >= 7, CARDS  # 5LR: Di-SkilL, BBRL, LinDi-SkilL; TT: Di-SkilL, BBRL; MG: Di-SkilL, LinDi-SkilL
+    assert len(CARDS) >= 8, CARDS  # 5LR and MG: Di-SkilL, BBRL, LinDi-SkilL; TT: Di-SkilL, BBRL
 
 
 @pytest.mark.parametrize("card_path", CARDS, ids=lambda p: f"{p.parent.parent.name}/{p.parent.name}")
