@@ -68,6 +68,7 @@ def test_iteration_cost_benchmark_one_task() -> None:
 @pytest.mark.slow
 def test_ppo_cost_benchmark_one_task() -> None:
     out = run_benchmark("ppo_cost.py", "--iterations", "1", "--ids", "diskill/Reacher5LStep-v0", timeout=900)
+    assert "vec env batched" in out, out  # as evaluate steps the envs
     assert re.search(r"\| diskill/Reacher5LStep-v0 \| 16384 \|", out), out
 
 

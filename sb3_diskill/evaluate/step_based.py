@@ -21,20 +21,22 @@ black-box algorithms':
   holds with ``VecNormalize``'s statistics; PPO's own ``_last_obs`` and episode starts are in its saved model.
   A due checkpoint or pause waits for such an iteration end.
 - **Logging.** TensorBoard and ``progress.csv`` count simulator steps, as SB3's PPO does.
+- **Envs.** Training and evaluation envs are :class:`~sb3_diskill.common.batched_vec_env.BatchedStepVecEnv`: the
+  same observations, rewards, infos and random streams as rl-zoo3's ``DummyVecEnv`` of ``Monitor``-wrapped envs, bit
+  for bit, with all envs stepped in one call of the task's ``step_batch`` (half the env time or less).
 """
 
 from __future__ import annotations
 
-import functools
 import pickle
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
+from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
 from sb3_diskill.common.evaluation import BlackBoxEvalCallback, EvalResult
 
 #: evaluate's step-based algorithms (class "module:Name", policy)
@@ -77,7 +79,7 @@ def horizon_of(twin: str) -> int:
 def make_training_env(
     twin: str, vec_env: dict[str, Any], seed: int, gamma: float, env_kwargs: dict[str, Any] | None = None
 ) -> VecEnv:
-    """The training envs as rl-zoo3 builds them: ``n_envs`` Monitor-wrapped envs, ``VecNormalize`` with ``normalize``.
+    """The training envs as rl-zoo3 builds them (``n_envs`` envs, ``VecNormalize`` with ``normalize``), batched.
 
     :param twin: step-based id
     :param vec_env: ``n_envs`` (default 1), ``normalize`` (bool) and ``normalize_kwargs`` of the YAML
@@ -88,22 +90,24 @@ def make_training_env(
     """
     import sb3_diskill_envs  # noqa: F401
 
-    venv = make_vec_env(twin, n_envs=int(vec_env.get("n_envs", 1)), seed=seed, env_kwargs=env_kwargs)
+    venv: VecEnv = BatchedStepVecEnv(twin, n_envs=int(vec_env.get("n_envs", 1)), seed=seed, env_kwargs=env_kwargs)
     if vec_env.get("normalize"):
         venv = VecNormalize(venv, gamma=gamma, **dict(vec_env.get("normalize_kwargs") or {}))
     return venv
 
 
-def _dummy(venv: VecEnv) -> DummyVecEnv:
+def _envs(venv: VecEnv) -> list[gym.Env]:
     inner = venv.venv if isinstance(venv, VecNormalize) else venv
-    if not isinstance(inner, DummyVecEnv):
-        raise TypeError(f"a step-based run needs a DummyVecEnv (optionally in VecNormalize), got {type(inner)}")
-    return inner
+    if not isinstance(inner, (BatchedStepVecEnv, DummyVecEnv)):
+        raise TypeError(
+            f"a step-based run needs a BatchedStepVecEnv or DummyVecEnv (optionally in VecNormalize), got {type(inner)}"
+        )
+    return list(inner.envs)
 
 
 def training_envs(venv: VecEnv) -> dict[str, gym.Env]:
     """The training envs by name (``env_0``, ...), whose random generators a checkpoint keeps."""
-    return {f"env_{i}": env for i, env in enumerate(_dummy(venv).envs)}
+    return {f"env_{i}": env for i, env in enumerate(_envs(venv))}
 
 
 def episodes_done(model: BaseAlgorithm, horizon: int) -> int:
@@ -122,7 +126,7 @@ def capture_env_state(venv: VecEnv) -> tuple[dict[str, Any], dict[str, bytes]]:
     :param venv: the training VecEnv
     :return: ``{"contexts": [...]}`` (each env's current context) and ``VecNormalize``'s pickled statistics
     """
-    contexts = [np.asarray(env.unwrapped.context, dtype=np.float64).tolist() for env in _dummy(venv).envs]
+    contexts = [np.asarray(env.unwrapped.context, dtype=np.float64).tolist() for env in _envs(venv)]
     files = {VEC_NORMALIZE_FILE: pickle.dumps(venv)} if isinstance(venv, VecNormalize) else {}
     return {"contexts": contexts}, files
 
@@ -138,7 +142,7 @@ def restore_env_state(venv: VecEnv, state: dict[str, Any], files: dict[str, byte
     :param state: from :func:`capture_env_state`
     :param files: the checkpoint's further files
     """
-    envs = _dummy(venv).envs
+    envs = _envs(venv)
     if len(state["contexts"]) != len(envs):
         raise ValueError(f"the checkpoint has {len(state['contexts'])} training envs, the run {len(envs)}")
     for env, context in zip(envs, state["contexts"], strict=True):
@@ -150,7 +154,7 @@ def restore_env_state(venv: VecEnv, state: dict[str, Any], files: dict[str, byte
         venv.obs_rms, venv.ret_rms = saved.obs_rms, saved.ret_rms
 
 
-def evaluate_step_based(model: BaseAlgorithm, contexts: np.ndarray, venv: DummyVecEnv) -> EvalResult:
+def evaluate_step_based(model: BaseAlgorithm, contexts: np.ndarray, venv: VecEnv) -> EvalResult:
     """One episode per context with the deterministic (mean) action, on observations normalised as in training.
 
     :param model: the step-based model (its ``VecNormalize``, if any, normalises the observations; not updated)
@@ -200,8 +204,7 @@ class StepBasedEvalCallback(BlackBoxEvalCallback):
         super().__init__(eval_env, **kwargs)
         self.twin = twin
         self.horizon = horizon_of(twin)
-        make = functools.partial(gym.make, twin, **dict(env_kwargs or {}))
-        self._venv = DummyVecEnv([make] * eval_batch(self.n_eval_contexts))
+        self._venv = BatchedStepVecEnv(twin, eval_batch(self.n_eval_contexts), env_kwargs=env_kwargs)
 
     def episodes_done(self) -> int:
         return episodes_done(self.model, self.horizon)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from importlib import resources
 from typing import Any
 
@@ -15,6 +16,7 @@ from sb3_diskill_envs.execution import EpisodeRecord, sensor_slices
 from sb3_diskill_envs.mp.black_box import as_real_array
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
+from sb3_diskill_envs.step_batch import checked_actions, simulate
 from sb3_diskill_envs.tasks.box_pushing_rules import (
     BOX_START,
     CLEARANCE,
@@ -401,21 +403,35 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
         self._sensor_slices = sensor_slices(self.model)
         self._sensor_indices: dict[tuple[str, ...], np.ndarray] = {}
 
-    def _sensor(self, *names: str) -> np.ndarray:
-        """The named sensors of the current state, concatenated (a copy)."""
+    def _sensor_index(self, *names: str) -> np.ndarray:
+        """Indices of the named sensors in ``sensordata``, concatenated."""
         index = self._sensor_indices.get(names)
         if index is None:
             index = np.concatenate(
                 [np.arange(self._sensor_slices[n].start, self._sensor_slices[n].stop) for n in names]
             )
             self._sensor_indices[names] = index
-        return self.data.sensordata[index]
+        return index
 
     def _get_obs(self) -> np.ndarray:
-        q, qd = self._sensor(*JOINT_POS_SENSORS), self._sensor(*JOINT_VEL_SENSORS)
-        box = self._sensor("box_pos", "box_quat")
-        tool = self._sensor("tip_pos", "rod_quat")
-        return np.concatenate([q, qd, box, self._goal_pos[0], self._goal_quat[0], self._obstacle_pos, tool])
+        return self._observations([self], self.data.sensordata[None])[0]
+
+    @staticmethod
+    def _observations(envs: Sequence[BoxPushingObstacleStepEnv], sensordata: np.ndarray) -> np.ndarray:
+        """The observations of several envs, (n, 38), from their stacked ``sensordata`` (n, nsensordata)."""
+        index = envs[0]._sensor_index
+        return np.concatenate(
+            [
+                sensordata[:, index(*JOINT_POS_SENSORS)],
+                sensordata[:, index(*JOINT_VEL_SENSORS)],
+                sensordata[:, index("box_pos", "box_quat")],
+                np.concatenate([env._goal_pos for env in envs]),  # (n, 3)
+                np.concatenate([env._goal_quat for env in envs]),  # (n, 4)
+                np.stack([env._obstacle_pos for env in envs]),  # (n, 3)
+                sensordata[:, index("tip_pos", "rod_quat")],
+            ],
+            axis=1,
+        )
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         options = dict(options or {})
@@ -454,37 +470,65 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
         action = as_real_array(action, "action")  # refuses strings and complex values
         if action.shape != (7,) or not np.all(np.isfinite(action)):
             raise ValueError(f"action must be a finite array of shape (7,), got {action}")
-        a = np.clip(action, -1.0, 1.0)
-        self.do_simulation(a, self.frame_skip)
-        mujoco.mj_forward(self.model, self.data)  # sensors of the state after the step
-        self._steps += 1
+        obs, reward, terminated, infos = self.step_batch([self], action[None])
+        return obs[0], float(reward[0]), bool(terminated[0]), False, infos[0]
+
+    @classmethod
+    def step_batch(
+        cls, envs: Sequence[BoxPushingObstacleStepEnv], actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        """Step several envs at once (:mod:`sb3_diskill_envs.step_batch`); ``step`` is the case of one env.
+
+        :param envs: n envs of this class, all of one ``variant``
+        :param actions: (n, 7) normalised torques
+        :return: observations (n, 38), rewards (n,), terminated (n,) and one info per env, as ``step`` gives them
+        """
+        a = checked_actions(actions, envs, 7)  # (n, 7) in [-1, 1]
+        variant = envs[0].variant
+        if any(env.variant != variant for env in envs):
+            raise ValueError(f"step_batch needs envs of one variant, got {sorted({env.variant for env in envs})}")
+        simulate(envs, a, forward=True)  # sensors of the state after the step
+        for env in envs:
+            env._steps += 1
+        sensordata = np.stack([env.data.sensordata for env in envs])  # (n, nsensordata)
+        index = envs[0]._sensor_index
+        qvel = sensordata[:, index(*JOINT_VEL_SENSORS)]  # (n, 7)
         terms = box_pushing_step_terms(
-            self._sensor("box_pos"),
-            self._sensor("tip_pos"),
-            self._sensor("rod_quat"),
-            self._sensor(*JOINT_POS_SENSORS),
-            self._sensor(*JOINT_VEL_SENSORS),
+            sensordata[:, index("box_pos")],
+            sensordata[:, index("tip_pos")],
+            sensordata[:, index("rod_quat")],
+            sensordata[:, index(*JOINT_POS_SENSORS)],
+            qvel,
             torque_cost(a),
-            self.variant,
+            variant,
         )
-        info: dict[str, Any] = {name: float(value) for name, value in terms.items()}
-        info.update({name: 0.0 for name in FINAL_TERMS})
-        terminated = self._steps >= HORIZON
-        if terminated:
+        values = {**terms, **{name: np.zeros(len(envs)) for name in FINAL_TERMS}}  # name -> (n,)
+        terminated = np.array([env._steps >= HORIZON for env in envs])
+        done = np.flatnonzero(terminated)
+        success = np.zeros(len(envs), dtype=bool)
+        if done.size:
             final = box_pushing_final_terms(
-                self._sensor("box_pos")[None],
-                self._sensor("box_quat")[None],
-                self._sensor(*JOINT_VEL_SENSORS)[None],
-                self._goal_pos,
-                self._goal_quat,
-                self.variant,
+                sensordata[done][:, index("box_pos")],
+                sensordata[done][:, index("box_quat")],
+                qvel[done],
+                np.concatenate([envs[i]._goal_pos for i in done]),
+                np.concatenate([envs[i]._goal_quat for i in done]),
+                variant,
             )
-            info.update({name: float(value[0]) for name, value in final.items()})
-            info["success"] = bool(
-                final["box_goal_distance"][0] < SUCCESS_DISTANCE and final["box_goal_rotation"][0] < SUCCESS_ROTATION
+            for name, value in final.items():
+                values.setdefault(name, np.zeros(len(envs)))[done] = value
+            success[done] = (final["box_goal_distance"] < SUCCESS_DISTANCE) & (
+                final["box_goal_rotation"] < SUCCESS_ROTATION
             )
-            info["is_success"] = info["success"]  # SB3's key (Monitor, ep_success_buffer, EvalCallback)
-        reward = sum(info[name] for name in STEP_TERMS + FINAL_TERMS)
-        if self.render_mode == "human":
-            self.render()
-        return self._get_obs(), reward, terminated, False, info
+        reward = np.zeros(len(envs))
+        for name in STEP_TERMS + FINAL_TERMS:  # the order of the one-env sum
+            reward = reward + values[name]
+        infos: list[dict[str, Any]] = []
+        for i in range(len(envs)):
+            info: dict[str, Any] = {name: float(values[name][i]) for name in (*terms, *FINAL_TERMS)}
+            if terminated[i]:
+                info.update({name: float(values[name][i]) for name in final})
+                info["success"] = bool(success[i])
+                info["is_success"] = info["success"]  # SB3's key (Monitor, ep_success_buffer, EvalCallback)
+            infos.append(info)
+        return cls._observations(envs, sensordata), reward, terminated, infos

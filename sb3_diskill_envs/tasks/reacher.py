@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from importlib import resources
 from typing import Any
 
@@ -15,6 +16,7 @@ from sb3_diskill_envs.execution import EpisodeRecord
 from sb3_diskill_envs.mp.black_box import as_real_array
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
+from sb3_diskill_envs.step_batch import checked_actions, simulate
 
 GOAL_RADIUS = 0.5  # m: goals anywhere with norm <= 0.5 (all four quadrants)
 HORIZON = 200  # control steps of 0.01 s x frame skip 2 (4 s)
@@ -292,11 +294,19 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
             )
         self._steps = 0
         self._goal = np.zeros(2)
+        self._tip_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "fingertip")
 
     def _get_obs(self) -> np.ndarray:
-        q, qd = self.data.qpos[:5], self.data.qvel[:5]
-        tip = self.data.site("fingertip").xpos[:2]
-        return np.concatenate([np.cos(q), np.sin(q), self._goal, qd, tip - self._goal])
+        return self._observations([self])[0]
+
+    @staticmethod
+    def _observations(envs: Sequence[Reacher5LStepEnv]) -> np.ndarray:
+        """The observations of several envs, (n, 19) (see the class docstring)."""
+        q = np.stack([env.data.qpos[:5] for env in envs])  # (n, 5)
+        qd = np.stack([env.data.qvel[:5] for env in envs])  # (n, 5)
+        goal = np.stack([env._goal for env in envs])  # (n, 2)
+        tip = np.stack([env.data.site_xpos[env._tip_id, :2] for env in envs])  # (n, 2)
+        return np.concatenate([np.cos(q), np.sin(q), goal, qd, tip - goal], axis=1)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         options = dict(options or {})
@@ -331,20 +341,41 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
         action = as_real_array(action, "action")  # refuses strings and complex values
         if action.shape != (5,) or not np.all(np.isfinite(action)):
             raise ValueError(f"action must be a finite array of shape (5,), got {action}")
-        a = np.clip(action, -1.0, 1.0)
-        self.do_simulation(a, self.frame_skip)
-        self._steps += 1
-        info = {"reward_ctrl": -float(np.square(a).sum()), "reward_goal": 0.0, "reward_velocity": 0.0}
-        terminated = self._steps >= HORIZON
-        if terminated:
-            _, terms = reacher_return(
-                np.zeros((1, 1)), self.data.site("fingertip").xpos[None, :2], self._goal[None], self.data.qvel[None, :5]
-            )
-            info.update(reward_goal=float(terms["reward_goal"][0]), reward_velocity=float(terms["reward_velocity"][0]))
-            info["distance"] = float(terms["distance"][0])
-            info["success"] = bool(terms["distance"][0] < SUCCESS_DISTANCE)
-            info["is_success"] = info["success"]  # SB3's key (Monitor, ep_success_buffer, EvalCallback)
-        reward = info["reward_ctrl"] + info["reward_goal"] + info["reward_velocity"]
-        if self.render_mode == "human":
-            self.render()
-        return self._get_obs(), reward, terminated, False, info
+        obs, reward, terminated, infos = self.step_batch([self], action[None])
+        return obs[0], float(reward[0]), bool(terminated[0]), False, infos[0]
+
+    @classmethod
+    def step_batch(
+        cls, envs: Sequence[Reacher5LStepEnv], actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        """Step several envs at once (:mod:`sb3_diskill_envs.step_batch`); ``step`` is the case of one env.
+
+        :param envs: n envs of this class
+        :param actions: (n, 5) normalised torques
+        :return: observations (n, 19), rewards (n,), terminated (n,) and one info per env, as ``step`` gives them
+        """
+        a = checked_actions(actions, envs, 5)  # (n, 5) in [-1, 1]
+        simulate(envs, a)
+        for env in envs:
+            env._steps += 1
+        obs = cls._observations(envs)  # (n, 19)
+        reward_ctrl = -np.square(a).sum(axis=1)  # (n,)
+        reward_goal, reward_velocity = np.zeros(len(envs)), np.zeros(len(envs))
+        infos: list[dict[str, Any]] = [
+            {"reward_ctrl": float(c), "reward_goal": 0.0, "reward_velocity": 0.0} for c in reward_ctrl
+        ]
+        terminated = np.array([env._steps >= HORIZON for env in envs])
+        done = np.flatnonzero(terminated)
+        if done.size:  # the sparse terms, from the state after the last step
+            tip = np.stack([envs[i].data.site_xpos[envs[i]._tip_id, :2] for i in done])  # (d, 2)
+            # obs columns 10:12 are the goal, 12:17 the joint velocities
+            _, terms = reacher_return(np.zeros((done.size, 1)), tip, obs[done, 10:12], obs[done, 12:17])
+            reward_goal[done], reward_velocity[done] = terms["reward_goal"], terms["reward_velocity"]
+            for k, i in enumerate(done):
+                info = infos[i]
+                info["reward_goal"] = float(terms["reward_goal"][k])
+                info["reward_velocity"] = float(terms["reward_velocity"][k])
+                info["distance"] = float(terms["distance"][k])
+                info["success"] = bool(terms["distance"][k] < SUCCESS_DISTANCE)
+                info["is_success"] = info["success"]  # SB3's key (Monitor, ep_success_buffer, EvalCallback)
+        return obs, reward_ctrl + reward_goal + reward_velocity, terminated, infos

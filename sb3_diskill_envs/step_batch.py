@@ -1,0 +1,58 @@
+"""Stepping several step-based envs of one task at once.
+
+A step-based task (``diskill/...Step-v0``) implements its ``step`` as the one-env case of a class method
+``step_batch(envs, actions)``: the actions are checked and clipped once, each env's MuJoCo data is stepped with
+one C call, and observations, rewards and infos are computed once for all envs with the task's vectorised
+functions. ``sb3_diskill.common.batched_vec_env.BatchedStepVecEnv`` calls it with all of its envs, which saves
+the per-env Python of small arrays that made up most of a step beside MuJoCo's own time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+from sb3_diskill_envs.mp.black_box import as_real_array
+
+
+def checked_actions(actions: np.ndarray, envs: Sequence[MujocoEnv], action_dim: int) -> np.ndarray:
+    """The actions of a batch step as float64, clipped to the normalised range [-1, 1].
+
+    :param actions: one action per env, (n, action_dim)
+    :param envs: the n envs, all of one class
+    :param action_dim: the task's action size
+    :return: (n, action_dim), a new array
+    :raises ValueError: wrong shape, a non-finite entry, or envs of different classes
+    """
+    actions = as_real_array(actions, "actions")  # refuses strings and complex values
+    n = len(envs)
+    if actions.shape != (n, action_dim):
+        raise ValueError(f"actions must have shape ({n}, {action_dim}) for {n} envs, got {actions.shape}")
+    bad = ~np.isfinite(actions).all(axis=1)
+    if bad.any():
+        raise ValueError(f"actions must be finite; rows {np.flatnonzero(bad).tolist()} are not")
+    if len({type(env) for env in envs}) > 1:
+        raise ValueError(f"step_batch needs envs of one class, got {sorted({type(e).__name__ for e in envs})}")
+    return np.clip(actions, -1.0, 1.0)
+
+
+def simulate(envs: Sequence[MujocoEnv], controls: np.ndarray, forward: bool = False) -> None:
+    """Advance each env by its ``frame_skip`` physics steps under its control, as ``MujocoEnv.do_simulation`` does.
+
+    :param envs: n envs
+    :param controls: (n, nu), already checked
+    :param forward: also run ``mj_forward`` afterwards (sensors and kinematics of the state after the step)
+    """
+    for env, control in zip(envs, controls, strict=True):
+        model, data = env.model, env.data
+        data.ctrl[:] = control
+        mujoco.mj_step(model, data, nstep=env.frame_skip)
+        # as gymnasium's MujocoEnv after its steps (cacc, cfrc_int, cfrc_ext; the state is unchanged)
+        mujoco.mj_rnePostConstraint(model, data)
+        if forward:
+            mujoco.mj_forward(model, data)
+        if env.render_mode == "human":
+            env.render()
