@@ -248,6 +248,13 @@ def test_cli_two_algos_two_seeds_local_processes(tmp_path):
     assert (out / "results.csv").is_file()
     assert cli.main(argv) == 0
     assert (out / "evaluate.log").read_text().count("skipped") == 4
+    # a command that runs one of the algorithms again aggregates the whole folder: bbrl stays in the table
+    assert cli.main([*argv[:1], "diskill", *argv[3:]]) == 0
+    with open(out / "results.csv") as f:
+        assert {r["algo"] for r in csv.DictReader(f)} == {"diskill", "bbrl"}
+    assert cli.main(["--aggregate-only", "--algos", "bbrl", "--out", str(out), "--reps", "200"]) == 0
+    with open(out / "results.csv") as f:
+        assert {r["algo"] for r in csv.DictReader(f)} == {"bbrl"}  # --aggregate-only selects
 
 
 def test_ray_backend(tmp_path):

@@ -159,12 +159,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"in {time.perf_counter() - start:.1f} s"
         )
     try:
+        # after runs, the folder's results.md covers every run in it: a campaign that adds an algorithm to a folder
+        # keeps the others in its table; --aggregate-only aggregates what --algos / --envs name
         aggregate(
             out,
             args.reps,
             args.confidence,
-            algos=args.algos,
-            envs=args.envs,
+            algos=args.algos if args.aggregate_only else None,
+            envs=args.envs if args.aggregate_only else None,
             log=log,
             backend=args.bootstrap,
             finished_only=args.finished_only,
