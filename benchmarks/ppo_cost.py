@@ -5,9 +5,9 @@ simulator steps (16 x 1024 in both tables) and runs ``n_epochs`` over them. This
 warm-up) with the YAML's settings, built as rl-zoo3 builds them (``make_vec_env`` with ``n_envs`` envs and, with
 ``normalize: true``, ``VecNormalize``), and extrapolates the YAML's ``n_timesteps`` (the simulated episodes of
 Di-SkilL's budget on the black-box twin) and a quarter of it. One process, ``--threads-torch`` torch threads.
-``--vec-env batched`` (default) steps the envs as ``evaluate`` does (``BatchedStepVecEnv``, one ``step_batch`` call
-for all envs); ``--vec-env dummy`` as rl-zoo3 does (``DummyVecEnv`` of ``Monitor``-wrapped envs): the same
-numbers bit for bit, at different speeds.
+``--vec-env batched`` (default) steps the envs as ``evaluate`` and ``sb3_diskill.train`` do (``BatchedStepVecEnv``, one
+``step_batch`` call for all envs); ``--vec-env dummy`` as plain rl-zoo3 does (``DummyVecEnv`` of ``Monitor``-wrapped
+envs): the same numbers bit for bit, at different speeds.
 
 Run: ``python benchmarks/ppo_cost.py [--iterations 2] [--threads-torch 1] [--vec-env batched|dummy]
 [--ids diskill/Reacher5LStep-v0 ...]``
@@ -51,10 +51,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for env_id in args.ids:
         cfg = dict(table[env_id])
-        if args.vec_env == "batched":
-            venv = BatchedStepVecEnv(env_id, n_envs=cfg["n_envs"], seed=0)
-        else:
-            venv = make_vec_env(env_id, n_envs=cfg["n_envs"], seed=0)
+        vec_env_cls = BatchedStepVecEnv if args.vec_env == "batched" else None  # None: DummyVecEnv
+        venv = make_vec_env(env_id, n_envs=cfg["n_envs"], seed=0, vec_env_cls=vec_env_cls)
         if cfg.get("normalize"):
             venv = VecNormalize(venv, gamma=cfg.get("gamma", 0.99))
         kwargs = {k: v for k, v in cfg.items() if k not in ZOO_KEYS}

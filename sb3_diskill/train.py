@@ -9,7 +9,12 @@ It is ``rl_zoo3.train.train()`` itself (same options, same outputs), after
     python -m sb3_diskill.train --algo diskill --env diskill/TableTennis-v0
     python -m sb3_diskill.train --algo ppo --env diskill/Reacher5LStep-v0 --tensorboard-log runs
 
-train with the paper's settings. Outputs land where rl-zoo3 puts them: ``logs/<algo>/<env>_<n>/``
+train with the paper's settings. On the step-based tasks (PPO's ``diskill/...Step-v0``) the training and evaluation
+envs are a :class:`~sb3_diskill.common.batched_vec_env.BatchedStepVecEnv`, which steps all envs with one call and
+writes the same monitor files and numbers as rl-zoo3's ``DummyVecEnv``, bit for bit, 1.5-1.8 times faster
+(``benchmarks/ppo_cost.py``); ``--vec-env dummy`` keeps rl-zoo3's ``DummyVecEnv``.
+
+Outputs land where rl-zoo3 puts them: ``logs/<algo>/<env>_<n>/``
 (``<env>`` = the id with ``/`` replaced by ``-``, e.g. ``diskill-TableTennis-v0``) holds the final
 model ``<env>.zip``, ``evaluations.npz`` and ``best_model.zip`` (``--eval-freq``), checkpoints
 (``--save-freq``) and ``<env>/`` with ``config.yml``, ``args.yml``, ``command.txt``; TensorBoard runs
@@ -28,7 +33,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from sb3_diskill.zoo import register_algorithms, zoo_argv
+from sb3_diskill.zoo import batches_envs, register_algorithms, zoo_argv
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -38,13 +43,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     """
     register_algorithms()
     import rl_zoo3.train
+    from rl_zoo3.exp_manager import ExperimentManager
 
-    program, saved = sys.argv[0], sys.argv
-    sys.argv = [program, *zoo_argv(sys.argv[1:] if argv is None else argv, "train")]
+    from sb3_diskill.common.batched_vec_env import batched_or_dummy_vec_env
+
+    args = sys.argv[1:] if argv is None else argv
+    program, saved, saved_cls = sys.argv[0], sys.argv, ExperimentManager.__dict__["default_vec_env_cls"]
+    sys.argv = [program, *zoo_argv(args, "train")]
+    if batches_envs(args):
+        # rl-zoo3's own hook for the VecEnv class (a class attribute: a function needs staticmethod); it falls back
+        # to DummyVecEnv where a hyperparameter wraps the envs
+        ExperimentManager.default_vec_env_cls = staticmethod(batched_or_dummy_vec_env)
     try:
         rl_zoo3.train.train()
     finally:
-        sys.argv = saved
+        sys.argv, ExperimentManager.default_vec_env_cls = saved, saved_cls
 
 
 if __name__ == "__main__":

@@ -197,16 +197,43 @@ def warn_missing_entry(algo: str, env_id: str) -> bool:
     return True
 
 
-def _renders_for_humans(env_id: str) -> bool:
-    """Whether a registered env offers ``render_mode="human"`` (rl-zoo3's enjoy renders with it by default)."""
+def _env_class(env_id: str) -> Any:
+    """The class (or creator) a registered id makes, None for an unknown id (rl-zoo3 reports those itself)."""
     import gymnasium as gym
 
     importlib.import_module(ENV_PACKAGE)
     if env_id not in gym.registry:
-        return True  # not ours to decide: rl-zoo3 reports unknown ids itself
+        return None
     entry_point = gym.registry[env_id].entry_point
-    env_class = gym.envs.registration.load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+    return gym.envs.registration.load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+
+
+def _renders_for_humans(env_id: str) -> bool:
+    """Whether a registered env offers ``render_mode="human"`` (rl-zoo3's enjoy renders with it by default)."""
+    env_class = _env_class(env_id)
+    if env_class is None:
+        return True  # not ours to decide
     return "human" in getattr(env_class, "metadata", {}).get("render_modes", [])
+
+
+def batches_envs(argv: Sequence[str]) -> bool:
+    """Whether ``sb3_diskill.train`` steps the training envs with :class:`BatchedStepVecEnv`.
+
+    It does for a step-based task (an env class with ``step_batch``: ``diskill/Reacher5LStep-v0``,
+    ``diskill/BoxPushingObstacleStep-v0``) unless ``--vec-env`` is given: ``--vec-env dummy`` keeps rl-zoo3's
+    ``DummyVecEnv`` (the same numbers, bit for bit, about 1.5-1.8 times slower), ``subproc`` its
+    ``SubprocVecEnv``.
+
+    :param argv: rl-zoo3 train's arguments
+    """
+    parser = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    parser.add_argument("--env", default="CartPole-v1")
+    parser.add_argument("--vec-env", default=None)
+    try:
+        known, _ = parser.parse_known_args(list(argv))
+    except (argparse.ArgumentError, SystemExit):
+        return False  # malformed: rl-zoo3's own parser reports it
+    return known.vec_env is None and hasattr(_env_class(known.env), "step_batch")
 
 
 def zoo_argv(argv: Sequence[str], script: str = "train") -> list[str]:

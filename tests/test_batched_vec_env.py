@@ -2,22 +2,32 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.wrappers import TransformReward
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.monitor import Monitor, load_results
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_diskill_envs  # noqa: F401  (registers the ids)
-from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
+from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv, batched_or_dummy_vec_env
 
 # (id, envs, steps): each run crosses an episode end (horizons 200 and 100), so auto-reset is compared too
 CASES = [("diskill/Reacher5LStep-v0", 3, 230), ("diskill/BoxPushingObstacleStep-v0", 2, 130)]
 
 
 @pytest.mark.parametrize(("env_id", "n_envs", "steps"), CASES)
-def test_same_as_dummy_vec_env(env_id, n_envs, steps):
-    reference = make_vec_env(env_id, n_envs=n_envs, seed=7)
-    batched = BatchedStepVecEnv(env_id, n_envs=n_envs, seed=7)
+def test_same_as_dummy_vec_env(env_id, n_envs, steps, tmp_path: Path):
+    monitor_kwargs = {"info_keywords": ("is_success",)}
+    reference = make_vec_env(env_id, n_envs, seed=7, monitor_dir=str(tmp_path / "dummy"), monitor_kwargs=monitor_kwargs)
+    batched = make_vec_env(
+        env_id, n_envs, seed=7, monitor_dir=str(tmp_path / "batched"), monitor_kwargs=monitor_kwargs,
+        vec_env_cls=BatchedStepVecEnv,
+    )  # fmt: skip
+    assert isinstance(batched, BatchedStepVecEnv) and batched.env_is_wrapped(Monitor) == [True] * n_envs
     np.testing.assert_array_equal(batched.reset(), reference.reset())
     rng = np.random.default_rng(1)
     episodes = 0
@@ -41,10 +51,21 @@ def test_same_as_dummy_vec_env(env_id, n_envs, steps):
     assert episodes == n_envs  # every env finished one episode and was reset
     for env_b, env_r in zip(batched.envs, reference.envs, strict=True):  # the same random streams afterwards
         assert env_b.np_random.bit_generator.state == env_r.unwrapped.np_random.bit_generator.state
+    # Monitor's lists and files: the same episodes (one row per env and file) but for the seconds
+    assert batched.get_attr("episode_returns") == reference.get_attr("episode_returns")
+    assert batched.get_attr("episode_lengths") == reference.get_attr("episode_lengths")
+    batched.close(), reference.close()
+    for rank in range(n_envs):
+        assert (tmp_path / "batched" / f"{rank}.monitor.csv").is_file()
+    rows_b, rows_r = load_results(str(tmp_path / "batched")), load_results(str(tmp_path / "dummy"))
+    assert len(rows_b) == n_envs and list(rows_b.columns) == list(rows_r.columns)
+    assert {"r", "l", "t", "is_success"} <= set(rows_b.columns)
+    for column in ("r", "l", "is_success"):
+        assert sorted(rows_b[column]) == sorted(rows_r[column])
 
 
 def test_reset_with_options_and_one_env_step():
-    venv = BatchedStepVecEnv("diskill/Reacher5LStep-v0", n_envs=2)
+    venv = make_vec_env("diskill/Reacher5LStep-v0", 2, vec_env_cls=BatchedStepVecEnv)
     goals = np.array([[0.3, 0.1], [-0.2, -0.25]])
     venv.set_options([{"context": g} for g in goals])
     obs = venv.reset()
@@ -61,16 +82,27 @@ def test_reset_with_options_and_one_env_step():
 
 
 def test_bad_input():
-    venv = BatchedStepVecEnv("diskill/BoxPushingObstacleStep-v0", n_envs=2)
+    venv = make_vec_env("diskill/BoxPushingObstacleStep-v0", 2, vec_env_cls=BatchedStepVecEnv)
     venv.reset()
     with pytest.raises(ValueError, match=r"actions must have shape \(2, 7\)"):
         venv.step(np.zeros((2, 5)))
     with pytest.raises(ValueError, match=r"rows \[1\] are not"):
         venv.step(np.array([np.zeros(7), np.full(7, np.nan)]))
-    with pytest.raises(TypeError, match="no step_batch"):
-        BatchedStepVecEnv("diskill/Reacher5L-v0")  # a black-box id
-    with pytest.raises(ValueError, match="n_envs must be an integer >= 1"):
-        BatchedStepVecEnv("diskill/Reacher5LStep-v0", n_envs=0)
+    with pytest.raises(TypeError, match="env 0: Reacher5LEnv has no step_batch"):
+        BatchedStepVecEnv([lambda: gym.make("diskill/Reacher5L-v0")])  # a black-box id
+    with pytest.raises(ValueError, match="env_fns must be a non-empty list"):
+        BatchedStepVecEnv([])
+    with pytest.raises(ValueError, match="env_fns must be a non-empty list"):
+        BatchedStepVecEnv("diskill/Reacher5LStep-v0")  # an id, not env functions
+    mixed = [lambda: gym.make("diskill/Reacher5LStep-v0"), lambda: gym.make("diskill/BoxPushingObstacleStep-v0")]
+    with pytest.raises(TypeError, match="envs of one class"):
+        BatchedStepVecEnv(mixed)
+    scaled = [lambda: TransformReward(gym.make("diskill/Reacher5LStep-v0"), lambda r: 2 * r)] * 2
+    with pytest.raises(TypeError, match="wrapped in TransformReward, which stepping the bare env would bypass"):
+        BatchedStepVecEnv(scaled)
+    # rl-zoo3's VecEnv class in sb3_diskill.train: DummyVecEnv where batching would bypass a wrapper
+    assert isinstance(batched_or_dummy_vec_env(scaled), DummyVecEnv)
+    assert isinstance(batched_or_dummy_vec_env(mixed[:1]), BatchedStepVecEnv)
     reacher = gym.make("diskill/Reacher5LStep-v0").unwrapped
     boxes = [gym.make("diskill/BoxPushingObstacleStep-v0").unwrapped for _ in range(2)]
     with pytest.raises(ValueError, match="envs of one class"):

@@ -14,6 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 import yaml
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
@@ -309,3 +310,45 @@ def test_train_and_enjoy_ppo(tmp_path: Path, monkeypatch) -> None:
     run = _check_run(tmp_path, "ppo", env_id, "PPO", [64, 128])
     assert (run / env_id.replace("/", "-") / "vecnormalize.pkl").is_file()
     enjoy.main(["--algo", "ppo", "--env", env_id, "-n", "200", "--no-render", "--device", "cpu"])
+
+
+def test_train_ppo_batched_envs_same_as_dummy(tmp_path: Path, monkeypatch) -> None:
+    """``sb3_diskill.train`` steps PPO's envs with BatchedStepVecEnv: the run of rl-zoo3's DummyVecEnv, bit for bit."""
+    from rl_zoo3.exp_manager import ExperimentManager
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.monitor import load_results
+
+    from sb3_diskill import train
+    from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
+
+    env_id, name = "diskill/Reacher5LStep-v0", "diskill-Reacher5LStep-v0"
+    assert zoo.batches_envs(["--algo", "ppo", "--env", env_id])
+    assert not zoo.batches_envs(["--algo", "ppo", "--env", env_id, "--vec-env", "dummy"])
+    assert not zoo.batches_envs(["--algo", "diskill", "--env", "diskill/Reacher5L-v0"])  # black-box: one env
+    made: list[type] = []
+    original = ExperimentManager.create_envs
+    monkeypatch.setattr(ExperimentManager, "create_envs", lambda self, *a, **k: _record(made, original(self, *a, **k)))
+    # 2 envs x 256 steps: each env ends one 200-step episode, so the monitor files have a row per env
+    params = ["n_envs:2", "n_steps:128", "batch_size:64", "n_epochs:1"]
+    runs = {}
+    for folder, extra in (("batched", []), ("dummy", ["--vec-env", "dummy"])):
+        monkeypatch.chdir(tmp_path)
+        argv = ["--algo", "ppo", "--env", env_id, "-f", folder, "-n", "512", "--eval-freq", "128", "--eval-episodes"]
+        train.main([*argv, "1", "--seed", "3", "--num-threads", "1", *extra, "-params", *params])
+        runs[folder] = tmp_path / folder / "ppo" / f"{name}_1"
+    assert ExperimentManager.default_vec_env_cls is None  # restored after the run
+    kinds = [type(venv.unwrapped).__name__ for venv in made]  # training and evaluation envs of each run
+    assert kinds == [BatchedStepVecEnv.__name__] * 2 + ["DummyVecEnv"] * 2
+    evals = {key: np.load(run / "evaluations.npz") for key, run in runs.items()}
+    np.testing.assert_array_equal(evals["batched"]["results"], evals["dummy"]["results"])
+    models = {key: PPO.load(run / f"{name}.zip", device="cpu") for key, run in runs.items()}
+    for p_b, p_d in zip(models["batched"].policy.parameters(), models["dummy"].policy.parameters(), strict=True):
+        assert th.equal(p_b, p_d)
+    rows = {key: load_results(str(run)) for key, run in runs.items()}
+    assert len(rows["batched"]) == len(rows["dummy"]) == 2
+    assert sorted(rows["batched"]["r"]) == sorted(rows["dummy"]["r"])
+
+
+def _record(made: list, venv: Any) -> Any:
+    made.append(venv)
+    return venv

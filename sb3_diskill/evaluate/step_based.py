@@ -21,9 +21,10 @@ black-box algorithms':
   holds with ``VecNormalize``'s statistics; PPO's own ``_last_obs`` and episode starts are in its saved model.
   A due checkpoint or pause waits for such an iteration end.
 - **Logging.** TensorBoard and ``progress.csv`` count simulator steps, as SB3's PPO does.
-- **Envs.** Training and evaluation envs are :class:`~sb3_diskill.common.batched_vec_env.BatchedStepVecEnv`: the
-  same observations, rewards, infos and random streams as rl-zoo3's ``DummyVecEnv`` of ``Monitor``-wrapped envs, bit
-  for bit, with all envs stepped in one call of the task's ``step_batch`` (half the env time or less).
+- **Envs.** Training and evaluation envs are SB3's ``make_vec_env`` with
+  :class:`~sb3_diskill.common.batched_vec_env.BatchedStepVecEnv` as its VecEnv class: the same observations, rewards,
+  infos and random streams as rl-zoo3's ``DummyVecEnv`` of ``Monitor``-wrapped envs, bit for bit, with all envs
+  stepped in one call of the task's ``step_batch`` (half the env time or less).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
@@ -90,7 +92,8 @@ def make_training_env(
     """
     import sb3_diskill_envs  # noqa: F401
 
-    venv: VecEnv = BatchedStepVecEnv(twin, n_envs=int(vec_env.get("n_envs", 1)), seed=seed, env_kwargs=env_kwargs)
+    n_envs = int(vec_env.get("n_envs", 1))
+    venv: VecEnv = make_vec_env(twin, n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=BatchedStepVecEnv)
     if vec_env.get("normalize"):
         venv = VecNormalize(venv, gamma=gamma, **dict(vec_env.get("normalize_kwargs") or {}))
     return venv
@@ -204,7 +207,9 @@ class StepBasedEvalCallback(BlackBoxEvalCallback):
         super().__init__(eval_env, **kwargs)
         self.twin = twin
         self.horizon = horizon_of(twin)
-        self._venv = BatchedStepVecEnv(twin, eval_batch(self.n_eval_contexts), env_kwargs=env_kwargs)
+        self._venv = make_vec_env(
+            twin, eval_batch(self.n_eval_contexts), env_kwargs=env_kwargs, vec_env_cls=BatchedStepVecEnv
+        )
 
     def episodes_done(self) -> int:
         return episodes_done(self.model, self.horizon)
