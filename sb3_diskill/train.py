@@ -18,8 +18,8 @@ Outputs land where rl-zoo3 puts them: ``logs/<algo>/<env>_<n>/``
 (``<env>`` = the id with ``/`` replaced by ``-``, e.g. ``diskill-TableTennis-v0``) holds the final
 model ``<env>.zip``, ``evaluations.npz`` and ``best_model.zip`` (``--eval-freq``), checkpoints
 (``--save-freq``) and ``<env>/`` with ``config.yml``, ``args.yml``, ``command.txt``; TensorBoard runs
-go to ``<tensorboard-log>/<env>/``; ``0.monitor.csv`` holds one row per episode. For our algorithms ``-n``,
-``--eval-freq``, ``--save-freq`` and ``--n-evaluations`` count episodes.
+go to ``<tensorboard-log>/<env>/``; ``<rank>.monitor.csv`` (one per env) holds one row per episode. For our
+algorithms ``-n``, ``--eval-freq``, ``--save-freq`` and ``--n-evaluations`` count episodes.
 
 ``-optimize`` runs rl-zoo3's Optuna search with our samplers (:mod:`sb3_diskill.hyperparams_opt`)::
 
