@@ -11,10 +11,14 @@ from types import SimpleNamespace
 import gymnasium as gym
 import numpy as np
 import pytest
-from stable_baselines3.common.vec_env import DummyVecEnv
+import yaml
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import sb3_diskill_envs  # noqa: F401  (registers the ids)
 from sb3_diskill import evaluate as cli
+from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
 from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME, read_checkpoint
 from sb3_diskill.evaluate.runs import run_one
@@ -145,8 +149,6 @@ def test_ppo_run_in_episodes_with_exact_resume(tmp_path):
     b = _evaluations(paused_dir)
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
-    from stable_baselines3 import PPO
-
     m1, m2 = PPO.load(tmp_path / "straight" / "model.zip"), PPO.load(paused_dir / "model.zip")
     for (name, p1), p2 in zip(m1.policy.state_dict().items(), m2.policy.state_dict().values(), strict=True):
         assert np.array_equal(p1.numpy(), p2.numpy()), name
@@ -160,6 +162,20 @@ def test_ppo_run_in_episodes_with_exact_resume(tmp_path):
     assert (folder / "diskill-Reacher5LStep-v0.zip").is_file() and not (folder / "episode.gif").exists()
     assert (folder / "diskill-Reacher5LStep-v0" / step_based.VEC_NORMALIZE_FILE).is_file()
     assert card["episodes"] == 8 and any("no episode.gif" in line for line in lines)
+    saved = yaml.safe_load((folder / "diskill-Reacher5LStep-v0" / "config.yml").read_text())
+    assert saved["normalize"] is True and saved["n_steps"] == TINY_PPO["n_steps"] and saved["policy"] == "MlpPolicy"
+    # loaded with its statistics, frozen: the observations are normalised as in the run's evaluations
+    venv = make_vec_env("diskill/Reacher5LStep-v0", 2, vec_env_cls=BatchedStepVecEnv)
+    stats = folder / "diskill-Reacher5LStep-v0" / step_based.VEC_NORMALIZE_FILE
+    model = step_based.load_with_statistics(PPO, folder / "diskill-Reacher5LStep-v0.zip", stats, venv)
+    normalizer, run_stats = model.get_vec_normalize_env(), VecNormalize.load(str(stats), venv)
+    assert normalizer is not None and not normalizer.training and not normalizer.norm_reward
+    np.testing.assert_array_equal(normalizer.obs_rms.mean, run_stats.obs_rms.mean)
+    np.testing.assert_array_equal(normalizer.obs_rms.var, run_stats.obs_rms.var)
+    assert normalizer.obs_rms.count > 0
+    contexts = np.asarray(gym.make(REACHER).unwrapped.sample_contexts(4, np.random.default_rng(0)))
+    once, again = (step_based.evaluate_step_based(model, contexts, venv) for _ in range(2))
+    np.testing.assert_array_equal(once.returns, again.returns)  # evaluating does not update the statistics
 
 
 def _args(tmp_path: Path, *extra: str) -> argparse.Namespace:

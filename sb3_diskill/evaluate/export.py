@@ -14,9 +14,12 @@ also ``skills.gif``: those skills side by side in one context (:func:`diverse_ep
 offscreen OpenGL (``MUJOCO_GL=egl`` where there is no display).
 
 A step-based run (PPO, :mod:`sb3_diskill.evaluate.step_based`) is exported under its step-based twin's name, with
-its ``VecNormalize`` statistics in ``<env name>/vecnormalize.pkl`` where rl-zoo3 looks for them
-(``python -m sb3_diskill.enjoy --algo ppo --env diskill/Reacher5LStep-v0 -f trained --exp-id 1``), and without a
-GIF (``save_episode`` renders black-box episodes).
+its ``VecNormalize`` statistics in ``<env name>/vecnormalize.pkl`` and the run's hyperparameters in
+``<env name>/config.yml``, where rl-zoo3's ``enjoy`` looks for them::
+
+    python -m sb3_diskill.enjoy --algo ppo --env diskill/Reacher5LStep-v0 -f trained --exp-id 1 --no-render
+
+and without a GIF (``save_episode`` renders black-box episodes).
 
 "Best" is the seed with the highest mean return at the final checkpoint; only runs with a ``summary.json`` count.
 """
@@ -30,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from sb3_diskill.common.safe_io import atomic_write_text
 from sb3_diskill.evaluate.specs import load_algo_class
@@ -195,10 +199,14 @@ def export_trained(
         target = folder / f"{name}.zip"
         shutil.copyfile(best["run_dir"] / "model.zip", target)
         statistics = best["run_dir"] / step_based.VEC_NORMALIZE_FILE
-        if is_step_based and statistics.is_file():
-            (folder / name).mkdir(exist_ok=True)
-            shutil.copyfile(statistics, folder / name / step_based.VEC_NORMALIZE_FILE)
         config = json.loads((best["run_dir"] / "config.json").read_text())
+        if is_step_based:
+            # rl-zoo3's enjoy normalises observations only where <name>/config.yml says `normalize`
+            (folder / name).mkdir(exist_ok=True)
+            saved = {"policy": config.get("policy"), **config.get("hyperparams", {}), **config.get("vec_env", {})}
+            atomic_write_text(folder / name / "config.yml", yaml.safe_dump(dict(sorted(saved.items()))))
+            if statistics.is_file():
+                shutil.copyfile(statistics, folder / name / step_based.VEC_NORMALIZE_FILE)
         card: dict[str, Any] = {
             "algo": algo,
             "env_id": env_id,

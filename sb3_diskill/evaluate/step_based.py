@@ -30,6 +30,7 @@ black-box algorithms':
 from __future__ import annotations
 
 import pickle
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -184,6 +185,24 @@ def evaluate_step_based(model: BaseAlgorithm, contexts: np.ndarray, venv: VecEnv
                 successes[start + i] = bool(infos[i].get("success", False))
             running &= ~dones
     return EvalResult(contexts, np.zeros(n, dtype=np.int64), returns, successes, lengths)
+
+
+def load_with_statistics(algo_class: type, model_path: Path, stats_path: Path | None, venv: VecEnv) -> BaseAlgorithm:
+    """A saved step-based model with the observation statistics it trained with, for :func:`evaluate_step_based`.
+
+    :param algo_class: its algorithm (``PPO``)
+    :param model_path: its ``model.zip`` (or an exported ``<env name>.zip``)
+    :param stats_path: the run's :data:`VEC_NORMALIZE_FILE` (rl-zoo3's ``vecnormalize.pkl``); None for a model
+        trained without ``normalize``
+    :param venv: envs of the step-based twin; with statistics, they become the model's env inside a frozen
+        ``VecNormalize`` (statistics not updated, rewards not normalised)
+    :return: the model, on the CPU
+    """
+    env: VecEnv = venv
+    if stats_path is not None:
+        env = VecNormalize.load(str(stats_path), venv)
+        env.training, env.norm_reward = False, False
+    return algo_class.load(model_path, env=env, device="cpu")
 
 
 def eval_batch(n: int) -> int:
