@@ -362,3 +362,5 @@ def test_box_paths_for_analysis_plots():
     np.testing.assert_allclose(np.linalg.norm(final - goal, axis=1), infos["box_goal_distance"], atol=1e-3)
     np.testing.assert_allclose(tp.paths[:, -1], final[:, :2])
     np.testing.assert_allclose(tp.targets[:, 0], contexts[:, :2])
+    np.testing.assert_allclose(tp.targets[:, 1], contexts[:, 3:5])  # the obstacle, drawn with its own marker
+    assert tp.target_labels == ("goal", "obstacle")

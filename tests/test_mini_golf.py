@@ -302,6 +302,7 @@ def test_task_space_paths_of_a_miss(env):
     )
     np.testing.assert_allclose(paths["targets"][1], [[0.6, -0.7], [0.4, -0.2], [0.425, -0.0625]])
     assert paths["boundary"] is LANE_OUTLINE
+    assert paths["target_labels"] == ("goal", "obstacle", "post")
     _, infos = env.execute(contexts, params)
     np.testing.assert_array_equal(infos["mode"], [-1, -1])  # no hit, no mode
 

@@ -270,6 +270,30 @@ def test_path_extractor_hook():
         plots.task_paths(_EnvWithoutPaths(), np.zeros((1, 2)), np.zeros((1, 2)))
 
 
+def test_named_targets_get_their_own_markers_and_a_legend():
+    model = DiSkilL("MPPolicy", BANDIT, seed=0, **{**TINY, "context_batch_size": 64, "num_reference_contexts": 64})
+    context = np.array([[0.1, 0.2]])
+
+    def named(labels):
+        def extractor(env, contexts, params):
+            targets = np.stack([contexts + 1.0, contexts - 1.0], axis=1)  # (B, 2, 2): a goal, an obstacle
+            return plots.TaskPaths(paths=params[:, None, :], targets=targets, target_labels=labels)
+
+        return extractor
+
+    fig = plots.plot_trajectories(model, BANDIT, context, n_samples=0, path_fn=named(("goal", "obstacle")))
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["goal", "obstacle"]
+    drawn = {c.get_label(): np.asarray(c.get_offsets()) for c in ax.collections}
+    assert drawn["goal"].shape[0] >= 1  # one row per drawn mean of the context
+    np.testing.assert_allclose(drawn["goal"], np.broadcast_to(context + 1.0, drawn["goal"].shape))
+    np.testing.assert_allclose(drawn["obstacle"], np.broadcast_to(context - 1.0, drawn["obstacle"].shape))
+    with pytest.raises(ValueError, match="target_labels must name each of the 2 target slots"):
+        plots.plot_trajectories(model, BANDIT, context, n_samples=0, path_fn=named(("goal",)))
+    fig = plots.plot_trajectories(model, BANDIT, context, n_samples=0, path_fn=named(None))
+    assert fig.axes[0].get_legend() is None  # unnamed targets: red stars, no legend
+
+
 def test_learning_curves_plot(tmp_path):
     t = np.arange(5) * 100
     curve = {"timesteps": t, "return": np.stack([t, t - 10, t + 10]), "success": np.full((3, 5), 0.5)}

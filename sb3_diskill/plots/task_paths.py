@@ -19,6 +19,8 @@ class TaskPaths:
     :param paths: (B, T, 2) paths (T = 1: points)
     :param poses: (B, J, 2) a polyline per episode drawn at the end of the path (e.g. the arm's links), or None
     :param targets: (B, m, 2) or (B, 2) target points of each episode's context (e.g. the goal), or None
+    :param target_labels: names of the m target slots, e.g. ``("goal", "obstacle")``: each slot gets its own
+        marker (:data:`TARGET_MARKERS`, the first a red star) and a legend entry; None: every target a red star
     :param boundary: (P, 2) polyline drawn in red (e.g. the reachable set), or None
     :param limits: ((xmin, xmax), (ymin, ymax)) of the axes, or None (automatic)
     :param xlabel: label of the horizontal axis
@@ -28,12 +30,16 @@ class TaskPaths:
     paths: np.ndarray
     poses: np.ndarray | None = None
     targets: np.ndarray | None = None
+    target_labels: tuple[str, ...] | None = None
     boundary: np.ndarray | None = None
     limits: tuple[tuple[float, float], tuple[float, float]] | None = None
     xlabel: str = "x"
     ylabel: str = "y"
     extras: dict[str, Any] = field(default_factory=dict)
 
+
+# (marker, face colour) of the target slots in order: the goal first (a red star), then obstacles and others
+TARGET_MARKERS = (("*", "red"), ("s", "0.45"), ("D", "tab:blue"), ("^", "tab:purple"))
 
 PathExtractor = Callable[[Any, np.ndarray, np.ndarray], TaskPaths]
 _PATH_EXTRACTORS: dict[str, PathExtractor] = {}

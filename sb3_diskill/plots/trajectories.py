@@ -14,7 +14,7 @@ from matplotlib.figure import Figure
 
 from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
 from sb3_diskill.plots._common import active_expert_mask, expert_colors, log_gating_of, new_axes, threshold_text
-from sb3_diskill.plots.task_paths import PathExtractor, find_path_extractor
+from sb3_diskill.plots.task_paths import TARGET_MARKERS, PathExtractor, find_path_extractor
 
 #: How :func:`plot_trajectories` chooses its contexts among the candidates of :func:`classify_contexts`.
 CONTEXT_KINDS = ("solved", "unsolved", "random")
@@ -250,8 +250,7 @@ def _draw_trajectories(
         if is_mean[r] and tp.poses is not None:
             ax.plot(tp.poses[r, :, 0], tp.poses[r, :, 1], color=color, lw=1.5, marker="o", ms=2.5)
     if tp.targets is not None:
-        targets = np.asarray(tp.targets).reshape(-1, 2)
-        ax.scatter(targets[:, 0], targets[:, 1], marker="*", s=160, color="red", edgecolor="k", zorder=4)
+        _draw_targets(ax, np.asarray(tp.targets), tp.target_labels)
     if tp.limits is not None:
         ax.set_xlim(*tp.limits[0])
         ax.set_ylim(*tp.limits[1])
@@ -260,6 +259,27 @@ def _draw_trajectories(
     ax.set_ylabel(tp.ylabel)
     title = title if title is not None else f"(c) diverse solutions: {_context_text(contexts)}"
     ax.set_title(f"{title}\nmeans: experts with pi(o|c) >= {threshold_text(num_experts, threshold)}", fontsize=9)
+
+
+def _draw_targets(ax: Axes, targets: np.ndarray, labels: tuple[str, ...] | None) -> None:
+    """Draw (B, m, 2) or (B, 2) targets: one marker per named slot with a legend, or all as red stars."""
+    if labels is None:
+        points = targets.reshape(-1, 2)
+        ax.scatter(points[:, 0], points[:, 1], marker="*", s=160, color="red", edgecolor="k", zorder=4)
+        return
+    slots = targets.reshape(targets.shape[0], -1, 2)  # (B, m, 2)
+    if len(labels) != slots.shape[1] or len(labels) > len(TARGET_MARKERS):
+        raise ValueError(
+            f"target_labels must name each of the {slots.shape[1]} target slots (at most {len(TARGET_MARKERS)}), "
+            f"got {labels}"
+        )
+    for j, label in enumerate(labels):
+        marker, color = TARGET_MARKERS[j]
+        size = 160 if marker == "*" else 60
+        ax.scatter(
+            slots[:, j, 0], slots[:, j, 1], marker=marker, s=size, color=color, edgecolor="k", zorder=4, label=label
+        )
+    ax.legend(loc="best", fontsize=7, framealpha=0.7)
 
 
 def plot_trajectory_panels(

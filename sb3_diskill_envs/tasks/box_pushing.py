@@ -265,12 +265,19 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
 
         :param contexts: (B, 5)
         :param params: (B, P)
-        :return: ``paths`` (B, T + 1, 2) box positions, ``targets`` (B, 2, 2) the goal and the obstacle
+        :return: ``paths`` (B, T + 1, 2) box positions, ``targets`` (B, 2, 2) the goal and the obstacle, with their
+            ``target_labels``
         """
         contexts = np.asarray(contexts, dtype=np.float64)
         paths = self.record_sensors(contexts, params, "box_pos")[..., :2]  # (B, T + 1, 2)
         targets = np.stack([contexts[:, 0:2], contexts[:, 3:5]], axis=1)  # (B, 2, 2): goal, obstacle
-        return {"paths": paths, "targets": targets, "xlabel": "x (m)", "ylabel": "y (m)"}
+        return {
+            "paths": paths,
+            "targets": targets,
+            "target_labels": ("goal", "obstacle"),
+            "xlabel": "x (m)",
+            "ylabel": "y (m)",
+        }
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         # (B, T): tau_t averaged over the physics steps of each control step

@@ -393,14 +393,22 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
         :param contexts: (B, 4)
         :param params: (B, 29)
         :return: ``paths`` (B, T + 1, 2) the ball's (x, y) at every control step, ``targets`` (B, 3, 2) the goal
-            centre, the green obstacle and the blue post, ``boundary`` (5, 2) the lane's walls and goal line
+            centre, the green obstacle and the blue post (``target_labels``), ``boundary`` (5, 2) the lane's walls
+            and goal line
         """
         contexts = np.asarray(contexts, dtype=np.float64)
         paths = self.record_sensors(contexts, params, "ball_pos")[..., :2]  # (B, T + 1, 2)
         goal = goal_centre(contexts)[:, :2]  # (B, 2)
         static = np.broadcast_to(self.static_obstacle_xy, goal.shape)
         targets = np.stack([goal, contexts[:, 1:3], static], axis=1)  # (B, 3, 2)
-        return {"paths": paths, "targets": targets, "boundary": LANE_OUTLINE, "xlabel": "x (m)", "ylabel": "y (m)"}
+        return {
+            "paths": paths,
+            "targets": targets,
+            "target_labels": ("goal", "obstacle", "post"),
+            "boundary": LANE_OUTLINE,
+            "xlabel": "x (m)",
+            "ylabel": "y (m)",
+        }
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         # (B, T): tau_t averaged over the physics steps of each control step
