@@ -39,6 +39,22 @@ def checked_actions(actions: np.ndarray, envs: Sequence[MujocoEnv], action_dim: 
     return np.clip(actions, -1.0, 1.0)
 
 
+def step_one(env: MujocoEnv, action: np.ndarray, action_dim: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+    """``env.step(action)`` of a step-based task: the one-env case of its class's ``step_batch``.
+
+    :param env: the env
+    :param action: (action_dim,) normalised action
+    :param action_dim: the task's action size
+    :return: Gymnasium's (observation, reward, terminated, truncated = False, info); the time limit truncates
+    :raises ValueError: an action of another shape or with a non-finite entry, named ``action``
+    """
+    action = as_real_array(action, "action")  # refuses strings and complex values
+    if action.shape != (action_dim,) or not np.all(np.isfinite(action)):
+        raise ValueError(f"action must be a finite array of shape ({action_dim},), got {action}")
+    obs, reward, terminated, infos = type(env).step_batch([env], action[None])
+    return obs[0], float(reward[0]), bool(terminated[0]), False, infos[0]
+
+
 def simulate(envs: Sequence[MujocoEnv], controls: np.ndarray, forward: bool = False) -> None:
     """Advance each env by its ``frame_skip`` physics steps under its control, as ``MujocoEnv.do_simulation`` does.
 

@@ -110,3 +110,19 @@ def test_bad_input():
     paper = gym.make("diskill/BoxPushingObstacleStep-v0", variant="paper").unwrapped
     with pytest.raises(ValueError, match="envs of one variant"):
         type(boxes[0]).step_batch([boxes[0], paper], np.zeros((2, 7)))
+
+
+@pytest.mark.parametrize(
+    ("env_id", "action_dim"), [("diskill/Reacher5LStep-v0", 5), ("diskill/BoxPushingObstacleStep-v0", 7)]
+)
+def test_one_env_step_names_a_bad_action(env_id, action_dim):
+    env = gym.make(env_id).unwrapped  # the env's own step, without Gymnasium's checker in front
+    env.reset(seed=0)
+    state = env.data.qpos.copy()
+    for bad in (np.zeros(action_dim + 1), np.full(action_dim, np.nan), np.zeros((1, action_dim))):
+        with pytest.raises(ValueError, match=rf"action must be a finite array of shape \({action_dim},\)"):
+            env.step(bad)
+    with pytest.raises(TypeError):
+        env.step(np.array(["a"] * action_dim))
+    np.testing.assert_array_equal(env.data.qpos, state)  # nothing was simulated
+    assert env._steps == 0

@@ -13,10 +13,9 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.utils import EzPickle
 
 from sb3_diskill_envs.execution import EpisodeRecord, sensor_slices
-from sb3_diskill_envs.mp.black_box import as_real_array
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
-from sb3_diskill_envs.step_batch import checked_actions, simulate
+from sb3_diskill_envs.step_batch import checked_actions, simulate, step_one
 from sb3_diskill_envs.tasks.box_pushing_rules import (
     BOX_START,
     CLEARANCE,
@@ -474,11 +473,7 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
         return self._context.copy()
 
     def step(self, action: np.ndarray):
-        action = as_real_array(action, "action")  # refuses strings and complex values
-        if action.shape != (7,) or not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be a finite array of shape (7,), got {action}")
-        obs, reward, terminated, infos = self.step_batch([self], action[None])
-        return obs[0], float(reward[0]), bool(terminated[0]), False, infos[0]
+        return step_one(self, action, 7)
 
     @classmethod
     def step_batch(

@@ -13,10 +13,9 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.utils import EzPickle
 
 from sb3_diskill_envs.execution import EpisodeRecord
-from sb3_diskill_envs.mp.black_box import as_real_array
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
-from sb3_diskill_envs.step_batch import checked_actions, simulate
+from sb3_diskill_envs.step_batch import checked_actions, simulate, step_one
 
 GOAL_RADIUS = 0.5  # m: goals anywhere with norm <= 0.5 (all four quadrants)
 HORIZON = 200  # control steps of 0.01 s x frame skip 2 (4 s)
@@ -338,11 +337,7 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
         return self._goal.copy()
 
     def step(self, action: np.ndarray):
-        action = as_real_array(action, "action")  # refuses strings and complex values
-        if action.shape != (5,) or not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be a finite array of shape (5,), got {action}")
-        obs, reward, terminated, infos = self.step_batch([self], action[None])
-        return obs[0], float(reward[0]), bool(terminated[0]), False, infos[0]
+        return step_one(self, action, 5)
 
     @classmethod
     def step_batch(
