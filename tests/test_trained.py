@@ -33,7 +33,8 @@ CARD_CONTEXTS = 500  # evaluate's --n-eval-contexts default, with which the card
 
 
 def test_trained_models_are_there():
-    assert len(CARDS) >= 9, CARDS  # 5LR: Di-SkilL, BBRL, LinDi-SkilL, PPO; MG: the first three; TT: Di-SkilL, BBRL
+    # 5LR: Di-SkilL, BBRL, LinDi-SkilL, PPO; MG: the first three; TT: Di-SkilL, BBRL; BPO: Di-SkilL
+    assert len(CARDS) >= 10, CARDS
 
 
 @pytest.mark.parametrize("card_path", CARDS, ids=lambda p: f"{p.parent.parent.name}/{p.parent.name}")
