@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch as th
 from matplotlib.colors import to_rgba
+from matplotlib.textpath import TextToPath
 from stable_baselines3.common.logger import configure
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -292,6 +293,47 @@ def test_named_targets_get_their_own_markers_and_a_legend():
         plots.plot_trajectories(model, BANDIT, context, n_samples=0, path_fn=named(("goal",)))
     fig = plots.plot_trajectories(model, BANDIT, context, n_samples=0, path_fn=named(None))
     assert fig.axes[0].get_legend() is None  # unnamed targets: red stars, no legend
+
+
+def test_analysis_columns_fit_tall_panels_and_wrap_their_titles():
+    from matplotlib.figure import Figure
+
+    from sb3_diskill.plots import analysis
+
+    fig = Figure(figsize=(4 * analysis.MAX_WIDTH, analysis.PANEL_HEIGHT), layout="constrained")
+    tall, tall_bar, square, free = fig.subplots(1, 4)
+    for ax in (tall, tall_bar):  # BPO's goal x, y: 0.3 m by 1.15 m
+        ax.set_xlim(0.3, 0.6)
+        ax.set_ylim(-0.7, 0.45)
+        ax.set_aspect("equal")
+    square.set_xlim(-0.5, 0.5)
+    square.set_ylim(-0.5, 0.5)
+    square.set_aspect("equal")
+    long_title = "(a) per-expert context distributions, K=10"
+    tall.set_title(long_title)
+    tall_bar.set_title("short")
+    square.set_title(f"{long_title}\nsecond line", fontsize=9)
+    widths = analysis.fit_columns(fig, [tall, tall_bar, square, free], colorbars=[False, True, False, False])
+    expected_tall = analysis.BOX_HEIGHT * 0.3 / 1.15 + analysis.Y_MARGIN
+    assert expected_tall < analysis.MIN_WIDTH  # the tall panel gets the lower bound
+    square_width = analysis.BOX_HEIGHT + analysis.Y_MARGIN  # a square panel needs its box and the y labels
+    assert square_width < analysis.MAX_WIDTH
+    assert widths == pytest.approx(
+        [analysis.MIN_WIDTH, analysis.MIN_WIDTH + analysis.COLORBAR_WIDTH, square_width, analysis.MAX_WIDTH]
+    )
+    assert list(fig.axes[0].get_gridspec().get_width_ratios()) == pytest.approx(widths)
+    room = (analysis.MIN_WIDTH - analysis.Y_MARGIN / 2) * 72  # points
+    lines = tall.title.get_text().split("\n")
+    font = tall.title.get_fontproperties()
+    measured = [TextToPath().get_text_width_height_descent(line, font, ismath=False)[0] for line in lines]
+    assert len(lines) == 2 and max(measured) <= room  # wrapped to the narrow column
+    assert len(tall.xaxis.get_major_locator().tick_values(0.3, 0.6)) <= 3  # ticks thinned for a narrow box
+    assert " ".join(lines) == long_title  # nothing lost
+    assert square.title.get_text() == f"{long_title}\nsecond line"  # fits its column: unchanged
+    assert square.title.get_fontsize() == 9
+    added = 1 * 1.2 * tall.title.get_fontsize() / 72  # one added line at the tall panel's size
+    np.testing.assert_allclose(fig.get_size_inches(), [sum(widths), analysis.PANEL_HEIGHT + added])
+    fig.canvas.draw()  # the layout solves
 
 
 def test_learning_curves_plot(tmp_path):

@@ -6,13 +6,27 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.font_manager import FontProperties
+from matplotlib.textpath import TextToPath
+from matplotlib.ticker import MaxNLocator
 
 from sb3_diskill.common.evaluation import _policy_of, black_box_env
 from sb3_diskill.plots._common import has_gating
 from sb3_diskill.plots.context_maps import plot_active_experts, plot_context_regions
 from sb3_diskill.plots.task_paths import PathExtractor
 from sb3_diskill.plots.trajectories import classify_contexts, plot_trajectories
+
+# Column sizes (inches) of the analysis figure. Every panel has equal aspect (contexts and paths are positions),
+# so a column is only as wide as its panel's data needs: BPO's goals span 0.3 m in x and 1.15 m in y, and a
+# fixed 4.3-inch column left two thirds of it blank.
+PANEL_HEIGHT = 4.2  # the figure's height before wrapped title lines
+BOX_HEIGHT = 2.9  # the axes box inside it, below the titles and above the x tick labels
+Y_MARGIN = 0.9  # y tick labels and label
+COLORBAR_WIDTH = 1.1  # panel (b)'s colour bar and its label
+MIN_WIDTH, MAX_WIDTH = 2.3, 4.3
+_TEXT = TextToPath()  # measures text in points without a renderer
 
 
 def plot_analysis(
@@ -55,7 +69,7 @@ def plot_analysis(
     candidates = classify_contexts(policy, env, n_candidates, threshold, seed) if kinds is not None else None
     moe = has_gating(policy)
     ncols = (2 if moe else 0) + len(panels)
-    fig = Figure(figsize=(4.3 * ncols, 4.2), layout="constrained")
+    fig = Figure(figsize=(MAX_WIDTH * ncols, PANEL_HEIGHT), layout="constrained")
     axes = fig.subplots(1, ncols, squeeze=False)[0]
     if moe:
         plot_context_regions(policy, env, axes[0], resolution=resolution)
@@ -65,4 +79,55 @@ def plot_analysis(
         plot_trajectories(
             policy, env, panel, ax, n_samples, threshold, path_fn, seed, n_contexts, candidates=candidates
         )
+    fit_columns(fig, list(axes), colorbars=[moe and i == 1 for i in range(ncols)])
     return fig
+
+
+def fit_columns(fig: Figure, axes: list[Axes], colorbars: Sequence[bool]) -> list[float]:
+    """Size each column of a one-row figure to its equal-aspect panel and wrap the titles to the column.
+
+    A column is ``BOX_HEIGHT`` times the panel's width/height ratio of data, plus ``Y_MARGIN`` (plus
+    ``COLORBAR_WIDTH`` where the panel has a colour bar), clipped to [``MIN_WIDTH``, ``MAX_WIDTH``] (the lower
+    bound plus the colour bar where it has one); a panel without equal aspect gets ``MAX_WIDTH``. A box narrower
+    than 1.2 inches gets at most 3 x ticks. Title lines wider than the column less half the y margin (the box and
+    its title sit centred) are wrapped at spaces, measured with the title's font, and the figure grows by the
+    added lines so the boxes keep their height.
+
+    :param fig: the figure, with constrained layout
+    :param axes: its panels, left to right, on one gridspec row
+    :param colorbars: per panel, whether a colour bar takes part of its column
+    :return: the column widths (inches)
+    """
+    widths, added = [], 0.0
+    for ax, colorbar in zip(axes, colorbars, strict=True):
+        extra = COLORBAR_WIDTH if colorbar else 0.0
+        if ax.get_aspect() == 1.0:
+            (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+            box = BOX_HEIGHT * abs(x1 - x0) / abs(y1 - y0)
+            width = float(np.clip(box + Y_MARGIN + extra, MIN_WIDTH + extra, MAX_WIDTH))
+            if box < 1.2:  # a narrow box: fewer x ticks, so that their labels do not run into each other
+                ax.xaxis.set_major_locator(MaxNLocator(nbins=2))
+        else:
+            width = MAX_WIDTH
+        widths.append(width)
+        title = ax.title.get_text()
+        font = ax.title.get_fontproperties()
+        # the box, and so its title, is centred between the y labels and the colour bar
+        room = (width - extra - Y_MARGIN / 2) * 72
+        lines = [part for line in title.split("\n") for part in _wrap(line, room, font)]
+        ax.title.set_text("\n".join(lines))
+        added = max(added, (len(lines) - len(title.split("\n"))) * 1.2 * font.get_size_in_points() / 72)
+    axes[0].get_gridspec().set_width_ratios(widths)
+    fig.set_size_inches(sum(widths), PANEL_HEIGHT + added)
+    return widths
+
+
+def _wrap(line: str, width: float, font: FontProperties) -> list[str]:
+    """Greedy word wrap of one title line to ``width`` points, measured with the title's font."""
+    parts: list[str] = []
+    for word in line.split(" "):
+        if parts and _TEXT.get_text_width_height_descent(f"{parts[-1]} {word}", font, ismath=False)[0] <= width:
+            parts[-1] = f"{parts[-1]} {word}"
+        else:
+            parts.append(word)
+    return parts or [""]
