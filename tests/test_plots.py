@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch as th
 from matplotlib.colors import to_rgba
+from matplotlib.figure import Figure
 from matplotlib.textpath import TextToPath
 from stable_baselines3.common.logger import configure
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -19,6 +20,7 @@ from sb3_diskill import BBRL, DiSkilL, plots
 from sb3_diskill.common.diversity import evaluate_diversity
 from sb3_diskill.common.mixture import active_threshold
 from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback, model_hparams
+from sb3_diskill.plots import analysis
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
 from sb3_diskill_envs.tasks.reacher import LINK_LENGTHS
 from tests import sizes
@@ -296,10 +298,6 @@ def test_named_targets_get_their_own_markers_and_a_legend():
 
 
 def test_analysis_columns_fit_tall_panels_and_wrap_their_titles():
-    from matplotlib.figure import Figure
-
-    from sb3_diskill.plots import analysis
-
     fig = Figure(figsize=(4 * analysis.MAX_WIDTH, analysis.PANEL_HEIGHT), layout="constrained")
     tall, tall_bar, square, free = fig.subplots(1, 4)
     for ax in (tall, tall_bar):  # BPO's goal x, y: 0.3 m by 1.15 m
@@ -331,7 +329,7 @@ def test_analysis_columns_fit_tall_panels_and_wrap_their_titles():
     assert " ".join(lines) == long_title  # nothing lost
     assert square.title.get_text() == f"{long_title}\nsecond line"  # fits its column: unchanged
     assert square.title.get_fontsize() == 9
-    added = 1 * 1.2 * tall.title.get_fontsize() / 72  # one added line at the tall panel's size
+    added = 1 * 1.2 * tall.title.get_fontsize() / 72  # one added line (line spacing 1.2) at the tall panel's size
     np.testing.assert_allclose(fig.get_size_inches(), [sum(widths), analysis.PANEL_HEIGHT + added])
     fig.canvas.draw()  # the layout solves
 

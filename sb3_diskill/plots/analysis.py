@@ -25,6 +25,8 @@ PANEL_HEIGHT = 4.2  # the figure's height before wrapped title lines
 BOX_HEIGHT = 2.9  # the axes box inside it, below the titles and above the x tick labels
 Y_MARGIN = 0.9  # y tick labels and label
 COLORBAR_WIDTH = 1.1  # panel (b)'s colour bar and its label
+NARROW_BOX = 1.2  # a box narrower than this (inches) gets at most 3 x ticks
+LINE_SPACING = 1.2  # matplotlib's default line spacing, in font sizes
 MIN_WIDTH, MAX_WIDTH = 2.3, 4.3
 _TEXT = TextToPath()  # measures text in points without a renderer
 
@@ -89,7 +91,7 @@ def fit_columns(fig: Figure, axes: list[Axes], colorbars: Sequence[bool]) -> lis
     A column is ``BOX_HEIGHT`` times the panel's width/height ratio of data, plus ``Y_MARGIN`` (plus
     ``COLORBAR_WIDTH`` where the panel has a colour bar), clipped to [``MIN_WIDTH``, ``MAX_WIDTH``] (the lower
     bound plus the colour bar where it has one); a panel without equal aspect gets ``MAX_WIDTH``. A box narrower
-    than 1.2 inches gets at most 3 x ticks. Title lines wider than the column less half the y margin (the box and
+    than ``NARROW_BOX`` gets at most 3 x ticks. Title lines wider than the column less half the y margin (the box and
     its title sit centred) are wrapped at spaces, measured with the title's font, and the figure grows by the
     added lines so the boxes keep their height.
 
@@ -105,7 +107,7 @@ def fit_columns(fig: Figure, axes: list[Axes], colorbars: Sequence[bool]) -> lis
             (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
             box = BOX_HEIGHT * abs(x1 - x0) / abs(y1 - y0)
             width = float(np.clip(box + Y_MARGIN + extra, MIN_WIDTH + extra, MAX_WIDTH))
-            if box < 1.2:  # a narrow box: fewer x ticks, so that their labels do not run into each other
+            if box < NARROW_BOX:  # fewer x ticks, so that their labels do not run into each other
                 ax.xaxis.set_major_locator(MaxNLocator(nbins=2))
         else:
             width = MAX_WIDTH
@@ -114,9 +116,10 @@ def fit_columns(fig: Figure, axes: list[Axes], colorbars: Sequence[bool]) -> lis
         font = ax.title.get_fontproperties()
         # the box, and so its title, is centred between the y labels and the colour bar
         room = (width - extra - Y_MARGIN / 2) * 72
-        lines = [part for line in title.split("\n") for part in _wrap(line, room, font)]
+        given = title.split("\n")
+        lines = [part for line in given for part in _wrap(line, room, font)]
         ax.title.set_text("\n".join(lines))
-        added = max(added, (len(lines) - len(title.split("\n"))) * 1.2 * font.get_size_in_points() / 72)
+        added = max(added, (len(lines) - len(given)) * LINE_SPACING * font.get_size_in_points() / 72)
     axes[0].get_gridspec().set_width_ratios(widths)
     fig.set_size_inches(sum(widths), PANEL_HEIGHT + added)
     return widths
