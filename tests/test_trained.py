@@ -33,8 +33,8 @@ CARD_CONTEXTS = 500  # evaluate's --n-eval-contexts default, with which the card
 
 
 def test_trained_models_are_there():
-    # 5LR: Di-SkilL, BBRL, LinDi-SkilL, PPO; MG: the first three; TT: Di-SkilL, BBRL; BPO: Di-SkilL, LinDi-SkilL
-    assert len(CARDS) >= 11, CARDS
+    # 5LR: Di-SkilL, BBRL, LinDi-SkilL, PPO; MG and BPO: the first three; TT: Di-SkilL, BBRL
+    assert len(CARDS) >= 12, CARDS
 
 
 @pytest.mark.parametrize("card_path", CARDS, ids=lambda p: f"{p.parent.parent.name}/{p.parent.name}")
