@@ -155,12 +155,19 @@ def test_sample_gating_by_hand_and_sums_to_one():
 
 @pytest.mark.parametrize("option", ["context_ratio_normalization", "gating_normalization"])
 def test_normalization_options_change_learning_and_are_checked(option):
-    default, release = trained(), trained(**{option: "expert_samples"})
+    """Both options change what is learned: the ratio's the context update, the gating's the responsibilities
+    alpha log pi(o|c,theta) in both updates' rewards. alpha = 1 and energy networks far from uniform (output gain 1)
+    so that two tiny iterations show it; the output bias of the energy networks is left out of the comparison (its
+    gradient is zero, see test_energy_backprop)."""
+    kwargs = {"alpha": 1.0, "policy_kwargs": {"context_output_gain": 1.0}}
+    default, release = trained(**kwargs), trained(**kwargs, **{option: "expert_samples"})
     assert getattr(default, option) == "env_batch"
     diff = max(
-        (a - b).abs().max().item() for a, b in zip(context_params(default), context_params(release), strict=True)
+        (a - b).abs().max().item()
+        for (name, a), b in zip(default.policy.named_parameters(), release.policy.parameters(), strict=True)
+        if name != "context_dist.energy_net.biases.1"
     )
-    assert diff > 1e-6
+    assert diff > 1e-5
     with pytest.raises(ValueError, match=option):
         tiny(**{option: "batch"})
 

@@ -15,15 +15,19 @@ from torch import nn
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.common import gaussian
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
+from sb3_diskill.common.energy_backprop import EnergyBackprop, supports_energy_backprop
 from sb3_diskill.common.mixture import active_experts, log_gating, log_responsibilities
 from sb3_diskill.common.projections import TrustRegionProjection
 from sb3_diskill.common.updates import clip_grad_norm_per_member, critic_update, expert_update, normalize_per_expert
+from sb3_diskill.diskill.context_objective import ContextObjective
 from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
 
 SelfDiSkilL = TypeVar("SelfDiSkilL", bound="DiSkilL")
 
 # Normalising batches of pi(c|o): the iteration's env contexts (paper) or each expert's own n samples (release).
 _NORMALIZATIONS = ("env_batch", "expert_samples")
+# How the context update's epochs get their gradients: closed form (EnergyBackprop) or autograd (the reference).
+_CONTEXT_BACKENDS = ("auto", "fused", "autograd")
 
 
 def sampled_log_context_probs(log_ctx: th.Tensor, idx: th.Tensor, normalization: str) -> th.Tensor:
@@ -100,6 +104,11 @@ class DiSkilL(BlackBoxAlgorithm):
         ``non_lin_ctxt_moe.log_responsibilities``)
     :param curriculum: False gives the ablations Di-SkilL V2/V3: log pi~(o|c) = 0 in Eq. 8 (use with
         a large ``beta``, 2000 in the paper)
+    :param context_update_backend: how the context update's epochs compute their gradients: ``"fused"`` (the
+        closed-form backward of the tanh energy networks, :class:`~sb3_diskill.common.energy_backprop.EnergyBackprop`
+        with :class:`~sb3_diskill.diskill.context_objective.ContextObjective`: the same update to rounding, about
+        0.4x the time), ``"autograd"`` (``loss.backward()``, the reference) or ``"auto"`` (default: fused where the
+        energy networks are tanh MLPs, autograd for other activations)
     :param num_reference_contexts: size of the reference context batch for the gating at inference
     :param stats_window_size: window of the rolling episode statistics
     :param tensorboard_log: TensorBoard log folder (None: no TensorBoard)
@@ -151,6 +160,7 @@ class DiSkilL(BlackBoxAlgorithm):
         context_ratio_normalization: str = "env_batch",
         gating_normalization: str = "env_batch",
         curriculum: bool = True,
+        context_update_backend: str = "auto",
         num_reference_contexts: int = 5000,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -213,6 +223,11 @@ class DiSkilL(BlackBoxAlgorithm):
         ):
             if value not in _NORMALIZATIONS:
                 raise ValueError(f"{name} must be one of {_NORMALIZATIONS}, got {value!r}")
+        if context_update_backend not in _CONTEXT_BACKENDS:
+            raise ValueError(
+                f"context_update_backend must be one of {_CONTEXT_BACKENDS}, got {context_update_backend!r}"
+            )
+        self.context_update_backend = context_update_backend
         self.baseline_window = int(baseline_window)
         self.context_ratio_normalization = context_ratio_normalization
         self.gating_normalization = gating_normalization
@@ -423,27 +438,76 @@ class DiSkilL(BlackBoxAlgorithm):
             ratio_norm = self.context_ratio_normalization
             log_p_old = sampled_log_context_probs(log_ctx_old.to(ctx_dtype), idx, ratio_norm)  # (K, n)
             gating_term = (log_gating_old if self.curriculum else th.zeros_like(log_gating_old)).to(ctx_dtype)
-        parameters = list(policy.context_dist.parameters())
-        clip = self.context_clip_range
-        for _ in range(self.context_epochs):
-            log_ctx = policy.context_dist.log_probs(inputs)  # (K, N) normalised over the env batch, Eq. 6
-            ratio = th.exp(sampled_log_context_probs(log_ctx, idx, ratio_norm) - log_p_old)  # (K, n)
-            surrogate = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward).mean(dim=1)  # (K,)
-            probs = log_ctx.exp()
-            entropy = -(probs * log_ctx).sum(dim=1)  # (K,) H(pi(.|o)) over the env batch
-            gating = (probs * gating_term).sum(dim=1)  # (K,)
-            loss = -(surrogate + self.beta * entropy + (self.beta - self.alpha) * gating).sum()
-            policy.context_optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            clip_grad_norm_per_member(parameters, self.context_max_grad_norm)
-            policy.context_optimizer.step()
+        objective = ContextObjective(
+            idx, reward, log_p_old, gating_term, self.alpha, self.beta, self.context_clip_range, ratio_norm
+        )
+        loss, entropy = th.zeros(()), th.zeros(())
+        if self.context_epochs:
+            if self._fused_context_update():
+                loss, entropy = self._context_epochs_fused(inputs, objective)
+            else:
+                loss, entropy = self._context_epochs_autograd(inputs, objective)
         with th.no_grad():
             log_ctx = policy.batch_log_context_probs(env_contexts)
             kl = (log_ctx_old.exp() * (log_ctx_old - log_ctx)).sum(dim=1).mean().item()
         return {
-            "context_loss": loss.item() if self.context_epochs else 0.0,
-            "context_entropy": entropy.mean().item() if self.context_epochs else 0.0,
+            "context_loss": loss.item(),
+            "context_entropy": entropy.mean().item(),
             "context_kl": kl,
             "context_reward_mean": reward.mean().item(),
             "context_baseline_mean": baseline.mean().item(),
         }
+
+    def _fused_context_update(self) -> bool:
+        """Whether the context epochs run on the closed-form backward (``context_update_backend``)."""
+        backend = getattr(self, "context_update_backend", "auto")  # files saved before the option: auto
+        supported = supports_energy_backprop(self.policy.context_dist.energy_net)
+        if backend == "fused" and not supported:
+            raise ValueError(
+                'context_update_backend="fused" needs tanh energy networks (context_activation="tanh"), got '
+                f'{self.policy.context_dist.energy_net.activation_class.__name__}; use "auto" or "autograd"'
+            )
+        return backend == "fused" or (backend == "auto" and supported)
+
+    def _context_epochs_fused(self, inputs: th.Tensor, objective: ContextObjective) -> tuple[th.Tensor, th.Tensor]:
+        """The context epochs with the closed-form gradient (:class:`EnergyBackprop`): same steps as autograd's.
+
+        :param inputs: (N, dc) the env batch
+        :param objective: the fixed terms of Eq. 8
+        :return: the last epoch's loss () and entropies (K,)
+        """
+        context_dist, optimizer = self.policy.context_dist, self.policy.context_optimizer
+        parameters = list(context_dist.parameters())
+        with th.no_grad():
+            backprop = EnergyBackprop(context_dist.energy_net, context_dist.normalizer(inputs))
+        for _ in range(self.context_epochs):
+            loss, grad, entropy = objective.loss_and_grad(backprop.energies())
+            backprop.backward(grad)  # sets every parameter's .grad, as zero_grad + loss.backward() would
+            clip_grad_norm_per_member(parameters, self.context_max_grad_norm)
+            optimizer.step()
+        return loss, entropy
+
+    def _context_epochs_autograd(self, inputs: th.Tensor, objective: ContextObjective) -> tuple[th.Tensor, th.Tensor]:
+        """The context epochs with ``loss.backward()``: the reference the fused path is tested against.
+
+        :param inputs: (N, dc) the env batch
+        :param objective: the fixed terms of Eq. 8
+        :return: the last epoch's loss () and entropies (K,)
+        """
+        context_dist, optimizer = self.policy.context_dist, self.policy.context_optimizer
+        parameters = list(context_dist.parameters())
+        idx, reward, clip = objective.idx, objective.reward, objective.clip_range
+        for _ in range(self.context_epochs):
+            log_ctx = context_dist.log_probs(inputs)  # (K, N) normalised over the env batch, Eq. 6
+            log_p = sampled_log_context_probs(log_ctx, idx, objective.ratio_normalization)
+            ratio = th.exp(log_p - objective.log_p_old)  # (K, n)
+            surrogate = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward).mean(dim=1)  # (K,)
+            probs = log_ctx.exp()
+            entropy = -(probs * log_ctx).sum(dim=1)  # (K,) H(pi(.|o)) over the env batch
+            gating = (probs * objective.gating_term).sum(dim=1)  # (K,)
+            loss = -(surrogate + self.beta * entropy + (self.beta - self.alpha) * gating).sum()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            clip_grad_norm_per_member(parameters, self.context_max_grad_norm)
+            optimizer.step()
+        return loss.detach(), entropy.detach()
