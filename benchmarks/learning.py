@@ -11,7 +11,9 @@ Every finished run writes ``<out>/<algo>_seed<k>.json`` (its curve, final statis
 call with the same ``--out`` skips the runs whose file exists, so a stopped benchmark resumes (an unfinished run
 starts again from its beginning: a run takes minutes) and ``--report`` prints the tables from the files alone.
 
-Run: ``python benchmarks/learning.py --env diskill/Reacher5L-v0 --budget 45000 --seeds 3 --workers 2``
+Run: ``python benchmarks/learning.py --env diskill/Reacher5L-v0 --budget 45000 --seeds 3 --workers 2``; the algorithm
+``diskill_autograd`` is Di-SkilL with the reference (autograd) context update, to set beside ``diskill`` (the fused
+default): ``--algos diskill diskill_autograd``.
 """
 
 from __future__ import annotations
@@ -63,6 +65,10 @@ REACHER_5LR = {  # paper, table tab:Reacher_bbrl_ours
         trust_region_coeff=25.0,
     ),
 }
+
+
+# the reference context update (autograd), to check at campaign length that the fused default learns the same
+REACHER_5LR["diskill_autograd"] = {**REACHER_5LR["diskill"], "context_update_backend": "autograd"}
 
 
 def iqm(values: np.ndarray) -> float:
