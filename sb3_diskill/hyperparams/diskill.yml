@@ -18,8 +18,8 @@
 #   covariance type full, initialization orthogonal, optimizers adam, discount factor 1 (episodic returns).
 #
 # n_timesteps counts EPISODES (one black-box step = one episode): iterations x num_experts x samples_per_expert.
-# The tables give no iteration counts; they are the authors' released runs (DESIGN.md section 3: 4500 for TT-H,
-# BPO, MG; 1400 for HJ). For TT and 5LR no count is known: 4500 iterations (as the other tasks) is assumed.
+# The tables give no iteration counts; they are the authors' released runs (docs/FIDELITY.md, "The released
+# runs' lengths": 4500 for TT-H, BPO, MG; 1400 for HJ). For TT and 5LR no count is known: 4500 iterations (as the other tasks) is assumed.
 # Not normalised (no VecNormalize), one env (n_envs 1): the algorithm batches the episodes itself.
 #
 # Ablations on TT (paper section "ACL Benefits", also sb3_diskill.zoo.ABLATIONS), as command-line overrides of the
@@ -84,7 +84,8 @@ diskill/Reacher5L-v0:
   trust_region_coeff: 100
 
 # Table "Hyperparameters for Di-SkilL, BBRL, and LinDi-SkilL for the Hard Table Tennis Task (TT-H)."
-# (tab:hyperparams_extended_TT_bbrl_ours), column Di-SkilL. The released run agrees (DESIGN.md section 3).
+# (tab:hyperparams_extended_TT_bbrl_ours), column Di-SkilL. The released run agrees
+# (ALRhub/di-skill diskill/configs/table_tennis.yml).
 diskill/TableTennisHard-v0:
   policy: MPPolicy
   n_timesteps: 2250000  # 4500 iterations (released run) x 10 x 50
@@ -141,7 +142,8 @@ diskill/HopperJump-v0:
   baseline_window: 10  # released HJ config: norm_buffer_size 10 (context reward baseline over 10 iterations)
 
 # Table "Hyperparameters for Di-SkilL, BBRL, LinDi-SkilL, and PPO for Box Pushing Obstacle task (BPO)."
-# (tab:BoxP_bbrl_ours), column Di-SkilL. The released run agrees (DESIGN.md section 3).
+# (tab:BoxP_bbrl_ours), column Di-SkilL. The released run agrees
+# (ALRhub/di-skill diskill/configs/box_pushing.yml).
 diskill/BoxPushingObstacle-v0:
   policy: MPPolicy
   n_timesteps: 2250000  # 4500 iterations (released run) x 10 x 50
@@ -169,7 +171,7 @@ diskill/BoxPushingObstacle-v0:
   trust_region_coeff: 100
 
 # Table "Hyperparameters for Di-SkilL, BBRL, and LinDi-SkilL for the mini golf task." (tab:minigolf_bbrl_ours),
-# column Di-SkilL. The released run agrees (DESIGN.md section 3).
+# column Di-SkilL. The released run agrees (ALRhub/di-skill diskill/configs/mini_golf.yml).
 diskill/MiniGolf-v0:
   policy: MPPolicy
   n_timesteps: 2250000  # 4500 iterations (released run) x 10 x 50
