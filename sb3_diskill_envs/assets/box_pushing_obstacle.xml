@@ -88,6 +88,16 @@
     </body>
   </worldbody>
 
+  <!-- Contacts that cannot happen, skipped (they never produced a contact, so no trajectory changes; tests/
+       test_contact_exclusions.py checks returns and sensors bit for bit against the model without them).
+       The world's only geom is the table plane (z = -0.02): every point of link 1 lies at z >= 0.143 and every
+       point of link 2 within 0.26 m of the shoulder joint (0, 0, 0.333), i.e. at z >= 0.073, whatever the joint
+       angles. (The base link is welded to the world: MuJoCo never pairs it with the table.) Every margin is 0. -->
+  <contact>
+    <exclude name="nocontact_world_link1" body1="world" body2="panda_link1"/>
+    <exclude name="nocontact_world_link2" body1="world" body2="panda_link2"/>
+  </contact>
+
   <sensor>
     <framepos name="box_pos" objtype="xbody" objname="box"/>
     <framequat name="box_quat" objtype="xbody" objname="box"/>

@@ -73,6 +73,18 @@
     </body>
   </worldbody>
 
+  <!-- Contacts that cannot happen, skipped (they never produced a contact, so no trajectory changes; tests/
+       test_contact_exclusions.py checks returns and sensors bit for bit against the model without them).
+       Every point of link 1 lies within 0.06 m of the base's z axis at z >= 0.143, and every point of link 2
+       within 0.26 m of the shoulder joint (0, 0, 0.333), whatever the joint angles: the nearest world geom
+       (the left wall's top inner edge, x = 0.145, z = 0.105) is 0.270 m from the shoulder, the table plane
+       0.353 m below it, the other walls and the static post farther. (The base link is welded to the world:
+       MuJoCo never pairs it with world geoms.) Every margin is 0: a contact needs the geoms to overlap. -->
+  <contact>
+    <exclude name="nocontact_world_link1" body1="world" body2="panda_link1"/>
+    <exclude name="nocontact_world_link2" body1="world" body2="panda_link2"/>
+  </contact>
+
   <sensor>
     <framepos name="ball_pos" objtype="xbody" objname="ball"/>
     <framepos name="tip_pos" objtype="site" objname="tool_tip"/>

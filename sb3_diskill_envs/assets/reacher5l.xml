@@ -6,7 +6,12 @@
      of the simulator state and one model serves a whole batch of contexts. -->
 <mujoco model="reacher5l">
   <compiler angle="radian" inertiafromgeom="true"/>
-  <option gravity="0 0 0" integrator="RK4" timestep="0.01"/>
+  <!-- No geom collides (every contype and conaffinity is 0, no explicit pairs), so the collision pass is
+       skipped: it found nothing, yet cost about 7% of a step computing the broadphase frame at each of RK4's
+       four stages. tests/test_contact_exclusions.py checks returns and sensors bit for bit without the flag. -->
+  <option gravity="0 0 0" integrator="RK4" timestep="0.01">
+    <flag contact="disable"/>
+  </option>
   <default>
     <joint armature="1" damping="1"/>
     <geom contype="0" conaffinity="0" friction="1 0.1 0.1" rgba="0.7 0.7 0 1"/>
