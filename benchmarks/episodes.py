@@ -7,24 +7,49 @@ of one ``execute`` of ``--memory-batch`` (5000) episodes with 2 threads, per epi
 peak resident set size (``ru_maxrss``, which counts NumPy, torch and MuJoCo allocations alike) over the
 resident size before the batch, measured in a fresh subprocess per task.
 
-Run: ``python benchmarks/episodes.py [--batch 256] [--repeats 3] [--memory-batch 5000] [--ids ...]``
+A second table times the episodes that matter: for every task with a shipped Di-SkilL model
+(``trained/diskill/<env>_1/``), one batched ``execute`` at 1 thread on samples of that model on fresh contexts
+(an expert drawn from the gating, its parameters drawn from the expert's Gaussian: ``predict(deterministic=False)``)
+beside the same batch size on the small random parameters of the first table.
+
+``--profile`` splits ``mj_step`` on those trained samples with MuJoCo's own timers (``data.timer``; a plain Python
+loop of ``mj_step`` on the controls ``execute`` would apply, ``--profile-episodes`` episodes): collision detection
+(broadphase, narrowphase and midphase), constraints (making, projecting and solving them), integration (``mj_step``
+outside ``mj_forward``: the integrator and the state checks) and the rest of ``mj_forward`` (kinematics, inertia,
+velocities, actuation, sensors), and lists the geom pairs in contact per physics step.
+
+``--exclusions`` times ``execute`` on the trained samples with each shipped model and with the model without its
+contact cuts (the ``<exclude name="nocontact_...">`` entries deleted and the collision pass enabled, as
+``tests/test_contact_exclusions.py`` builds it), interleaved, best of ``--repeats``.
+
+Run: ``python benchmarks/episodes.py [--batch 256] [--repeats 3] [--memory-batch 5000] [--ids ...] [--no-trained]
+[--profile] [--profile-episodes 16] [--exclusions]``
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import resource
 import subprocess
 import sys
 import time
+from importlib import resources
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
 import numpy as np
+import torch
 from machine import describe_machine  # benchmarks/machine.py (the script's folder is on sys.path)
 
 import sb3_diskill_envs
+import sb3_diskill_envs.mp.mujoco_black_box as mujoco_black_box
+from sb3_diskill_envs.execution import STATE_SPEC
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv, load_asset
+
+TRAINED = Path(__file__).resolve().parents[1] / "trained" / "diskill"
+EXCLUSION_PREFIX = "nocontact_"  # names of the MJCF models' contact cuts (see tests/test_contact_exclusions.py)
 
 
 def _best_of(fn, repeats: int) -> float:
@@ -50,15 +75,41 @@ def physics_ms(env: MuJoCoBlackBoxEnv, episodes: int, repeats: int) -> float:
     return 1e3 * _best_of(run, repeats) / episodes
 
 
-def bench(env_id: str, batch: int, repeats: int) -> dict[str, float]:
+def trained_model_file(env_id: str) -> Path | None:
+    """The shipped Di-SkilL model of a task, ``None`` if there is none."""
+    name = env_id.replace("/", "-")
+    path = TRAINED / f"{name}_1" / f"{name}.zip"
+    return path if path.is_file() else None
+
+
+def trained_samples(env: MuJoCoBlackBoxEnv, env_id: str, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` fresh contexts of ``env`` and parameters sampled for them by the shipped Di-SkilL model: an expert
+    drawn from the gating, its parameters drawn from the expert's Gaussian (``predict(deterministic=False)``)."""
+    from sb3_diskill import DiSkilL
+
+    model_file = trained_model_file(env_id)
+    if model_file is None:
+        raise FileNotFoundError(f"no trained Di-SkilL model for {env_id} under {TRAINED}")
+    model = DiSkilL.load(model_file, device="cpu")
+    contexts = np.asarray(env.sample_contexts(n, np.random.default_rng(seed)), dtype=np.float64)
+    torch.manual_seed(seed)
+    params, _ = model.predict(contexts, deterministic=False)
+    return contexts, np.asarray(params, dtype=np.float64)
+
+
+def random_params(env: MuJoCoBlackBoxEnv, batch: int, rng: np.random.Generator) -> np.ndarray:
+    """Small random parameters, 0.3 N(0, 1) clipped to the parameter box: executed (valid) trajectories, as
+    during learning."""
+    low, high = env.action_space.low, env.action_space.high
+    return np.clip(rng.normal(size=(batch, low.shape[0])) * 0.3, low, high)
+
+
+def bench(env_id: str, batch: int, repeats: int, trained: bool = True) -> dict[str, float]:
     rng = np.random.default_rng(0)
     env1 = gym.make(env_id, num_threads=1).unwrapped
     env2 = gym.make(env_id, num_threads=2).unwrapped
     contexts = env1.sample_contexts(batch, rng)
-    # Small random parameters: executed (valid) trajectories, as during learning.
-    params = np.clip(
-        rng.normal(size=(batch, env1.action_space.shape[0])) * 0.3, env1.action_space.low, env1.action_space.high
-    )
+    params = random_params(env1, batch, rng)
     singles = min(20, batch)  # episodes of the per-episode timings
     row = {"physics": physics_ms(env1, singles, repeats)}
 
@@ -72,9 +123,144 @@ def bench(env_id: str, batch: int, repeats: int) -> dict[str, float]:
         env.execute(contexts, params)  # warm-up: thread pool and caches
         row[name] = 1e3 * _best_of(lambda env=env: env.execute(contexts, params), repeats) / batch
     row["executed"] = float(np.mean(env1.execute(contexts, params)[1]["executed"]))
+    if trained and trained_model_file(env_id) is not None:
+        t_contexts, t_params = trained_samples(env1, env_id, batch)
+        env1.execute(t_contexts, t_params)  # warm-up
+        row["trained_1t"] = 1e3 * _best_of(lambda: env1.execute(t_contexts, t_params), repeats) / batch
+        row["trained_executed"] = float(np.mean(env1.execute(t_contexts, t_params)[1]["executed"]))
     env1.close()
     env2.close()
     return row
+
+
+# MuJoCo's timers of one mj_step, split into the parts the profile reports
+_TIMER = mujoco.mjtTimer
+
+
+def profile_steps(
+    env_id: str, episodes: int, repeats: int = 3, seed: int = 0, uncut: bool = False
+) -> tuple[dict[str, float], dict[tuple[str, str], float]]:
+    """``mj_step`` split by MuJoCo's timers on trained samples, and the geom pairs in contact.
+
+    A plain Python loop of ``mj_step`` from each episode's initial state with the servo controls ``execute``
+    applies (a benchmark, not a hot path), ``repeats`` times; the timers of the fastest pass are reported (the
+    machine is shared). A separate pass counts the contacts. Rejected samples are skipped. ``uncut``: the model
+    without its contact cuts (:func:`without_exclusions`).
+
+    :return: microseconds per physics step of each part (``step``, ``broadphase``, ``narrowphase``, ``collision``,
+        ``constraint``, ``integration``, ``other``), and contacts per physics step of each geom pair
+    """
+    with _models_without_exclusions() if uncut else contextlib.nullcontext():
+        env = gym.make(env_id, num_threads=1).unwrapped
+    contexts, params = trained_samples(env, env_id, episodes, seed)
+    servo, violation = env._servo_controls(contexts, params)
+    valid = violation <= 0.0
+    controls = env._hold_for_frame_skip(servo[valid])  # (B, nstep, nu)
+    states = env.initial_states(contexts[valid])
+    model = env.model
+    nstep = max(controls.shape[0] * controls.shape[1], 1)
+
+    def simulate(count_contacts: bool) -> tuple[mujoco.MjData, dict[tuple[str, str], float]]:
+        data = mujoco.MjData(model)
+        pairs: dict[tuple[str, str], float] = {}
+        for state, control in zip(states, controls, strict=True):
+            mujoco.mj_setState(model, data, state, STATE_SPEC)
+            for ctrl in control:
+                data.ctrl[:] = ctrl
+                mujoco.mj_step(model, data)
+                if count_contacts:
+                    for k in range(data.ncon):
+                        g1, g2 = sorted((int(data.contact.geom1[k]), int(data.contact.geom2[k])))
+                        key = (model.geom(g1).name or f"geom {g1}", model.geom(g2).name or f"geom {g2}")
+                        pairs[key] = pairs.get(key, 0.0) + 1.0
+        return data, pairs
+
+    passes = [simulate(False)[0] for _ in range(max(repeats, 1))]
+    data = min(passes, key=lambda d: d.timer[_TIMER.mjTIMER_STEP].duration)
+    pairs = simulate(True)[1]
+
+    def us(timer: str) -> float:
+        return 1e6 * float(data.timer[getattr(_TIMER, timer)].duration) / nstep
+
+    parts = {
+        "step": us("mjTIMER_STEP"),
+        "broadphase": us("mjTIMER_COL_BROAD"),
+        "narrowphase": us("mjTIMER_COL_NARROW"),
+        "collision": us("mjTIMER_POS_COLLISION"),
+        "constraint": us("mjTIMER_POS_MAKE") + us("mjTIMER_POS_PROJECT") + us("mjTIMER_CONSTRAINT"),
+        "integration": us("mjTIMER_STEP") - us("mjTIMER_FORWARD"),
+        "episodes": float(controls.shape[0]),
+        "contacts": sum(pairs.values()) / nstep,
+    }
+    parts["other"] = us("mjTIMER_FORWARD") - parts["collision"] - parts["constraint"]
+    env.close()
+    return parts, {key: count / nstep for key, count in pairs.items()}
+
+
+def without_exclusions(spec: mujoco.MjSpec) -> mujoco.MjSpec:
+    """A model as before its contact cuts: the ``nocontact_`` exclusions deleted, the collision pass enabled."""
+    for exclude in list(spec.excludes):
+        if exclude.name.startswith(EXCLUSION_PREFIX):
+            spec.delete(exclude)
+    spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    return spec
+
+
+def _load_without_exclusions(file_name: str) -> mujoco.MjModel:
+    path = resources.files("sb3_diskill_envs") / "assets" / file_name
+    with resources.as_file(path) as p:
+        return without_exclusions(mujoco.MjSpec.from_file(str(p))).compile()
+
+
+@contextlib.contextmanager
+def _models_without_exclusions():
+    """Envs made inside this context simulate their models without the contact cuts."""
+    original = mujoco_black_box.load_asset
+    mujoco_black_box.load_asset = _load_without_exclusions
+    try:
+        yield
+    finally:
+        mujoco_black_box.load_asset = original
+
+
+def describe_cuts(env_id: str) -> str:
+    """The contact cuts of a task's shipped model, in words ("-" for none)."""
+    model = load_asset(gym.make(env_id).unwrapped.model_file)
+    cuts = [f"{model.nexclude} exclusions"] if model.nexclude else []
+    if model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT):
+        cuts.append("collision pass off")
+    return ", ".join(cuts) or "-"
+
+
+def short(env_id: str) -> str:
+    """A task's id without its namespace: the rows of the tables after the first (whose rows are the full ids)."""
+    return env_id.split("/")[-1]
+
+
+def has_cuts(env_id: str) -> bool:
+    return describe_cuts(env_id) != "-"
+
+
+def bench_exclusions(env_id: str, batch: int, repeats: int) -> dict[str, float]:
+    """``execute`` ms per episode (1 thread) on trained samples with the shipped model and without its cuts."""
+    shipped = gym.make(env_id, num_threads=1).unwrapped
+    with _models_without_exclusions():
+        uncut = gym.make(env_id, num_threads=1).unwrapped
+    contexts, params = trained_samples(shipped, env_id, batch)
+    ret_shipped, ret_uncut = shipped.execute(contexts, params)[0], uncut.execute(contexts, params)[0]  # warm-up
+    best = {"shipped": np.inf, "uncut": np.inf}
+    for _ in range(repeats):  # interleaved, so that a change of the machine's load hits both alike
+        for name, env in (("uncut", uncut), ("shipped", shipped)):
+            t0 = time.perf_counter()
+            env.execute(contexts, params)
+            best[name] = min(best[name], time.perf_counter() - t0)
+    shipped.close()
+    uncut.close()
+    return {
+        "uncut": 1e3 * best["uncut"] / batch,
+        "shipped": 1e3 * best["shipped"] / batch,
+        "identical": float(ret_shipped.tobytes() == ret_uncut.tobytes()),
+    }
 
 
 def _resident_bytes() -> int:
@@ -116,6 +302,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--memory-batch", type=int, default=5000, help="episodes of the peak-memory batch (0: skip)")
     parser.add_argument("--ids", nargs="*", default=None)
+    parser.add_argument("--no-trained", action="store_true", help="skip the table of the trained models' samples")
+    parser.add_argument("--profile", action="store_true", help="mj_step timers and contacts on trained samples")
+    parser.add_argument("--profile-episodes", type=int, default=16)
+    parser.add_argument("--exclusions", action="store_true", help="execute with and without the contact cuts")
     parser.add_argument("--probe-memory", default=None, help=argparse.SUPPRESS)  # the subprocess of peak_memory_mb
     args = parser.parse_args()
     if args.probe_memory is not None:
@@ -131,14 +321,75 @@ def main() -> None:
         "| executed | peak MB/episode |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
+    rows = {}
     for env_id in ids:
-        r = bench(env_id, args.batch, args.repeats)
+        r = rows[env_id] = bench(env_id, args.batch, args.repeats, trained=not args.no_trained)
         memory = f"{peak_memory_mb(env_id, args.memory_batch):.3f}" if args.memory_batch > 0 else "-"
         print(
             f"| {env_id} | {r['physics']:.2f} | {r['step']:.2f} | {r['batch_1t']:.2f} | {r['batch_2t']:.2f} "
             f"| {r['batch_1t'] / r['physics']:.2f} | {r['batch_1t'] / r['batch_2t']:.2f} | {r['executed']:.0%} "
             f"| {memory} |"
         )
+    trained = [env_id for env_id in ids if "trained_1t" in rows[env_id]]
+    if trained:
+        print(
+            f"\nSamples of the shipped Di-SkilL models (trained/diskill/; expert from the gating, parameters from its "
+            f"Gaussian, fresh contexts); batch {args.batch}, 1 thread, best of {args.repeats}; ms per episode"
+        )
+        print("| task | random parameters (0.3 N(0,1)) | trained samples | trained / random | executed (trained) |")
+        print("|---|---|---|---|---|")
+        for env_id in trained:
+            r = rows[env_id]
+            print(
+                f"| {short(env_id)} | {r['batch_1t']:.2f} | {r['trained_1t']:.2f} "
+                f"| {r['trained_1t'] / r['batch_1t']:.2f} | {r['trained_executed']:.0%} |"
+            )
+    with_model = [env_id for env_id in ids if trained_model_file(env_id) is not None]
+    if args.profile and with_model:
+        print(
+            f"\nmj_step on {args.profile_episodes} trained samples per task (MuJoCo's timers, a Python mj_step loop, "
+            f"fastest of {args.repeats} passes; us per physics step and share of the step)"
+        )
+        print(
+            "| task | us/step | collision (broad + narrow) | constraints (make, project, solve) | integration | other "
+            "| contacts/step |"
+        )
+        print("|---|---|---|---|---|---|---|")
+        contacts = {}
+        for env_id in with_model:
+            for uncut in (False, True) if has_cuts(env_id) else (False,):
+                parts, pairs = profile_steps(env_id, args.profile_episodes, args.repeats, uncut=uncut)
+                if not uncut:
+                    contacts[env_id] = pairs
+                step = parts["step"]
+
+                def share(name: str, parts=parts, step=step) -> str:
+                    return f"{parts[name]:.2f} ({parts[name] / step:.0%})"
+
+                print(
+                    f"| {short(env_id)}{' without cuts' if uncut else ''} | {step:.2f} | {share('collision')}: "
+                    f"{parts['broadphase']:.2f} + {parts['narrowphase']:.2f} | {share('constraint')} "
+                    f"| {share('integration')} | {share('other')} | {parts['contacts']:.2f} |"
+                )
+        print("\nGeom pairs in contact (contacts per physics step, the 8 most frequent)")
+        for env_id, pairs in contacts.items():
+            top = sorted(pairs.items(), key=lambda item: -item[1])[:8]
+            listed = ", ".join(f"{a}-{b} {n:.3f}" for (a, b), n in top) or "none"
+            print(f"- {env_id}: {listed}")
+    if args.exclusions and with_model:
+        print(
+            f"\nContact cuts: execute on {args.batch} trained samples, 1 thread, best of {args.repeats} (interleaved); "
+            "ms per episode"
+        )
+        print("| task | cuts | without cuts | with cuts (shipped) | shipped / without | returns identical |")
+        print("|---|---|---|---|---|---|")
+        for env_id in with_model:
+            r = bench_exclusions(env_id, args.batch, args.repeats)
+            cuts = describe_cuts(env_id)
+            print(
+                f"| {short(env_id)} | {cuts} | {r['uncut']:.2f} | {r['shipped']:.2f} | {r['shipped'] / r['uncut']:.2f} "
+                f"| {'yes' if r['identical'] else 'NO'} |"
+            )
 
 
 if __name__ == "__main__":
