@@ -122,3 +122,38 @@ def test_script_refuses_the_campaigns_folder():
     result = _run_script("--algos", "diskill", "--envs", BANDIT, "--seeds", "1", "--out", "results/scratch")
     assert result.returncode != 0 and "the campaigns' folder" in result.stderr
     assert not (BENCHMARKS.parent / "results" / "scratch").exists()
+
+
+@pytest.mark.parametrize("env_id", [BANDIT, "diskill/Reacher5L-v0"])
+def test_diversity_takes_the_protocols_episodes_and_gives_the_same_result(env_id):
+    import gymnasium as gym
+    import numpy as np
+
+    from sb3_diskill import DiSkilL
+    from sb3_diskill.common.diversity import evaluate_diversity
+    from sb3_diskill.common.evaluation import black_box_env, evaluate_black_box
+
+    env = gym.make(env_id)
+    model = DiSkilL("MPPolicy", env, seed=0, **TINY)
+    model.learn(48)
+    protocol = evaluate_black_box(model, env, 40, rng=3)
+    bb_env = black_box_env(env)
+    executed: list[int] = []
+    original = bb_env.execute
+
+    def counting(contexts, params):
+        executed.append(len(contexts))
+        return original(contexts, params)
+
+    bb_env.execute = counting
+    fresh = evaluate_diversity(model, env, protocol.contexts[:30])
+    reused = evaluate_diversity(model, env, protocol.contexts[:30], executed=protocol)
+    for name in ("active", "successful", "modes", "n_active", "n_successful", "n_modes", "gating"):
+        np.testing.assert_array_equal(getattr(fresh, name), getattr(reused, name), err_msg=name)
+    np.testing.assert_array_equal(fresh.returns, reused.returns)  # NaN where not active, in both
+    assert fresh.has_modes == reused.has_modes
+    pairs = int(fresh.active.sum())
+    chosen_active = int(fresh.active[np.arange(30), protocol.experts[:30]].sum())
+    # the chosen experts' episodes ran once only, but where a parameter differs in its last bit (the network on
+    # another batch size), which is executed again
+    assert executed[0] == pairs and pairs - chosen_active <= sum(executed[1:]) < pairs

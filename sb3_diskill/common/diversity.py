@@ -35,7 +35,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
+from sb3_diskill.common.evaluation import EvalResult, _policy_of, black_box_env, expert_params
 from sb3_diskill.common.mixture import THRESHOLD_ULPS, active_mask, active_threshold
 
 __all__ = ["DiversityResult", "active_mask", "active_threshold", "diversity_from_outcomes", "evaluate_diversity"]
@@ -179,14 +179,25 @@ def _gating(policy: BasePolicy, contexts: th.Tensor) -> np.ndarray:
 
 
 def evaluate_diversity(
-    model: BaseAlgorithm | BasePolicy, env: gym.Env | VecEnv | str, contexts: np.ndarray
+    model: BaseAlgorithm | BasePolicy,
+    env: gym.Env | VecEnv | str,
+    contexts: np.ndarray,
+    executed: EvalResult | None = None,
 ) -> DiversityResult:
     """Diversity of a black-box policy on the given contexts: the gating of every context, then the mean of every
     active (context, expert) pair executed in one batched ``execute``. Draws no random numbers.
 
+    An episode is a function of its context and parameters (the tasks' ``execute`` draws nothing), so a pair whose
+    episode ``executed`` holds already, the same context and bit for bit the same parameters, takes that episode's
+    outcome instead of being executed again (the evaluation protocol has run the mean of one expert per context):
+    the result is the same, in fewer episodes.
+
     :param model: a DiSkilL/LinDi-SkilL/BBRL/SVSL model or its policy
     :param env: the evaluation env (id, Gymnasium env or VecEnv)
     :param contexts: (n, dc) valid contexts, n >= 1
+    :param executed: episodes already run at the first rows of ``contexts`` (row i: ``executed.contexts[i]`` with
+        expert ``executed.experts[i]``'s parameters ``executed.params[i]``), e.g. the evaluation's
+        :func:`~sb3_diskill.common.evaluation.evaluate_black_box` on them (None: execute every pair)
     :return: the per-context counts and their averages
     """
     policy, bb_env = _policy_of(model), black_box_env(env)
@@ -201,15 +212,59 @@ def evaluate_diversity(
         rows, experts = np.nonzero(active)  # (M,) every active pair, context-major
         index = th.as_tensor(rows, device=contexts_t.device)
         params = expert_params(policy, contexts_t[index], th.as_tensor(experts, device=contexts_t.device), False)
-    returns, infos = bb_env.execute(contexts_np[rows], params.cpu().numpy())  # (M,) one batched call
+    params_np = params.cpu().numpy()  # (M, dtheta)
+    known = _known_episodes(executed, contexts_np, rows, experts, params_np)  # (M,) bool
+    run = ~known
+    episode_returns = np.full(rows.shape[0], np.nan)
+    episode_success = np.zeros(rows.shape[0], dtype=bool)
+    episode_modes = np.full(rows.shape[0], -1, dtype=np.int64)
+    has_modes = executed is not None and known.any() and executed.modes is not None
+    if run.any():
+        returns, infos = bb_env.execute(contexts_np[rows[run]], params_np[run])  # one batched call
+        episode_returns[run] = returns
+        episode_success[run] = np.asarray(infos["success"], dtype=bool)
+        has_modes = "mode" in infos
+        if has_modes:
+            episode_modes[run] = np.asarray(infos["mode"], dtype=np.int64)
+    if known.any():
+        source = rows[known]
+        episode_returns[known] = executed.returns[source]
+        episode_success[known] = executed.successes[source]
+        if has_modes:
+            if executed.modes is None:
+                raise ValueError("executed has no mode labels, the task's episodes have")
+            episode_modes[known] = executed.modes[source]
     success = np.zeros((n, num_experts), dtype=bool)
-    success[rows, experts] = np.asarray(infos["success"], dtype=bool)
+    success[rows, experts] = episode_success
     expert_returns = np.full((n, num_experts), np.nan)
-    expert_returns[rows, experts] = returns
+    expert_returns[rows, experts] = episode_returns
     modes = None
-    if "mode" in infos:
+    if has_modes:
         modes = np.full((n, num_experts), -1, dtype=np.int64)
-        modes[rows, experts] = np.asarray(infos["mode"], dtype=np.int64)
+        modes[rows, experts] = episode_modes
     return diversity_from_outcomes(
         contexts_np, gating, success, expert_returns, modes, tuple(getattr(bb_env, "mode_names", ()) or ())
     )
+
+
+def _known_episodes(
+    executed: EvalResult | None, contexts: np.ndarray, rows: np.ndarray, experts: np.ndarray, params: np.ndarray
+) -> np.ndarray:
+    """(M,) bool: the pairs (``rows``, ``experts``) with ``params`` whose episode ``executed`` holds, the same
+    context, expert and parameters bit for bit (anything else, e.g. parameters that differ in the last bit, is
+    executed again)."""
+    known = np.zeros(rows.shape[0], dtype=bool)
+    if executed is None or executed.params is None or rows.shape[0] == 0:
+        return known
+    n = min(contexts.shape[0], executed.contexts.shape[0])
+    inside = rows < n
+    if not inside.any():
+        return known
+    r = rows[inside]
+    same = (
+        (np.asarray(executed.experts)[r] == experts[inside])
+        & np.all(executed.contexts[r] == contexts[r], axis=1)
+        & np.all(np.asarray(executed.params)[r] == params[inside], axis=1)
+    )
+    known[np.flatnonzero(inside)[same]] = True
+    return known

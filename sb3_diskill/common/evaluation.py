@@ -132,6 +132,8 @@ class EvalResult:
     :param returns: (n,) episode returns
     :param successes: (n,) success flags
     :param lengths: (n,) simulator steps per episode (``trajectory_length``; 0 where the task has none)
+    :param params: (n, dtheta) the executed parameters (None: not kept)
+    :param modes: (n,) the task's mode label of each episode (``infos["mode"]``; None: the task has no labels)
     """
 
     contexts: np.ndarray
@@ -139,6 +141,8 @@ class EvalResult:
     returns: np.ndarray
     successes: np.ndarray
     lengths: np.ndarray
+    params: np.ndarray | None = None
+    modes: np.ndarray | None = None
 
     @property
     def mean_reward(self) -> float:
@@ -182,7 +186,8 @@ def evaluate_black_box(
         contexts = policy._as_contexts(contexts_np)  # (n, dc)
         experts = policy.select_experts(contexts, deterministic=deterministic)  # (n,) o ~ pi(o|c)
         params = expert_params(policy, contexts, experts, sample=False)  # (n, dtheta) the expert's mean
-    returns, infos = bb_env.execute(contexts_np, params.cpu().numpy())
+    params_np = params.cpu().numpy()  # (n, dtheta)
+    returns, infos = bb_env.execute(contexts_np, params_np)
     n = contexts_np.shape[0]
     return EvalResult(
         contexts=contexts_np,
@@ -190,6 +195,8 @@ def evaluate_black_box(
         returns=np.asarray(returns, dtype=np.float64),
         successes=np.asarray(infos.get("success", np.zeros(n)), dtype=bool),
         lengths=np.asarray(infos.get("trajectory_length", np.zeros(n)), dtype=np.int64),
+        params=params_np,
+        modes=np.asarray(infos["mode"], dtype=np.int64) if "mode" in infos else None,
     )
 
 
@@ -317,7 +324,9 @@ class BlackBoxEvalCallback(BaseCallback):
         if self.n_diversity_contexts > 0:
             from sb3_diskill.common.diversity import evaluate_diversity
 
-            diversity = evaluate_diversity(self.model, self.eval_env, result.contexts[: self.n_diversity_contexts])
+            # the protocol's episodes of active experts are the same episodes: not executed twice
+            contexts = result.contexts[: self.n_diversity_contexts]
+            diversity = evaluate_diversity(self.model, self.eval_env, contexts, executed=result)
         self.last_result, self.last_diversity = result, diversity
         self.evaluations_timesteps.append(self.num_timesteps)
         self.evaluations_results.append(result.returns)
