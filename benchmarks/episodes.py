@@ -34,7 +34,6 @@ import resource
 import subprocess
 import sys
 import time
-from importlib import resources
 from pathlib import Path
 
 import gymnasium as gym
@@ -44,12 +43,13 @@ import torch
 from machine import describe_machine  # benchmarks/machine.py (the script's folder is on sys.path)
 
 import sb3_diskill_envs
-import sb3_diskill_envs.mp.mujoco_black_box as mujoco_black_box
+from sb3_diskill_envs.contact_cuts import (
+    models_without_contact_cuts,
+)
 from sb3_diskill_envs.execution import STATE_SPEC
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv, load_asset
 
 TRAINED = Path(__file__).resolve().parents[1] / "trained" / "diskill"
-EXCLUSION_PREFIX = "nocontact_"  # names of the MJCF models' contact cuts (see tests/test_contact_exclusions.py)
 
 
 def _best_of(fn, repeats: int) -> float:
@@ -145,12 +145,12 @@ def profile_steps(
     A plain Python loop of ``mj_step`` from each episode's initial state with the servo controls ``execute``
     applies (a benchmark, not a hot path), ``repeats`` times; the timers of the fastest pass are reported (the
     machine is shared). A separate pass counts the contacts. Rejected samples are skipped. ``uncut``: the model
-    without its contact cuts (:func:`without_exclusions`).
+    without its contact cuts (:func:`sb3_diskill_envs.contact_cuts.without_contact_cuts`).
 
     :return: microseconds per physics step of each part (``step``, ``broadphase``, ``narrowphase``, ``collision``,
         ``constraint``, ``integration``, ``other``), and contacts per physics step of each geom pair
     """
-    with _models_without_exclusions() if uncut else contextlib.nullcontext():
+    with models_without_contact_cuts() if uncut else contextlib.nullcontext():
         env = gym.make(env_id, num_threads=1).unwrapped
     contexts, params = trained_samples(env, env_id, episodes, seed)
     servo, violation = env._servo_controls(contexts, params)
@@ -197,32 +197,6 @@ def profile_steps(
     return parts, {key: count / nstep for key, count in pairs.items()}
 
 
-def without_exclusions(spec: mujoco.MjSpec) -> mujoco.MjSpec:
-    """A model as before its contact cuts: the ``nocontact_`` exclusions deleted, the collision pass enabled."""
-    for exclude in list(spec.excludes):
-        if exclude.name.startswith(EXCLUSION_PREFIX):
-            spec.delete(exclude)
-    spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-    return spec
-
-
-def _load_without_exclusions(file_name: str) -> mujoco.MjModel:
-    path = resources.files("sb3_diskill_envs") / "assets" / file_name
-    with resources.as_file(path) as p:
-        return without_exclusions(mujoco.MjSpec.from_file(str(p))).compile()
-
-
-@contextlib.contextmanager
-def _models_without_exclusions():
-    """Envs made inside this context simulate their models without the contact cuts."""
-    original = mujoco_black_box.load_asset
-    mujoco_black_box.load_asset = _load_without_exclusions
-    try:
-        yield
-    finally:
-        mujoco_black_box.load_asset = original
-
-
 def describe_cuts(env_id: str) -> str:
     """The contact cuts of a task's shipped model, in words ("-" for none)."""
     model = load_asset(gym.make(env_id).unwrapped.model_file)
@@ -244,7 +218,7 @@ def has_cuts(env_id: str) -> bool:
 def bench_exclusions(env_id: str, batch: int, repeats: int) -> dict[str, float]:
     """``execute`` ms per episode (1 thread) on trained samples with the shipped model and without its cuts."""
     shipped = gym.make(env_id, num_threads=1).unwrapped
-    with _models_without_exclusions():
+    with models_without_contact_cuts():
         uncut = gym.make(env_id, num_threads=1).unwrapped
     contexts, params = trained_samples(shipped, env_id, batch)
     ret_shipped, ret_uncut = shipped.execute(contexts, params)[0], uncut.execute(contexts, params)[0]  # warm-up

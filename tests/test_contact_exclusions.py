@@ -13,8 +13,6 @@ a few small random parameters as in early learning. The default suite runs 64 tr
 
 from __future__ import annotations
 
-import contextlib
-from importlib import resources
 from pathlib import Path
 
 import gymnasium as gym
@@ -24,10 +22,13 @@ import pytest
 import torch
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
-import sb3_diskill_envs.mp.mujoco_black_box as mujoco_black_box
+from sb3_diskill_envs.contact_cuts import (
+    asset_path,
+    load_without_contact_cuts,
+    models_without_contact_cuts,
+)
 
 REPO = Path(__file__).resolve().parents[1]
-EXCLUSION_PREFIX = "nocontact_"
 # task -> whether its model carries exclusions (else: the disabled collision pass)
 TASKS = {
     "diskill/MiniGolf-v0": True,
@@ -36,38 +37,10 @@ TASKS = {
 }
 
 
-def without_exclusions(spec: mujoco.MjSpec) -> mujoco.MjSpec:
-    """The model as before the cuts: the ``nocontact_`` exclusions deleted, the collision pass enabled."""
-    for exclude in list(spec.excludes):
-        if exclude.name.startswith(EXCLUSION_PREFIX):
-            spec.delete(exclude)
-    spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-    return spec
-
-
-def _asset_path(file_name: str) -> str:
-    return str(resources.files("sb3_diskill_envs") / "assets" / file_name)
-
-
-def _load_without_exclusions(file_name: str) -> mujoco.MjModel:
-    return without_exclusions(mujoco.MjSpec.from_file(_asset_path(file_name))).compile()
-
-
-@contextlib.contextmanager
-def _models_without_exclusions():
-    """Envs made inside this context simulate the models without the cuts."""
-    original = mujoco_black_box.load_asset
-    mujoco_black_box.load_asset = _load_without_exclusions
-    try:
-        yield
-    finally:
-        mujoco_black_box.load_asset = original
-
-
 def _make(env_id: str, cuts: bool):
     if cuts:
         return gym.make(env_id).unwrapped
-    with _models_without_exclusions():
+    with models_without_contact_cuts():
         return gym.make(env_id).unwrapped
 
 
@@ -147,8 +120,8 @@ def _assert_bit_identical(env_id: str, n_trained: int, n_random: int, seed: int)
 def test_the_cuts_are_the_only_difference(env_id: str, has_exclusions: bool):
     """The shipped model differs from the one without the cuts in the collision filter only."""
     file_name = gym.make(env_id).unwrapped.model_file
-    shipped = mujoco.MjModel.from_xml_path(_asset_path(file_name))
-    before = _load_without_exclusions(file_name)
+    shipped = mujoco.MjModel.from_xml_path(asset_path(file_name))
+    before = load_without_contact_cuts(file_name)
     a, b = _model_fields(shipped), _model_fields(before)
     assert sorted(a) == sorted(b)
     differ = {k for k in a if not (a[k].shape == b[k].shape and np.array_equal(a[k], b[k], equal_nan=True))}
