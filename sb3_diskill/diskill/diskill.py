@@ -443,10 +443,7 @@ class DiSkilL(BlackBoxAlgorithm):
         )
         loss, entropy = th.zeros(()), th.zeros(())
         if self.context_epochs:
-            if self._fused_context_update():
-                loss, entropy = self._context_epochs_fused(inputs, objective)
-            else:
-                loss, entropy = self._context_epochs_autograd(inputs, objective)
+            loss, entropy = self._context_epochs(inputs, objective)
         with th.no_grad():
             log_ctx = policy.batch_log_context_probs(env_contexts)
             kl = (log_ctx_old.exp() * (log_ctx_old - log_ctx)).sum(dim=1).mean().item()
@@ -469,8 +466,11 @@ class DiSkilL(BlackBoxAlgorithm):
             )
         return backend == "fused" or (backend == "auto" and supported)
 
-    def _context_epochs_fused(self, inputs: th.Tensor, objective: ContextObjective) -> tuple[th.Tensor, th.Tensor]:
-        """The context epochs with the closed-form gradient (:class:`EnergyBackprop`): same steps as autograd's.
+    def _context_epochs(self, inputs: th.Tensor, objective: ContextObjective) -> tuple[th.Tensor, th.Tensor]:
+        """The context update's full-batch Adam steps (Eq. 8), each with per-expert gradient clipping.
+
+        The gradients come from the closed-form backward (:class:`EnergyBackprop`, the default for tanh networks) or
+        from ``loss.backward()`` (the reference), as :meth:`_fused_context_update` decides.
 
         :param inputs: (N, dc) the env batch
         :param objective: the fixed terms of Eq. 8
@@ -478,36 +478,43 @@ class DiSkilL(BlackBoxAlgorithm):
         """
         context_dist, optimizer = self.policy.context_dist, self.policy.context_optimizer
         parameters = list(context_dist.parameters())
-        with th.no_grad():
-            backprop = EnergyBackprop(context_dist.energy_net, context_dist.normalizer(inputs))
+        if self._fused_context_update():
+            with th.no_grad():
+                backprop = EnergyBackprop(context_dist.energy_net, context_dist.normalizer(inputs))
+
+            def gradients() -> tuple[th.Tensor, th.Tensor]:
+                loss, grad, entropy = objective.loss_and_grad(backprop.energies())
+                backprop.backward(grad)  # sets every parameter's .grad, as zero_grad + loss.backward() would
+                return loss, entropy
+
+        else:
+
+            def gradients() -> tuple[th.Tensor, th.Tensor]:
+                loss, entropy = self._context_loss_autograd(inputs, objective)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                return loss.detach(), entropy.detach()
+
         for _ in range(self.context_epochs):
-            loss, grad, entropy = objective.loss_and_grad(backprop.energies())
-            backprop.backward(grad)  # sets every parameter's .grad, as zero_grad + loss.backward() would
+            loss, entropy = gradients()
             clip_grad_norm_per_member(parameters, self.context_max_grad_norm)
             optimizer.step()
         return loss, entropy
 
-    def _context_epochs_autograd(self, inputs: th.Tensor, objective: ContextObjective) -> tuple[th.Tensor, th.Tensor]:
-        """The context epochs with ``loss.backward()``: the reference the fused path is tested against.
+    def _context_loss_autograd(self, inputs: th.Tensor, objective: ContextObjective) -> tuple[th.Tensor, th.Tensor]:
+        """Eq. 8's loss with the autograd graph: the reference the fused path is tested against.
 
         :param inputs: (N, dc) the env batch
         :param objective: the fixed terms of Eq. 8
-        :return: the last epoch's loss () and entropies (K,)
+        :return: the loss () and the entropies H(pi(.|o)) (K,)
         """
-        context_dist, optimizer = self.policy.context_dist, self.policy.context_optimizer
-        parameters = list(context_dist.parameters())
         idx, reward, clip = objective.idx, objective.reward, objective.clip_range
-        for _ in range(self.context_epochs):
-            log_ctx = context_dist.log_probs(inputs)  # (K, N) normalised over the env batch, Eq. 6
-            log_p = sampled_log_context_probs(log_ctx, idx, objective.ratio_normalization)
-            ratio = th.exp(log_p - objective.log_p_old)  # (K, n)
-            surrogate = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward).mean(dim=1)  # (K,)
-            probs = log_ctx.exp()
-            entropy = -(probs * log_ctx).sum(dim=1)  # (K,) H(pi(.|o)) over the env batch
-            gating = (probs * objective.gating_term).sum(dim=1)  # (K,)
-            loss = -(surrogate + self.beta * entropy + (self.beta - self.alpha) * gating).sum()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            clip_grad_norm_per_member(parameters, self.context_max_grad_norm)
-            optimizer.step()
-        return loss.detach(), entropy.detach()
+        log_ctx = self.policy.context_dist.log_probs(inputs)  # (K, N) normalised over the env batch, Eq. 6
+        log_p = sampled_log_context_probs(log_ctx, idx, objective.ratio_normalization)
+        ratio = th.exp(log_p - objective.log_p_old)  # (K, n)
+        surrogate = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward).mean(dim=1)  # (K,)
+        probs = log_ctx.exp()
+        entropy = -(probs * log_ctx).sum(dim=1)  # (K,) H(pi(.|o)) over the env batch
+        gating = (probs * objective.gating_term).sum(dim=1)  # (K,)
+        loss = -(surrogate + self.beta * entropy + (self.beta - self.alpha) * gating).sum()
+        return loss, entropy
