@@ -13,7 +13,7 @@ starts again from its beginning: a run takes minutes) and ``--report`` prints th
 
 Run: ``python benchmarks/learning.py --env diskill/Reacher5L-v0 --budget 45000 --seeds 3 --workers 2``; the algorithm
 ``diskill_autograd`` is Di-SkilL with the reference (autograd) context update, to set beside ``diskill`` (the fused
-default): ``--algos diskill diskill_autograd``.
+default): ``--algos diskill diskill_autograd --compare diskill diskill_autograd``.
 """
 
 from __future__ import annotations
@@ -159,6 +159,34 @@ def report(results: list[dict], algos: list[str], budget: int, eval_every: int, 
             print(f"| {algo} | {len(runs)} | " + " | ".join(cells) + " |")
 
 
+def compare(results: list[dict], first: str, second: str, budget: int, eval_every: int) -> bool:
+    """Print, at every checkpoint, each algorithm's IQM and whether it lies inside the other's range over seeds.
+
+    The campaign-length check of a fast path against its reference (``--compare diskill diskill_autograd``): the two
+    learn the same if, at every checkpoint and for every metric, each one's IQM lies within the other's seeds.
+
+    :return: whether that holds everywhere
+    """
+    steps = list(range(0, budget + 1, eval_every))
+    ok = True
+    for metric in ("return", "success", "distance"):
+        print(f"\n{metric}: IQM [min, max over seeds]; 'yes' where each IQM lies in the other's range")
+        print(f"| checkpoint | {first} | {second} | within |")
+        print("|---|---|---|---|")
+        for i, step in enumerate(steps):
+            stats = []
+            for algo in (first, second):
+                vals = [r["curve"][i][1][metric] for r in results if r["algo"] == algo and i < len(r["curve"])]
+                stats.append((iqm(vals), min(vals), max(vals)) if vals else (np.nan, np.nan, np.nan))
+            (a, a_lo, a_hi), (b, b_lo, b_hi) = stats
+            inside = bool(b_lo <= a <= b_hi and a_lo <= b <= a_hi)
+            ok &= inside
+            cells = [f"{m:.3f} [{lo:.3f}, {hi:.3f}]" for m, lo, hi in stats]
+            print(f"| {step} | {cells[0]} | {cells[1]} | {'yes' if inside else 'no'} |")
+    print(f"\n{first} and {second}: {'the same at every checkpoint' if ok else 'NOT the same at every checkpoint'}")
+    return ok
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="diskill/Reacher5L-v0")
@@ -170,6 +198,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", default="benchmarks/results/learning", help="folder of the per-run result files")
     parser.add_argument("--report", action="store_true", help="only print the tables of the runs in --out")
+    parser.add_argument(
+        "--compare", nargs=2, metavar=("A", "B"), help="also check, per checkpoint, each IQM against the other's seeds"
+    )
     args = parser.parse_args()
     if args.env != "diskill/Reacher5L-v0":
         raise SystemExit("only the reacher's hyperparameters are wired in here; use python -m sb3_diskill.evaluate")
@@ -194,6 +225,8 @@ def main() -> None:
     ]
     print(f"{args.env}: {args.seeds} seeds, budget {args.budget} episodes, wall {time.perf_counter() - start:.0f} s")
     report(results, args.algos, args.budget, args.eval_every, args.eval_contexts)
+    if args.compare:
+        compare(results, *args.compare, args.budget, args.eval_every)
 
 
 if __name__ == "__main__":
