@@ -22,6 +22,46 @@ DIVERSITY_METRICS = {
 }
 
 
+def permutation_test(
+    a: Sequence[float], b: Sequence[float], max_exact: int = 100_000, samples: int = 100_000, seed: int = 0
+) -> float:
+    """One-sided permutation test of "A > B" on two algorithms' per-seed values (e.g. final returns).
+
+    The statistic is the difference of the means; under the null hypothesis (the same distribution) every split of
+    the pooled values into groups of A's and B's sizes is equally likely. p is the share of splits whose difference
+    is at least the observed one (the observed split counts, so p >= 1 / splits): exact over all
+    ``C(n_a + n_b, n_a)`` splits where they are at most ``max_exact`` (3 + 3 seeds: 20 splits, the smallest p is
+    1/20), otherwise estimated from ``samples`` random splits (``(1 + hits) / (1 + samples)``, seeded).
+
+    :param a: A's values, one per seed
+    :param b: B's values, one per seed
+    :param max_exact: at most this many splits are enumerated
+    :param samples: random splits otherwise
+    :param seed: seed of the random splits
+    :return: p
+    """
+    import itertools
+    import math
+
+    x, y = np.asarray(a, dtype=np.float64).ravel(), np.asarray(b, dtype=np.float64).ravel()
+    if not len(x) or not len(y):
+        raise ValueError(f"permutation_test needs values of both groups, got {len(x)} and {len(y)}")
+    pooled, n_a = np.concatenate([x, y]), len(x)
+    total = pooled.sum()
+
+    def differences(sums_a: np.ndarray) -> np.ndarray:  # mean(A) - mean(B) from A's sums
+        return sums_a / n_a - (total - sums_a) / len(y)
+
+    observed = differences(np.asarray(x.sum()))
+    tolerance = 1e-12 * max(1.0, float(np.abs(pooled).max()))  # equal sums in another order count as ties
+    if math.comb(len(pooled), n_a) <= max_exact:
+        splits = np.asarray(list(itertools.combinations(range(len(pooled)), n_a)))
+        return float(np.mean(differences(pooled[splits].sum(axis=1)) >= observed - tolerance))
+    rng = np.random.default_rng(seed)
+    sums = np.asarray([pooled[rng.permutation(len(pooled))[:n_a]].sum() for _ in range(samples)])
+    return float((1 + np.sum(differences(sums) >= observed - tolerance)) / (1 + samples))
+
+
 def collect_runs(
     out: Path, finished_only: bool = False
 ) -> dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]]:
@@ -155,8 +195,17 @@ def aggregate(
                     row[f"{metric}_mean"] = float(v[metric][:, t].mean())
                     row[f"{metric}_std"] = float(v[metric][:, t].std())
                 rows.append(row)
+    tests = []  # per task, per ordered pair of algorithms: p of "A > B" on the seeds' values at their final checkpoint
+    for env_id in sorted(scores):
+        names = sorted(scores[env_id], key=_algo_order)
+        for a in names:
+            for b in names:
+                if a != b:
+                    va, vb = scores[env_id][a], scores[env_id][b]
+                    p = {m: permutation_test(va[m][:, -1], vb[m][:, -1]) for m in ("return", "success")}
+                    tests.append({"env": env_id, "a": a, "b": b, "seeds": (len(va["seeds"]), len(vb["seeds"])), **p})
     _write_csv(out / "results.csv", rows)
-    (out / "results.md").write_text(_markdown(out, rows, reps, confidence, backend))
+    (out / "results.md").write_text(_markdown(out, rows, reps, confidence, backend, tests))
     plot_learning_curves(
         curves,
         metrics=(("return", "IQM return"), ("success", "IQM success rate")),
@@ -186,7 +235,14 @@ def _fmt(row: dict[str, Any], metric: str) -> str:
     return f"{row[f'{metric}_iqm']:.4g} [{row[f'{metric}_ci_low']:.4g}, {row[f'{metric}_ci_high']:.4g}]"
 
 
-def _markdown(out: Path, rows: list[dict[str, Any]], reps: int, confidence: float, backend: str) -> str:
+def _markdown(
+    out: Path,
+    rows: list[dict[str, Any]],
+    reps: int,
+    confidence: float,
+    backend: str,
+    tests: Sequence[dict[str, Any]] = (),
+) -> str:
     ci = f"{100 * confidence:g}% CI"
     lines = [
         f"# Evaluation: {out}",
@@ -205,6 +261,19 @@ def _markdown(out: Path, rows: list[dict[str, Any]], reps: int, confidence: floa
     for (env_id, algo), row in final.items():
         cells = (env_id, algo, row["seeds"], row["episodes"], _fmt(row, "return"), _fmt(row, "success"))
         lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
+    if tests:
+        lines += [
+            "",
+            "One-sided permutation tests of \"A > B\" on the seeds' values at each algorithm's final checkpoint "
+            "(difference of the means; exact over all splits of the seeds, e.g. 20 for 3 + 3 seeds, whose smallest "
+            "p is 1/20; sampled beyond 100,000 splits):",
+            "",
+            "| task | A | B | seeds (A + B) | p(return A > B) | p(success A > B) |",
+            "|---|---|---|---:|---:|---:|",
+        ]
+        for test in tests:
+            cells = (test["env"], test["a"], test["b"], "{} + {}".format(*test["seeds"]))
+            lines.append("| " + " | ".join(cells) + f" | {test['return']:.3g} | {test['success']:.3g} |")
     lines += [
         "",
         "## Diversity at the final checkpoint",
