@@ -170,8 +170,8 @@ def aggregate(
                 t = v[metric].shape[1]
                 point[algo], interval[algo] = np.full(t, np.nan), np.full((2, t), np.nan)
                 if columns.any():
-                    scores = {algo: v[metric][:, columns]}
-                    p, i = iqm_interval_estimates(scores, reps, confidence, seed, backend=backend)
+                    subset = {algo: v[metric][:, columns]}
+                    p, i = iqm_interval_estimates(subset, reps, confidence, seed, backend=backend)
                     point[algo][columns], interval[algo][:, columns] = p[algo], i[algo]
             estimates[metric] = (point, interval)
         for algo in sorted(by_algo, key=_algo_order):
