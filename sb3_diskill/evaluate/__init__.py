@@ -25,9 +25,31 @@ then ``--budget`` (replaces ``n_timesteps``) and ``--hyperparams-overrides key=v
 ``key:value``; ``algo.key=value`` for one algorithm only). Without a YAML the algorithm's constructor
 defaults are used, and the log says so.
 
+Resume and extend: ``--resume`` continues unfinished runs from their ``checkpoint.zip``
+(:mod:`sb3_diskill.evaluate.checkpoints`). A finished run keeps, beside ``model.zip``, a lean ``final_state.json``
+(the checkpoint's state at the end less what the run folder holds already: the random states and the evaluation
+callback's generator; networks, optimiser states and return window are in ``model.zip``, the evaluation history in
+``evaluations.npz``). ``--extend`` with a larger ``--budget``
+continues finished runs of a smaller budget from there (unfinished runs resume as with ``--resume``; new runs
+start): "N, then extended to 2N" gives the evaluations of "2N in one go" where N is a multiple of ``--eval-freq``
+and no hyperparameter follows the budget's progress (``lin_`` schedules). The other settings, ``--eval-freq``
+included, must be the run's. The evaluations go on in the same ``evaluations.npz``; the old ``summary.json`` is
+kept as ``summary_<old budget>.json``; ``attempts.jsonl`` gets an ``"extend"`` entry (from, to budget); until
+the new budget is reached the run is unfinished (``--finished-only`` leaves it out). A run that finished before
+``final_state.json`` existed continues with its random states reseeded from the first word of
+``SeedSequence([seed, old budget, 0])`` and a fresh evaluation generator seeded with that of ``SeedSequence([seed,
+old budget, 1])`` (:func:`~sb3_diskill.evaluate.checkpoints.continuation_seed`), its evaluation history rebuilt
+from ``evaluations.npz``: deterministic, but not the draws of one run in one go. Step-based runs (``ppo``) extend
+only with a ``final_state.json`` (written where the run ended at an episode start). Example (HJ to the full budget)::
+
+    python -m sb3_diskill.evaluate --algos diskill bbrl --envs diskill/HopperJump-v0 --seeds 3 \\
+        --budget 336000 --eval-freq 8400 --out results/hj --extend
+
 Aggregation (also alone with ``--aggregate-only``): IQM over seeds with 95% stratified bootstrap
 confidence intervals (rliable) per (algorithm, task, checkpoint), written to ``<out>/results.md``
-(final checkpoint, then every checkpoint), ``<out>/results.csv`` and ``<out>/learning_curves.png``.
+(final checkpoint, then every checkpoint), ``<out>/results.csv`` and ``<out>/learning_curves.png``. Beside the final
+checkpoint's table, results.md gives one-sided permutation tests of "A > B" for every ordered pair of algorithms on
+a task (:func:`~sb3_diskill.evaluate.aggregate.permutation_test` of the seeds' final values, exact for few seeds).
 
 Example::
 
@@ -35,7 +57,7 @@ Example::
         --budget 200000 --eval-freq 10000 --out results/reacher
 """
 
-from sb3_diskill.evaluate.aggregate import aggregate, collect_runs
+from sb3_diskill.evaluate.aggregate import aggregate, collect_runs, permutation_test
 from sb3_diskill.evaluate.cli import RunLog, main, parse_args
 from sb3_diskill.evaluate.launch import run_experiments, run_one_collect
 from sb3_diskill.evaluate.runs import RunProgress, make_env, run_one
@@ -74,6 +96,7 @@ __all__ = [
     "parse_args",
     "parse_overrides",
     "parse_value",
+    "permutation_test",
     "read_hyperparams",
     "run_dir_of",
     "run_experiments",

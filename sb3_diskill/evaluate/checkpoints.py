@@ -22,6 +22,15 @@ seconds of wall time, and when the run is paused (a deadline, an episode count, 
 iteration it is in, saves and stops). The file is replaced atomically, so a run killed at any moment keeps the previous
 one. Loading a checkpoint unpickles the model's data (SB3's format): it is the run's own file, not one to accept
 from others (use ``load(safe=True)`` on a ``model.zip`` for those).
+
+A finished run removes its checkpoint and keeps, beside ``model.zip``, ``final_state.json`` (:data:`FINAL_STATE_NAME`):
+the checkpoint's ``state.json`` as it is when ``learn`` returns, less the evaluation history that
+``evaluations.npz`` holds already (no second copy of the model or of the evaluations, no TensorBoard). The
+final ``model.zip`` and ``final_state.json`` together are a checkpoint at the run's budget, from which
+``evaluate --extend`` continues the run to a larger budget exactly as an uninterrupted run of that budget would have
+gone on. A run that finished before ``final_state.json`` existed has no random states: its continuation reseeds
+them (:func:`continuation_seed`, :func:`reseed_random_state`) and rebuilds the evaluation history from its
+``evaluations.npz`` (:func:`eval_state_from_npz`).
 """
 
 from __future__ import annotations
@@ -46,6 +55,8 @@ from sb3_diskill.common.safe_io import atomic_write_bytes
 
 #: name of the checkpoint in a run folder
 CHECKPOINT_NAME = "checkpoint.zip"
+#: a finished run's continuation state beside its ``model.zip`` (the checkpoint's ``state.json`` at the budget)
+FINAL_STATE_NAME = "final_state.json"
 #: the wall clock of the checkpoint interval (a name of its own, so tests can drive it)
 _clock = time.monotonic
 #: bump when the layout changes; older checkpoints are refused with a clear error
@@ -127,6 +138,39 @@ def restore_random_state(state: dict[str, Any], model: Any, envs: dict[str, Any]
         unwrapped.np_random = generator
 
 
+def continuation_seed(seed: int, budget: int, stream: int = 0) -> int:
+    """The seed of a continuation of a run that kept no random states (finished before ``final_state.json``).
+
+    ``numpy.random.SeedSequence([seed, budget, stream])``'s first 32-bit word: deterministic in the run's seed and
+    the budget it finished at, a different stream per ``stream`` (0: the run's generators, 1: the evaluation's).
+
+    :param seed: the run's seed
+    :param budget: the budget the run finished at (episodes)
+    :param stream: which generator
+    :return: a seed in [0, 2**32)
+    """
+    return int(np.random.SeedSequence([int(seed), int(budget), int(stream)]).generate_state(1)[0])
+
+
+def reseed_random_state(seed: int, model: Any, envs: dict[str, Any]) -> None:
+    """Seed every random state :func:`capture_random_state` keeps, from one seed (for a continuation without them).
+
+    torch (and CUDA where in use), numpy's and Python's global generators get ``seed``; each env's ``np_random`` a
+    generator of ``SeedSequence([seed, i])`` (i: its position in ``envs``). The model's own generator stays as its
+    ``model.zip`` saved it (it is part of the model).
+
+    :param seed: e.g. :func:`continuation_seed`
+    :param model: the algorithm (unused: its generator is in its file)
+    :param envs: name -> env
+    """
+    th.manual_seed(seed)  # also CUDA's generators
+    np.random.seed(seed)
+    random.seed(seed)
+    for i, env in enumerate(envs.values()):
+        unwrapped = getattr(env, "unwrapped", env)
+        unwrapped.np_random = np.random.default_rng(np.random.SeedSequence([seed, i]))
+
+
 def _to_lists(value: Any) -> Any:
     return [_to_lists(item) for item in value] if isinstance(value, (tuple, list)) else value
 
@@ -177,6 +221,78 @@ def read_checkpoint(path: Path) -> tuple[bytes, dict[str, Any]]:
             "start the run anew with --overwrite"
         )
     return model_bytes, state
+
+
+def write_final_state(path: Path, state: dict[str, Any]) -> None:
+    """Write a finished run's continuation state (:data:`FINAL_STATE_NAME`), atomically.
+
+    :param path: the file
+    :param state: :meth:`RunCheckpoint.state` at the end of ``learn`` (plain data)
+    """
+    from sb3_diskill.common.safe_io import atomic_write_text
+
+    atomic_write_text(path, json.dumps({"version": CHECKPOINT_VERSION, **state}))
+
+
+def read_final_state(path: Path) -> dict[str, Any]:
+    """The state :func:`write_final_state` wrote.
+
+    :param path: the file
+    :return: the state (as a checkpoint's ``state.json``)
+    :raises ValueError: another layout version
+    """
+    state = json.loads(Path(path).read_text())
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: layout version {state.get('version')!r}, this code reads {CHECKPOINT_VERSION}")
+    return state
+
+
+def eval_state_from_npz(path: Path, upto: int, rng_seed: int) -> dict[str, Any]:
+    """A :meth:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback.state_dict` rebuilt from ``evaluations.npz``,
+    for a run that finished before ``final_state.json`` kept it.
+
+    Everything but the generator is in the file: the ``evaluations_*`` histories (checkpoints after ``upto``
+    episodes are dropped; leading checkpoints without diversity, NaN rows in the file, are left out of the
+    diversity lists as the callback had them), ``best_mean_reward`` (the best mean return so far) and
+    ``_next_eval`` (recomputed by the callback from the episode count anyway). The generator of the evaluation
+    contexts and expert choices is not in it: it gets a fresh one, ``numpy.random.default_rng(rng_seed)``.
+
+    :param path: the run's ``evaluations.npz``
+    :param upto: the run's episodes (its final model's)
+    :param rng_seed: seed of the evaluation generator (e.g. :func:`continuation_seed` with ``stream=1``)
+    :return: the state
+    """
+    with np.load(path) as data:
+        arrays = {key: data[key] for key in data.files}
+    keep = arrays["timesteps"] <= upto
+    timesteps = arrays["timesteps"][keep]
+    results = arrays["results"][keep]
+    state: dict[str, Any] = {
+        "rng": np.random.default_rng(rng_seed).bit_generator.state,
+        "evaluations_timesteps": [int(t) for t in timesteps],
+        "evaluations_results": results.tolist(),
+        "evaluations_successes": arrays["successes"][keep].astype(bool).tolist()
+        if "successes" in arrays
+        else np.zeros(results.shape, dtype=bool).tolist(),
+        "evaluations_length": arrays["ep_lengths"][keep].tolist()
+        if "ep_lengths" in arrays
+        else np.ones(results.shape, dtype=np.int64).tolist(),
+        "best_mean_reward": float(results.mean(axis=1).max()) if len(results) else -float("inf"),
+        "_next_eval": 0,
+    }
+    active = arrays.get("diversity_active")
+    missing = 0
+    if active is not None:
+        measured = ~np.isnan(np.asarray(active[keep], dtype=np.float64)).any(axis=1)  # (N,): checkpoints with diversity
+        missing = int(np.argmax(measured)) if measured.any() else len(measured)
+    for key, name, dtype in (
+        ("diversity_active", "evaluations_diversity_active", np.int64),
+        ("diversity_successful", "evaluations_diversity_successful", np.int64),
+        ("diversity_modes", "evaluations_diversity_modes", np.float64),
+    ):
+        values = arrays.get(key)
+        state[name] = [] if values is None else np.asarray(values[keep][missing:]).astype(dtype).tolist()
+    return state
 
 
 def checkpoint_files(path: Path) -> dict[str, bytes]:
@@ -298,8 +414,10 @@ class RunCheckpoint(BaseCallback):
 
     def _init_callback(self) -> None:
         # Called at the end of SB3's _setup_learn, after its env.reset(): the last word on the random states.
-        if self.resume_state is not None:
+        if self.resume_state is not None and self.resume_state.get("random") is not None:
             restore_random_state(self.resume_state["random"], self.model, self.envs)
+        elif self.resume_state is not None and self.resume_state.get("reseed") is not None:  # none were kept
+            reseed_random_state(int(self.resume_state["reseed"]), self.model, self.envs)
         self._last_save = _clock()
         if self.handle_sigterm:
             try:
@@ -354,9 +472,8 @@ class RunCheckpoint(BaseCallback):
             signal.signal(signal.SIGTERM, self._previous_handler)
             self._previous_handler = None
 
-    def save(self) -> None:
-        """Write the checkpoint now (between two iterations)."""
-        self._save_pending = False
+    def state(self) -> tuple[dict[str, Any], dict[str, bytes]]:
+        """The checkpoint's ``state.json`` now (between two iterations, or after ``learn``) and its further files."""
         state = {
             "num_timesteps": int(self.model.num_timesteps),
             "device": str(self.model.device),
@@ -367,6 +484,12 @@ class RunCheckpoint(BaseCallback):
         files: dict[str, bytes] = {}
         if self.extra_state is not None:
             state["extra"], files = self.extra_state()
+        return state, files
+
+    def save(self) -> None:
+        """Write the checkpoint now (between two iterations)."""
+        self._save_pending = False
+        state, files = self.state()
         write_checkpoint(self.path, self.model, state, files)
         self.saves += 1
         self._last_save = _clock()

@@ -11,7 +11,7 @@ from pathlib import Path
 from sb3_diskill.evaluate.aggregate import aggregate
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
 from sb3_diskill.evaluate.launch import run_experiments
-from sb3_diskill.evaluate.runs import resume_mismatch
+from sb3_diskill.evaluate.runs import extendable_budget, resume_mismatch
 from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, build_specs
 
 
@@ -69,6 +69,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--resume", action="store_true", help="continue unfinished runs from their checkpoint.zip (finished ones skip)"
     )
     parser.add_argument(
+        "--extend",
+        action="store_true",
+        help="continue finished runs whose budget is below --budget from their final model.zip and final_state.json "
+        "to --budget (the evaluations go on in the same evaluations.npz; the old summary.json is kept as "
+        "summary_<old budget>.json); unfinished runs resume as with --resume; the other settings (--eval-freq "
+        "included) must be the run's",
+    )
+    parser.add_argument(
         "--time-limit", type=float, help="seconds: then every run checkpoints at its iteration end and pauses"
     )
     parser.add_argument(
@@ -103,8 +111,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.workers is not None and args.workers < 0:
         parser.error(f"--workers must be >= 0 (0: in this process), got {args.workers}")
-    if args.resume and args.overwrite:
-        parser.error("--resume continues runs and --overwrite starts them anew: give one of them")
+    for name in ("resume", "extend"):
+        if getattr(args, name) and args.overwrite:
+            parser.error(f"--{name} continues runs and --overwrite starts them anew: give one of them")
+    if args.extend and args.aggregate_only:
+        parser.error("--extend runs runs: not with --aggregate-only")
     for name in ("time_limit", "checkpoint_interval"):
         value = getattr(args, name)
         if value is not None and not value > 0:
@@ -129,8 +140,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         deadline = None if args.time_limit is None else time.time() + args.time_limit
         for spec in specs:
             run_dir, name = Path(spec.run_dir), f"{spec.algo} on {spec.env_id} seed {spec.seed}"
+            finished_at = None if args.overwrite else extendable_budget(run_dir)
+            if finished_at is not None and args.extend and finished_at < spec.budget:
+                mismatch = resume_mismatch(asdict(spec), run_dir, extend=True)
+                if mismatch:
+                    log(f"error: {name}: cannot extend, made with other settings: {'; '.join(mismatch)}")
+                    return 2
+                log(f"{name}: extending from {finished_at} to {spec.budget} episodes (from its final model.zip)")
+                spec.deadline = deadline
+                todo.append(spec)
+                continue
             if not args.overwrite and (run_dir / "summary.json").is_file():
-                log(f"{name}: done before (summary.json), skipped")
+                hint = ""
+                if finished_at is not None and finished_at < spec.budget:
+                    hint = f"; it finished at {finished_at} episodes: continue it to {spec.budget} with --extend"
+                log(f"{name}: done before (summary.json), skipped{hint}")
+                continue
+            if finished_at is not None:  # an extension stopped before its first checkpoint (summary_<b>.json)
+                if not (args.resume or args.extend):
+                    unfinished.append(str(run_dir))
+                    continue
+                if finished_at >= spec.budget:
+                    log(f"error: {name}: finished at {finished_at} episodes, not below --budget {spec.budget}")
+                    return 2
+                spec.extend = True
+                log(f"{name}: extending from {finished_at} to {spec.budget} episodes (from its final model.zip)")
+                spec.deadline = deadline
+                todo.append(spec)
                 continue
             if (run_dir / CHECKPOINT_NAME).is_file():
                 if not (args.resume or args.overwrite):
@@ -146,8 +182,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             todo.append(spec)
         if unfinished:
             log(
-                f"error: {len(unfinished)} runs have a checkpoint of an unfinished attempt ({', '.join(unfinished)}): "
-                "continue them with --resume, or start them anew with --overwrite"
+                f"error: {len(unfinished)} runs have a checkpoint of an unfinished attempt or an unfinished extension "
+                f"({', '.join(unfinished)}): continue them with --resume, or start them anew with --overwrite"
             )
             return 2
         start = time.perf_counter()

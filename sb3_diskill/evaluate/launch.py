@@ -20,7 +20,15 @@ from typing import Any
 
 from sb3_diskill.common.safe_io import atomic_write_bytes, atomic_write_text, resolve_inside
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
-from sb3_diskill.evaluate.runs import RUN_OUTPUTS, clear_outputs, limit_threads, request_stop, reset_stop, run_one
+from sb3_diskill.evaluate.runs import (
+    RUN_OUTPUTS,
+    clear_outputs,
+    extendable_budget,
+    limit_threads,
+    request_stop,
+    reset_stop,
+    run_one,
+)
 from sb3_diskill.evaluate.specs import RunSpec
 
 
@@ -56,7 +64,7 @@ def _write_files(run_dir: Path, files: dict[str, bytes]) -> None:
     for name in RUN_OUTPUTS:  # what the worker's folder no longer has (its error.txt, a finished run's checkpoint)
         path = run_dir / name
         if name not in files and path.is_file():
-            path.unlink()
+            path.unlink()  # (an extended run's summary.json, which it renamed summary_<budget>.json, comes back so)
     done = "summary.json"  # the "done" mark goes last: a driver that dies here leaves the run unfinished
     for rel in sorted(files, key=lambda rel: rel == done):
         atomic_write_bytes(paths[rel], files[rel])
@@ -199,7 +207,8 @@ def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log
     pending = {}
     for spec in specs:
         run_dir = Path(spec["run_dir"])
-        if spec.get("resume") and (run_dir / CHECKPOINT_NAME).is_file():  # the worker starts from this folder
+        continues = (run_dir / CHECKPOINT_NAME).is_file() or (spec.get("extend") and extendable_budget(run_dir))
+        if spec.get("resume") and continues:  # the worker starts from this folder
             files = {str(p.relative_to(run_dir)): p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
             pending[task.remote({**spec, "files": files})] = spec
         else:

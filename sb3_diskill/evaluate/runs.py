@@ -24,12 +24,17 @@ from sb3_diskill.common.safe_io import atomic_write_text
 from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.checkpoints import (
     CHECKPOINT_NAME,
+    FINAL_STATE_NAME,
     RunCheckpoint,
     RunPaused,
     checkpoint_files,
+    continuation_seed,
+    eval_state_from_npz,
     read_checkpoint,
+    read_final_state,
     restore_progress_csv,
     trim_progress_csv,
+    write_final_state,
 )
 from sb3_diskill.evaluate.specs import RunSpec, constructor_keys, load_algo_class
 
@@ -138,15 +143,17 @@ RESUME_KEYS = (
 #: what a run writes into its folder (a fresh start removes them first, so no stale file survives)
 RUN_OUTPUTS = (
     *("evaluations.npz", "model.zip", step_based.VEC_NORMALIZE_FILE, "summary.json", "error.txt", "attempts.jsonl"),
-    *(CHECKPOINT_NAME, "tb"),
+    *(CHECKPOINT_NAME, FINAL_STATE_NAME, "tb"),
 )
 
 
-def resume_mismatch(spec: dict[str, Any], run_dir: Path) -> list[str]:
+def resume_mismatch(spec: dict[str, Any], run_dir: Path, extend: bool = False) -> list[str]:
     """The :data:`RESUME_KEYS` in which ``spec`` differs from the run folder's ``config.json`` (none: resumable).
 
     :param spec: the run to resume
     :param run_dir: its folder
+    :param extend: continue a finished run to a larger budget (:func:`extendable_budget`): the budget may grow,
+        every other key must still match
     :return: "key: saved -> now" per difference; ``["config.json missing"]`` without one
     """
     config = run_dir / "config.json"
@@ -154,7 +161,40 @@ def resume_mismatch(spec: dict[str, Any], run_dir: Path) -> list[str]:
         return ["config.json missing"]
     saved = {**_spec_defaults(), **json.loads(config.read_text())}  # a key added since the run started: its default
     now = json.loads(json.dumps(spec, default=str))  # as it would be saved
-    return [f"{key}: {saved.get(key)!r} -> {now.get(key)!r}" for key in RESUME_KEYS if saved.get(key) != now.get(key)]
+    return [
+        f"{key}: {saved.get(key)!r} -> {now.get(key)!r}"
+        for key in RESUME_KEYS
+        if saved.get(key) != now.get(key)
+        and not (extend and key == "budget" and int(saved.get(key) or 0) < int(now.get(key) or 0))
+    ]
+
+
+def finished_summaries(run_dir: Path) -> dict[int, Path]:
+    """The summaries a run folder keeps of the budgets its run finished at: budget -> ``summary_<budget>.json``
+    (the earlier budgets of an extended run) or ``summary.json`` (the last one, while it is the run's verdict)."""
+    found = {}
+    for path in run_dir.glob("summary_*.json"):
+        try:
+            found[int(path.stem[len("summary_") :])] = path
+        except ValueError:
+            continue
+    if (run_dir / "summary.json").is_file():
+        found[int(json.loads((run_dir / "summary.json").read_text())["budget"])] = run_dir / "summary.json"
+    return found
+
+
+def extendable_budget(run_dir: Path) -> int | None:
+    """The budget a run finished at, if ``evaluate --extend`` can continue it from its final ``model.zip``: a
+    finished run (``summary.json``), or an extension stopped before its first checkpoint (``summary_<b>.json`` of its
+    last budget and the ``model.zip`` of that budget, no ``summary.json``, no checkpoint); None otherwise.
+
+    :param run_dir: the run folder
+    :return: the budget (episodes) or None
+    """
+    if (run_dir / CHECKPOINT_NAME).is_file() or not (run_dir / "model.zip").is_file():
+        return None
+    summaries = finished_summaries(run_dir)
+    return max(summaries) if summaries else None
 
 
 def _spec_defaults() -> dict[str, Any]:
@@ -218,13 +258,54 @@ def _record_attempt(run_dir: Path, **entry: Any) -> None:
 
 
 def clear_outputs(run_dir: Path) -> None:
-    """Remove what an earlier attempt of a run left in its folder (:data:`RUN_OUTPUTS`), before it starts afresh."""
+    """Remove what an earlier attempt of a run left in its folder (:data:`RUN_OUTPUTS`, the ``summary_<budget>.json``
+    of an extended run), before it starts afresh."""
     for name in RUN_OUTPUTS:
         path = run_dir / name
         if path.is_dir():
             shutil.rmtree(path)
         else:
             path.unlink(missing_ok=True)
+    for path in run_dir.glob("summary_*.json"):
+        path.unlink()
+
+
+def _extension_state(spec: dict[str, Any], run_dir: Path, old_budget: int) -> tuple[bytes, dict[str, Any]]:
+    """The model and state a continuation of a finished run starts from (see :func:`run_one`, ``extend``).
+
+    With ``final_state.json``: the final model and that state, as a checkpoint at the old budget (the evaluation
+    history, which it does not repeat, read back from ``evaluations.npz``: the same numbers). Without it (a run
+    finished before it was kept): the final model, the evaluation history rebuilt from ``evaluations.npz`` with a
+    fresh evaluation generator, and the random states reseeded, both from :func:`continuation_seed` of the run's
+    seed and ``old_budget`` (streams 1 and 0).
+    """
+    model_bytes = (run_dir / "model.zip").read_bytes()
+    final_state = run_dir / FINAL_STATE_NAME
+    if final_state.is_file():
+        state = read_final_state(final_state)
+        kept = state["eval_callback"]
+        if kept.get("history") == "evaluations.npz":  # the lean layout: the history is the npz's (exactly)
+            rebuilt = eval_state_from_npz(run_dir / "evaluations.npz", int(state["num_timesteps"]), 0)
+            state["eval_callback"] = {**rebuilt, **{k: v for k, v in kept.items() if k != "history"}}
+        return model_bytes, state
+    if spec["algo"] in step_based.STEP_BASED_ALGOS:
+        raise ValueError(
+            f"cannot extend {run_dir}: a step-based run without {FINAL_STATE_NAME} (its training envs' state is lost)"
+        )
+    import zipfile
+
+    with zipfile.ZipFile(io.BytesIO(model_bytes)) as zf:  # SB3's zip: the counters are in its JSON "data"
+        num_timesteps = int(json.loads(zf.read("data"))["num_timesteps"])
+    seed = int(spec["seed"])
+    return model_bytes, {
+        "num_timesteps": num_timesteps,
+        "device": "cpu",
+        "random": None,
+        "reseed": continuation_seed(seed, old_budget, 0),
+        "eval_callback": eval_state_from_npz(
+            run_dir / "evaluations.npz", num_timesteps, continuation_seed(seed, old_budget, 1)
+        ),
+    }
 
 
 def _purge_tensorboard_after(logger: Any, step: int) -> None:
@@ -275,7 +356,18 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     With ``spec["resume"]`` and a ``checkpoint.zip`` in the run folder, the run continues from it (see
     :mod:`sb3_diskill.evaluate.checkpoints`); otherwise it starts afresh (removing what an earlier attempt wrote).
     A run that pauses (``deadline``, ``pause_at``, SIGTERM) returns ``status="paused"`` and keeps its checkpoint;
-    a finished one writes ``model.zip`` and ``summary.json`` and removes its checkpoint.
+    a finished one writes ``model.zip``, ``final_state.json`` (the checkpoint's state at the end, without the model)
+    and ``summary.json`` and removes its checkpoint.
+
+    With ``spec["extend"]`` and a run folder whose run finished at a smaller budget (:func:`extendable_budget`), the
+    run continues from its ``model.zip`` and ``final_state.json`` to ``spec["budget"]``: the same as a run of that
+    budget in one go (the same evaluations), provided nothing in the hyperparameters depends on the budget (a
+    ``lin_`` schedule follows the progress through the budget) and the old budget was a multiple of ``eval_freq``
+    (otherwise its extra evaluation at the end stays in the series and drew from the evaluation generator). Its
+    ``summary.json`` becomes ``summary_<old budget>.json`` and ``attempts.jsonl`` gets an ``"extend"`` entry; until
+    the new budget is reached it is an unfinished run (a checkpoint, no ``summary.json``). A run finished before
+    ``final_state.json`` was kept continues with reseeded random states and its evaluation history rebuilt from
+    ``evaluations.npz`` (see :func:`_extension_state`): deterministic, but not what one run in one go would draw.
     """
     limit_threads(spec["threads"])
     import torch as th
@@ -297,16 +389,35 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / CHECKPOINT_NAME
     resuming = bool(spec.get("resume")) and checkpoint_path.is_file()
+    old_budget = extendable_budget(run_dir) if spec.get("extend") and not resuming else None
+    extending = old_budget is not None and old_budget < int(spec["budget"])
     start = time.perf_counter()
     checkpoint: RunCheckpoint | None = None
     try:
-        if resuming:
-            mismatch = resume_mismatch(spec, run_dir)
+        if old_budget is not None and not extending:  # never start afresh over a finished run's results
+            raise ValueError(f"cannot extend {run_dir} to {spec['budget']} episodes: it finished at {old_budget}")
+        if resuming or extending:
+            mismatch = resume_mismatch(spec, run_dir, extend=extending)
             if mismatch:
                 raise ValueError(
                     f"cannot resume {run_dir}: the run was made with other settings ({'; '.join(mismatch)})"
                 )
-            model_bytes, resume_state = read_checkpoint(checkpoint_path)
+            if resuming:
+                model_bytes, resume_state = read_checkpoint(checkpoint_path)
+            else:
+                model_bytes, resume_state = _extension_state(spec, run_dir, old_budget)
+                done = run_dir / "summary.json"
+                if done.is_file():  # the earlier budget's verdict stays beside the new one; the run is unfinished now
+                    done.replace(run_dir / f"summary_{old_budget}.json")
+                _record_attempt(
+                    run_dir,
+                    event="extend",
+                    from_budget=old_budget,
+                    to_budget=int(spec["budget"]),
+                    num_timesteps=int(resume_state["num_timesteps"]),
+                    random_states="kept" if resume_state.get("random") is not None else "reseeded",
+                )
+                summary["extended_from"] = old_budget
             progress = trim_progress_csv(run_dir / "tb" / "progress.csv", resume_state["num_timesteps"])
         else:
             clear_outputs(run_dir)
@@ -340,7 +451,16 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
                 **load_kwargs,
             )
             if is_step_based:
-                step_based.restore_env_state(env, resume_state["extra"], checkpoint_files(checkpoint_path))
+                files = (
+                    checkpoint_files(checkpoint_path)
+                    if resuming
+                    else {  # a finished run's VecNormalize statistics are its vecnormalize.pkl
+                        name: (run_dir / name).read_bytes()
+                        for name in (step_based.VEC_NORMALIZE_FILE,)
+                        if (run_dir / name).is_file()
+                    }
+                )
+                step_based.restore_env_state(env, resume_state["extra"], files)
         else:
             model = cls(spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **kwargs)
         formats = ["csv"] + (["tensorboard"] if spec["tensorboard"] else []) + (["stdout"] if spec["verbose"] else [])
@@ -401,9 +521,20 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         _record_attempt(run_dir, event="start", num_timesteps=int(model.num_timesteps))
         remaining = spec["budget"] * steps_per_episode - model.num_timesteps
         model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=resume_state is None)
+        final_state, _ = checkpoint.state()  # before anything else draws: the state a continuation starts from
         model.save(run_dir / "model")
         if is_step_based and model.get_vec_normalize_env() is not None:  # rl-zoo3's file name, for enjoy
             model.get_vec_normalize_env().save(str(run_dir / step_based.VEC_NORMALIZE_FILE))
+        if not is_step_based or ready():  # a step-based run continues exactly only from an episode start
+            # lean: the evaluation history is evaluations.npz's (a second copy in JSON would be larger than it)
+            history = final_state["eval_callback"]
+            final_state["eval_callback"] = {
+                "history": "evaluations.npz",
+                **{k: v for k, v in history.items() if not k.startswith("evaluations_")},
+            }
+            write_final_state(run_dir / FINAL_STATE_NAME, final_state)
+        else:
+            (run_dir / FINAL_STATE_NAME).unlink(missing_ok=True)
         summary.update(
             status="ok",
             num_timesteps=int(model.num_timesteps),

@@ -134,6 +134,9 @@ class RunSpec:
     n_diversity_contexts: int = 100
     #: continue from the run folder's checkpoint.zip where there is one
     resume: bool = False
+    #: continue a finished run (summary.json, model.zip) of a smaller budget from its final model and
+    #: final_state.json to ``budget`` (``evaluate --extend``; implies ``resume``)
+    extend: bool = False
     #: at most this many seconds of wall time between two checkpoints
     checkpoint_interval: float = 600.0
     #: ``time.time()`` at which the run checkpoints and pauses (None: no limit)
@@ -270,7 +273,8 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                         threads=args.threads,
                         verbose=args.verbose,
                         n_diversity_contexts=int(getattr(args, "n_diversity_contexts", 100)),
-                        resume=bool(getattr(args, "resume", False)),
+                        resume=bool(getattr(args, "resume", False) or getattr(args, "extend", False)),
+                        extend=bool(getattr(args, "extend", False)),
                         checkpoint_interval=float(getattr(args, "checkpoint_interval", 600.0)),
                         vec_env=vec_env,
                     )
