@@ -17,7 +17,7 @@ from sb3_diskill.bbrl.policies import BBRLPolicy
 from sb3_diskill.common import gaussian
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
 from sb3_diskill.common.projections import TrustRegionProjection
-from sb3_diskill.common.updates import critic_update, expert_update, normalize_per_expert
+from sb3_diskill.common.updates import check_expert_update_backend, critic_update, expert_update, normalize_per_expert
 
 
 class BBRL(BlackBoxAlgorithm):
@@ -47,6 +47,11 @@ class BBRL(BlackBoxAlgorithm):
         keeps its mean part only, as the authors' runs do (``contextual_std: 0`` in every config of the release,
         ``projections/base_projection_layer.py`` ``get_trust_region_loss``): the context-independent covariance
         is overwritten with its projection after every update anyway
+    :param expert_update_backend: how the expert update's epochs compute the gradient of Eq. 7: ``"fused"`` (the
+        closed-form gradient of the KL projection's objective,
+        :meth:`~sb3_diskill.common.expert_objective.ExpertObjective.loss_and_grads`; the same update to rounding),
+        ``"autograd"`` (``loss.backward()``, the reference) or ``"auto"`` (default: fused for the KL projection,
+        autograd for W2 and Frobenius)
     :param normalize_advantages: standardise the advantages
     :param init_std: initial standard deviation of the expert
     :param stats_window_size: window of the rolling episode statistics
@@ -82,6 +87,7 @@ class BBRL(BlackBoxAlgorithm):
         projection_type: str = "kl",
         trust_region_coeff: float = 25.0,
         full_kl_regression: bool = False,
+        expert_update_backend: str = "auto",
         normalize_advantages: bool = True,
         init_std: float = 1.0,
         stats_window_size: int = 100,
@@ -120,6 +126,8 @@ class BBRL(BlackBoxAlgorithm):
         self.projection_type = projection_type
         self.trust_region_coeff = trust_region_coeff
         self.full_kl_regression = bool(full_kl_regression)
+        check_expert_update_backend(expert_update_backend, self.projection_type)
+        self.expert_update_backend = expert_update_backend
         self.normalize_advantages = normalize_advantages
         self.init_std = init_std
         self._init_black_box_state(seed)
@@ -176,6 +184,7 @@ class BBRL(BlackBoxAlgorithm):
                 self.trust_region_coeff,
                 self.expert_epochs,
                 self.full_kl_regression,
+                getattr(self, "expert_update_backend", "auto"),  # files saved before the option: auto
             )
         stats = update.stats
         start = self._time("expert_update", start)

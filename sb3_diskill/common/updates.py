@@ -17,6 +17,7 @@ from torch import nn
 
 from sb3_diskill.common import gaussian
 from sb3_diskill.common.critics import ExpertCritics
+from sb3_diskill.common.expert_backprop import ExpertBackprop, supports_expert_backprop
 from sb3_diskill.common.expert_objective import ExpertObjective
 from sb3_diskill.common.experts import GaussianExperts
 from sb3_diskill.common.projections import TrustRegionProjection
@@ -59,6 +60,7 @@ def expert_update(
     trust_region_coeff: float,
     epochs: int,
     full_kl_regression: bool = False,
+    backend: str = "auto",
 ) -> dict[str, float]:
     """Trust-region update of the experts (paper Eq. 7; Otto et al. 2021 trust-region layers).
 
@@ -82,6 +84,11 @@ def expert_update(
     :param epochs: full-batch Adam steps
     :param full_kl_regression: the regression term with the full KL; False (default) keeps its mean part only, as
         the authors' release runs (``contextual_std: 0``)
+    :param backend: where the objective's gradients come from: ``"fused"`` (the closed-form gradient of the KL
+        projection's objective, :meth:`~sb3_diskill.common.expert_objective.ExpertObjective.loss_and_grads`, and
+        the networks' backward by hand, :class:`~sb3_diskill.common.expert_backprop.ExpertBackprop`, for tanh or
+        linear mean networks, autograd through other networks), ``"autograd"`` (``loss.backward()`` through the whole
+        objective, the reference) or ``"auto"`` (fused for the KL projection, autograd for W2 and Frobenius)
     :return: statistics for the logger
     :raises NonFiniteUpdateError: non-finite advantages, losses, parameters or projections (run it in a
         :func:`transaction`, which undoes the update)
@@ -91,17 +98,30 @@ def expert_update(
         mean_old, chol_old = experts.mean_net(inputs), experts.cholesky()  # (K, n, dtheta), (K, dtheta, dtheta)
         if not bool(all_finite([advantages, mean_old, chol_old])):
             raise NonFiniteUpdateError("expert update: non-finite advantages or experts before the update")
+    fused = check_expert_update_backend(backend, projection.proj_type)
     objective = ExpertObjective(
         projection, mean_old, chol_old, params, advantages, alpha, trust_region_coeff, full_kl_regression
     )
     loss, parts = th.zeros(()), {}
     finite = th.ones((), dtype=th.bool)  # every epoch's loss finite (read once, after the loop: no sync per step)
+    # fused: the objective's gradient in closed form, and the networks' backward by hand where they are tanh MLPs
+    backprop = ExpertBackprop(experts, inputs) if fused and supports_expert_backprop(experts) else None
     with torch_threads(1):
         for _ in range(epochs):
-            loss, parts = objective(experts.mean_net(inputs), experts.cholesky())
-            finite &= th.isfinite(loss.detach())
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            if backprop is not None:
+                mean, chol = backprop.forward()  # (K, n, dtheta), (K, dtheta, dtheta)
+                loss, parts, grad_mean, grad_chol = objective.loss_and_grads(mean, chol)
+                backprop.backward(grad_mean, grad_chol)
+            else:
+                mean, chol = experts.mean_net(inputs), experts.cholesky()
+                if fused:  # other activations: autograd through the networks only
+                    loss, parts, grad_mean, grad_chol = objective.loss_and_grads(mean.detach(), chol.detach())
+                    th.autograd.backward((mean, chol), (grad_mean, grad_chol))
+                else:
+                    loss, parts = objective(mean, chol)
+                    loss.backward()
+            finite &= th.isfinite(loss.detach())
             optimizer.step()
 
     with th.no_grad():
@@ -123,6 +143,26 @@ def expert_update(
             "expert_entropy": gaussian.entropy(chol_proj).mean().item(),
         }
     return stats
+
+
+EXPERT_UPDATE_BACKENDS = ("auto", "fused", "autograd")
+
+
+def check_expert_update_backend(backend: str, proj_type: str) -> bool:
+    """Whether the expert update's epochs take the closed-form gradient (``backend`` of :func:`expert_update`).
+
+    :param backend: ``"auto"``, ``"fused"`` or ``"autograd"``
+    :param proj_type: the trust-region projection's type (the closed form exists for ``"kl"``)
+    :raises ValueError: an unknown backend, or ``"fused"`` with another projection
+    """
+    if backend not in EXPERT_UPDATE_BACKENDS:
+        raise ValueError(f"expert_update_backend must be one of {EXPERT_UPDATE_BACKENDS}, got {backend!r}")
+    if backend == "fused" and proj_type != "kl":
+        raise ValueError(
+            f'expert_update_backend="fused" needs the KL projection, got projection_type={proj_type!r}; '
+            'use "auto" or "autograd"'
+        )
+    return backend == "fused" or (backend == "auto" and proj_type == "kl")
 
 
 def critic_update(

@@ -18,7 +18,13 @@ from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAUL
 from sb3_diskill.common.energy_backprop import EnergyBackprop, supports_energy_backprop
 from sb3_diskill.common.mixture import active_experts, log_gating, log_responsibilities
 from sb3_diskill.common.projections import TrustRegionProjection
-from sb3_diskill.common.updates import clip_grad_norm_per_member, critic_update, expert_update, normalize_per_expert
+from sb3_diskill.common.updates import (
+    check_expert_update_backend,
+    clip_grad_norm_per_member,
+    critic_update,
+    expert_update,
+    normalize_per_expert,
+)
 from sb3_diskill.diskill.context_objective import ContextObjective
 from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
 
@@ -89,6 +95,11 @@ class DiSkilL(BlackBoxAlgorithm):
         keeps its mean part only, as the authors' runs do (``contextual_std: 0`` in every config of the release,
         ``projections/base_projection_layer.py`` ``get_trust_region_loss``): the context-independent covariance
         is overwritten with its projection after every update anyway
+    :param expert_update_backend: how the expert update's epochs compute the gradient of Eq. 7: ``"fused"`` (the
+        closed-form gradient of the KL projection's objective,
+        :meth:`~sb3_diskill.common.expert_objective.ExpertObjective.loss_and_grads`; the same update to rounding),
+        ``"autograd"`` (``loss.backward()``, the reference) or ``"auto"`` (default: fused for the KL projection,
+        autograd for W2 and Frobenius)
     :param normalize_advantages: standardise the experts' advantages per expert
     :param context_clip_range: PPO clip range of the context update
     :param context_max_grad_norm: gradient-norm clip of the context update (per expert)
@@ -152,6 +163,7 @@ class DiSkilL(BlackBoxAlgorithm):
         projection_type: str = "kl",
         trust_region_coeff: float = 100.0,
         full_kl_regression: bool = False,
+        expert_update_backend: str = "auto",
         normalize_advantages: bool = True,
         context_clip_range: float = 0.2,
         context_max_grad_norm: float = 0.5,
@@ -213,6 +225,8 @@ class DiSkilL(BlackBoxAlgorithm):
         self.projection_type = projection_type
         self.trust_region_coeff = trust_region_coeff
         self.full_kl_regression = bool(full_kl_regression)
+        check_expert_update_backend(expert_update_backend, self.projection_type)
+        self.expert_update_backend = expert_update_backend
         self.normalize_advantages = normalize_advantages
         self.context_clip_range = context_clip_range
         self.context_max_grad_norm = context_max_grad_norm
@@ -322,6 +336,7 @@ class DiSkilL(BlackBoxAlgorithm):
                 self.trust_region_coeff,
                 self.expert_epochs,
                 self.full_kl_regression,
+                getattr(self, "expert_update_backend", "auto"),  # files saved before the option: auto
             )
         stats = update.stats
         start = self._time("expert_update", start)
