@@ -316,9 +316,13 @@ def _kl_cov_eigen_terms(lam: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, n
     eta = eta[..., None]  # (..., 1)
     denom = 1.0 + eta * lam  # (..., d)
     u = (lam - 1.0) / denom  # s - 1
-    log_s = np.log(lam) + np.log1p(eta) - np.log1p(eta * lam)
-    with np.errstate(divide="ignore", invalid="ignore"):  # np.where evaluates both branches
-        terms = np.where(np.abs(u) < 0.5, u - np.log1p(u), u - log_s)
+    near = np.abs(u) < 0.5  # log s = log1p(u), accurate near s = 1
+    if near.all():  # the usual case near the trust region: one branch, the same values
+        terms = u - np.log1p(u)
+    else:
+        log_s = np.log(lam) + np.log1p(eta) - np.log1p(eta * lam)
+        with np.errstate(divide="ignore", invalid="ignore"):  # np.where evaluates both branches
+            terms = np.where(near, u - np.log1p(u), u - log_s)
     value = 0.5 * terms.sum(-1)
     deriv = -0.5 * (np.square(lam - 1.0) / ((1.0 + eta) * np.square(denom))).sum(-1)
     return value, deriv
