@@ -13,7 +13,8 @@ starts again from its beginning: a run takes minutes) and ``--report`` prints th
 
 Run: ``python benchmarks/learning.py --env diskill/Reacher5L-v0 --budget 45000 --seeds 3 --workers 2``; the algorithm
 ``diskill_autograd`` is Di-SkilL with the reference (autograd) context update, to set beside ``diskill`` (the fused
-default): ``--algos diskill diskill_autograd --compare diskill diskill_autograd``.
+default): ``--algos diskill diskill_autograd --compare diskill diskill_autograd``; ``diskill_expert_autograd`` the same
+for the expert update (``expert_update_backend="autograd"``).
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ REACHER_5LR = {  # paper, table tab:Reacher_bbrl_ours
 
 # the reference context update (autograd), to check at campaign length that the fused default learns the same
 REACHER_5LR["diskill_autograd"] = {**REACHER_5LR["diskill"], "context_update_backend": "autograd"}
+# the reference expert update (autograd through the KL-projected objective), for the same check of the fused one
+REACHER_5LR["diskill_expert_autograd"] = {**REACHER_5LR["diskill"], "expert_update_backend": "autograd"}
 
 
 def iqm(values: np.ndarray) -> float:
