@@ -8,7 +8,10 @@ sb3_diskill_envs``, ``--device cpu`` for our algorithms)::
 
 loads the latest ``logs/diskill/diskill-TableTennis-v0_<n>/diskill-TableTennis-v0.zip`` (``--exp-id``,
 ``--load-best``, ``--load-checkpoint`` as in rl-zoo3) and runs it; for our black-box algorithms one
-step is one episode, so ``-n`` is the number of episodes.
+step is one episode, so ``-n`` is the number of episodes. Without ``-f`` and without such a run in ``logs``, it
+loads the shipped model, ``trained/diskill/diskill-TableTennis-v0_1/`` of the repository, and says so in one line
+(:func:`sb3_diskill.zoo.model_folder`); with no model in either, the error names the folders searched. ``-f``
+(e.g. ``-f trained --exp-id 1``) is used as it is, as in rl-zoo3.
 
 Without a display (Linux without ``DISPLAY``/``WAYLAND_DISPLAY``, or ``MUJOCO_GL`` set to the offscreen
 ``egl``/``osmesa``) no window is opened: ``--no-render`` is added with a one-line notice, because MuJoCo's
@@ -23,7 +26,14 @@ import types
 from collections.abc import Sequence
 
 from sb3_diskill.common.safe_io import SafeLoading
-from sb3_diskill.zoo import BLACK_BOX_ALGORITHMS, register_algorithms, zoo_argv
+from sb3_diskill.zoo import (
+    BLACK_BOX_ALGORITHMS,
+    ModelNotFoundError,
+    folder_given,
+    register_algorithms,
+    shipped_model_path,
+    zoo_argv,
+)
 
 
 def _guard_hub_download() -> None:
@@ -92,6 +102,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     :param argv: command-line arguments without the program name; ``--unsafe-load`` (ours) loads the model with
         SB3's unpickling instead of ``load(safe=True)`` (only for files you trust: README, "Reliability")
+    :raises ModelNotFoundError: without ``-f``, when neither ``logs`` nor the shipped models have the run
     """
     algos = register_algorithms()
     _guard_hub_download()
@@ -103,6 +114,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     originals = {name: algos[name] for name in BLACK_BOX_ALGORITHMS}
     if not unsafe:  # enjoy loads files it did not write: no unpickling (BlackBoxAlgorithm.load(safe=True))
         algos.update({name: SafeLoading(algorithm) for name, algorithm in originals.items()})
+    find_model = rl_zoo3.enjoy.get_model_path
+    if not folder_given(args):  # rl-zoo3 resolves the run with its own parsed arguments; we only pick the folder
+        rl_zoo3.enjoy.get_model_path = shipped_model_path(find_model, "enjoy")
     program, saved = sys.argv[0], sys.argv
     sys.argv = [program, *headless_argv(zoo_argv(args, "enjoy"))]
     try:
@@ -110,7 +124,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     finally:
         sys.argv = saved
         algos.update(originals)
+        rl_zoo3.enjoy.get_model_path = find_model
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ModelNotFoundError as error:  # a message, not a traceback: nothing went wrong in the code
+        sys.exit(str(error))

@@ -11,7 +11,10 @@ second), one after the other into one file::
     MUJOCO_GL=egl python -m sb3_diskill.record_video --algo diskill --env diskill/Reacher5L-v0 -n 5
 
 writes ``logs/diskill/diskill-Reacher5L-v0_<n>/videos/final-model-diskill-diskill-Reacher5L-v0-episode-0-to-
-episode-5.mp4`` (``-o`` sets the folder; ``--format gif`` writes a GIF, which needs only Pillow). Contexts come
+episode-5.mp4`` (``-o`` sets the folder; ``--format gif`` writes a GIF, which needs only Pillow). Without ``-f`` and
+without such a run in ``logs`` it records the shipped model of ``trained/`` (as ``enjoy`` does:
+:func:`sb3_diskill.zoo.model_folder`), and the videos of shipped models go to ``videos/`` under the working
+directory, never into the tracked ``trained/`` (``-f trained`` too). Contexts come
 from the env's ``reset`` (seeded with ``--seed``), parameters from ``model.predict`` (deterministic unless
 ``--stochastic``: for Di-SkilL the expert drawn from the gating, its mean). For other algorithms (e.g. ``ppo`` on
 the step-based ``...Step-v0`` tasks) it runs rl-zoo3's own script, with our algorithms and env ids registered.
@@ -31,10 +34,19 @@ import gymnasium as gym
 import numpy as np
 import yaml
 
-from sb3_diskill.zoo import BLACK_BOX_ALGORITHMS, ENV_PACKAGE, register_algorithms
+from sb3_diskill.zoo import (
+    BLACK_BOX_ALGORITHMS,
+    ENV_PACKAGE,
+    ModelNotFoundError,
+    is_shipped,
+    model_folder,
+    register_algorithms,
+)
 
 #: ``-n`` of our algorithms when it is not given (episodes; rl-zoo3's default of 1000 counts frames)
 DEFAULT_EPISODES = 5
+#: Default output folder (under the working directory) for videos of the shipped models, which must stay unmodified
+SHIPPED_VIDEOS_DIR = Path("videos")
 
 
 def _parser(algos: Sequence[str]) -> argparse.ArgumentParser:
@@ -44,8 +56,14 @@ def _parser(algos: Sequence[str]) -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", help="Environment ID", type=EnvironmentName, default="CartPole-v1")
-    parser.add_argument("-f", "--folder", help="Log folder", type=str, default="logs")
-    parser.add_argument("-o", "--output-folder", help="Output folder (default: <run folder>/videos)", type=str)
+    parser.add_argument(
+        "-f", "--folder", type=str, default=None,
+        help="Log folder (default: logs, or the shipped models of trained/ when logs has no such run)",
+    )  # fmt: skip
+    parser.add_argument(
+        "-o", "--output-folder", type=str,
+        help=f"Output folder (default: <run folder>/videos; {SHIPPED_VIDEOS_DIR}/ for the shipped models)",
+    )  # fmt: skip
     parser.add_argument("--algo", help="RL Algorithm", default="ppo", type=str, choices=list(algos))
     parser.add_argument(
         "-n", "--n-timesteps", type=int, default=None,
@@ -128,6 +146,26 @@ def record_episodes(
     return len(frames), returns
 
 
+def video_folder(output_folder: str | None, log_path: str | Path) -> Path:
+    """Where the video goes: ``-o``, else rl-zoo3's ``<run folder>/videos``, except for the shipped models.
+
+    :param output_folder: ``-o/--output-folder`` (None: not given)
+    :param log_path: the run folder (rl-zoo3's ``get_model_path``)
+    :return: the folder; :data:`SHIPPED_VIDEOS_DIR` for a run inside the shipped ``trained/``
+    """
+    if output_folder is not None:
+        return Path(output_folder)
+    if is_shipped(log_path):
+        print(
+            f"record_video: videos of the shipped models go to {SHIPPED_VIDEOS_DIR}/ under the working directory, "
+            "not into trained/ (-o sets the folder)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return SHIPPED_VIDEOS_DIR
+    return Path(log_path) / "videos"
+
+
 def _record_black_box(args: argparse.Namespace) -> Path:
     from rl_zoo3.utils import ALGOS, get_model_path
 
@@ -147,8 +185,7 @@ def _record_black_box(args: argparse.Namespace) -> Path:
     print(f"Loading {model_path}")
     model = ALGOS[args.algo].load(model_path, device=args.device, custom_objects=custom_objects)
     n_episodes = DEFAULT_EPISODES if args.n_timesteps is None else args.n_timesteps
-    folder = Path(args.output_folder or os.path.join(log_path, "videos"))
-    path = folder / f"{name_prefix}-episode-0-to-episode-{n_episodes}.{args.format}"
+    path = video_folder(args.output_folder, log_path) / f"{name_prefix}-episode-0-to-episode-{n_episodes}.{args.format}"
     env = gym.make(env_name.gym_id, **env_kwargs)
     try:
         frames, returns = record_episodes(
@@ -166,6 +203,7 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
 
     :param argv: command-line arguments without the program name
     :return: the video file written for our algorithms (None for rl-zoo3's, whose script names its file)
+    :raises ModelNotFoundError: without ``-f``, when neither ``logs`` nor the shipped models have the run
     """
     import importlib
 
@@ -173,6 +211,9 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
     importlib.import_module(ENV_PACKAGE)
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser(algos).parse_args(argv)
+    folder_given = args.folder is not None
+    if not folder_given:  # rl-zoo3's default, rl-trained-agents, holds no agents of ours: logs, else trained/
+        args.folder = model_folder(args.algo, args.env, args.exp_id, script="record_video")
     if args.algo in BLACK_BOX_ALGORITHMS:
         return _record_black_box(args)
     # rl-zoo3's own script, with our registrations in place; it knows neither --device nor --format.
@@ -187,8 +228,10 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
             skip = 0 if "=" in item else ours[item]
             continue
         passed.append(item)
-    if "-f" not in passed and "--folder" not in passed:
-        passed += ["--folder", "logs"]  # rl-zoo3's default, rl-trained-agents, holds no agents of ours
+    if not folder_given:
+        passed += ["--folder", args.folder]
+    if args.output_folder is None and is_shipped(args.folder):
+        passed += ["--output-folder", str(video_folder(None, args.folder))]
     program, saved = sys.argv[0], sys.argv
     sys.argv = [program, *passed]
     try:
@@ -199,4 +242,7 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ModelNotFoundError as error:  # a message, not a traceback: nothing went wrong in the code
+        sys.exit(str(error))

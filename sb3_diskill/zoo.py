@@ -22,6 +22,10 @@ rl-zoo3's own ``train()`` and ``enjoy()``.
 The Optuna search (``-optimize``) has samplers for our algorithms (:mod:`sb3_diskill.hyperparams_opt`), which
 :func:`register_algorithms` adds to rl-zoo3's ``HYPERPARAMS_SAMPLER`` the same way.
 
+Without ``-f/--folder``, ``enjoy`` and ``record_video`` load the latest run in rl-zoo3's ``logs`` as usual and,
+when ``logs`` has no run of that algorithm on that task, the shipped model in the repository's ``trained/``
+(:func:`model_folder`, :func:`shipped_models_dirs`).
+
 The black-box algorithms count *episodes*: ``n_timesteps``, ``-n``, ``--eval-freq`` and
 ``--save-freq`` are numbers of episodes for them (one black-box ``step`` is one episode).
 """
@@ -30,8 +34,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,9 +49,16 @@ __all__ = [
     "ENV_PACKAGE",
     "HYPERPARAMS_DIR",
     "LazyAlgorithm",
+    "ModelNotFoundError",
+    "folder_given",
     "hyperparams_path",
+    "is_shipped",
     "load_hyperparams",
+    "model_folder",
     "register_algorithms",
+    "run_folder",
+    "shipped_model_path",
+    "shipped_models_dirs",
     "zoo_argv",
 ]
 
@@ -234,6 +246,131 @@ def batches_envs(argv: Sequence[str]) -> bool:
     except (argparse.ArgumentError, SystemExit):
         return False  # malformed: rl-zoo3's own parser reports it
     return known.vec_env is None and hasattr(_env_class(known.env), "step_batch")
+
+
+def shipped_models_dirs() -> list[Path]:
+    """Where the shipped trained models (rl-zoo3's layout: ``<algo>/<env name>_1/<env name>.zip``) may be, in order.
+
+    The repository's ``trained/`` beside the package (a clone, an editable install), then ``trained/`` under the
+    working directory (a clone whose package was installed from a wheel). A wheel alone ships no models.
+
+    :return: the candidate folders (absolute, existing or not, without duplicates)
+    """
+    return list(dict.fromkeys((Path(__file__).resolve().parents[1] / "trained", Path("trained").resolve())))
+
+
+class ModelNotFoundError(FileNotFoundError):
+    """No trained model of an (algorithm, task) in ``logs`` nor among the shipped models."""
+
+
+def _display(path: str | Path) -> str:
+    """``path`` relative to the working directory when it is below it, else absolute (for messages)."""
+    path = Path(path).resolve()
+    return str(path.relative_to(Path.cwd())) if path.is_relative_to(Path.cwd()) else str(path)
+
+
+def run_folder(folder: str | Path, algo: str, env_name: str, exp_id: int = 0) -> Path | None:
+    """The run of ``folder`` that rl-zoo3's ``get_model_path`` would load (its paths, without its checks or prints).
+
+    :param folder: rl-zoo3's ``-f/--folder``
+    :param algo: rl-zoo3 algorithm name
+    :param env_name: rl-zoo3's env name (``/`` replaced by ``-``: ``huggingface_sb3.EnvironmentName``)
+    :param exp_id: ``--exp-id``: 0 the latest ``<env name>_<n>`` run, -1 the model directly in ``<folder>/<algo>``
+    :return: ``<folder>/<algo>/<env name>_<n>`` when it exists, or ``<folder>/<algo>`` when it holds
+        ``<env name>.zip`` and no numbered run (rl-zoo3's ``--exp-id -1`` layout); None otherwise
+    """
+    from rl_zoo3.utils import get_latest_run_id
+
+    if exp_id == 0:
+        exp_id = get_latest_run_id(os.path.join(folder, algo), env_name)
+    if exp_id > 0:
+        run = Path(folder, algo, f"{env_name}_{exp_id}")
+        return run if run.is_dir() else None
+    return Path(folder, algo) if Path(folder, algo, f"{env_name}.zip").is_file() else None
+
+
+def is_shipped(folder: str | Path) -> bool:
+    """Whether ``folder`` is (or is inside) one of :func:`shipped_models_dirs`: nothing must be written there.
+
+    :param folder: a path
+    """
+    folder = Path(folder).resolve()
+    return any(folder.is_relative_to(shipped) for shipped in shipped_models_dirs())
+
+
+def model_folder(algo: str, env_id: str, exp_id: int = 0, default: str = "logs", script: str = "enjoy") -> str:
+    """rl-zoo3's ``-f/--folder`` for a command that gave none: ``default`` when it has a run of ``algo`` on
+    ``env_id``, else the first of :func:`shipped_models_dirs` that has one (with a one-line notice on stderr).
+
+    :param algo: rl-zoo3 algorithm name
+    :param env_id: env id (``diskill/TableTennis-v0``) or rl-zoo3's ``EnvironmentName`` of it
+    :param exp_id: ``--exp-id`` (0: the latest run)
+    :param default: the folder rl-zoo3 would use (ours: ``logs``)
+    :param script: the command's name, for the messages
+    :return: the folder to give rl-zoo3
+    :raises ModelNotFoundError: when no folder has a run, naming the folders searched
+    """
+    from huggingface_sb3 import EnvironmentName
+
+    env_name = env_id if isinstance(env_id, EnvironmentName) else EnvironmentName(env_id)
+    if run_folder(default, algo, env_name, exp_id) is not None:
+        return default
+    shipped_dirs = shipped_models_dirs()
+    for folder in shipped_dirs:
+        run = run_folder(folder, algo, env_name, exp_id)
+        if run is not None:
+            print(
+                f"{script}: no run of {algo} on {env_name.gym_id} in {default}/{algo}/: using the shipped model "
+                f"{_display(run)}/ (-f sets the folder)",
+                file=sys.stderr,
+                flush=True,
+            )
+            return str(folder)
+    run = f"{env_name}_<n>" if exp_id == 0 else f"{env_name}_{exp_id}" if exp_id > 0 else f"{env_name}.zip"
+    searched = []
+    for index, folder in enumerate(shipped_dirs):
+        if folder.is_dir():
+            searched.append(f"{folder / algo}/")
+        else:  # the first candidate is the repository's: missing when the package was installed without it
+            why = ": sb3_diskill is installed without its repository" if index == 0 else ""
+            searched.append(f"{folder / algo}/ (no {folder}/{why})")
+    shipped = sorted({p.name for d in shipped_dirs if (d / algo).is_dir() for p in (d / algo).iterdir()})
+    raise ModelNotFoundError(
+        f"{script}: no trained model of {algo} on {env_name.gym_id} (run folder {run}); looked in "
+        f"{_display(default)}/{algo}/ (rl-zoo3's -f {default}) and the shipped models in {' and '.join(searched)}. "
+        f"Shipped runs of {algo}: {', '.join(shipped) or 'none'}. Train one (python -m sb3_diskill.train --algo "
+        f"{algo} --env {env_name.gym_id}) or give -f FOLDER [--exp-id N]."
+    )
+
+
+def shipped_model_path(get_model_path: Callable[..., tuple[str, str, str]], script: str = "enjoy") -> Callable:
+    """rl-zoo3's ``get_model_path`` with its ``folder`` chosen by :func:`model_folder` (for a command without ``-f``).
+
+    :param get_model_path: ``rl_zoo3.utils.get_model_path``
+    :param script: the command's name, for the messages
+    :return: a function with ``get_model_path``'s signature and results
+    """
+
+    def find(exp_id: int, folder: str, algo: str, env_name: Any, *args: Any, **kwargs: Any) -> tuple[str, str, str]:
+        folder = model_folder(algo, env_name, exp_id, folder, script)
+        return get_model_path(exp_id, folder, algo, env_name, *args, **kwargs)
+
+    return find
+
+
+def folder_given(argv: Sequence[str]) -> bool:
+    """Whether an enjoy/record_video command line sets ``-f/--folder`` (then it is used as it is).
+
+    :param argv: the arguments (without the program name)
+    :return: True when it does, or when it cannot be parsed (rl-zoo3's own parser then reports it)
+    """
+    parser = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    parser.add_argument("-f", "--folder", default=None)
+    try:
+        known, _ = parser.parse_known_args(list(argv))
+    except (argparse.ArgumentError, SystemExit):
+        return True
+    return known.folder is not None
 
 
 def zoo_argv(argv: Sequence[str], script: str = "train") -> list[str]:
