@@ -120,7 +120,7 @@ def run(algo: str, env_id: str, seed: int, budget: int, eval_every: int, eval_co
     start = time.perf_counter()
     for target in range(eval_every, budget + 1, eval_every):
         # whole iterations: the checkpoint is the first iteration boundary at or after the target
-        model.learn(target - model.num_timesteps, reset_num_timesteps=False)
+        model.learn(max(target - model.num_timesteps, 0), reset_num_timesteps=False)  # learn refuses < 0
         curve.append((model.num_timesteps, evaluate(model, base, eval_contexts, seed)))
     final = {k: float(v) for k, v in model._train_stats.items() if k in FINAL_STATS}
     result = {"algo": algo, "seed": seed, "curve": curve, "final_stats": final, "seconds": time.perf_counter() - start}

@@ -9,13 +9,33 @@ the per-env Python of small arrays that made up most of a step beside MuJoCo's o
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 from sb3_diskill_envs.mp.black_box import as_real_array
+
+
+def reset_context(options: Mapping[str, Any] | None) -> np.ndarray | None:
+    """The context that ``options`` of a step-based task's ``reset`` asks for, as float64 (shape and range are the
+    task's to check), or None (no ``"context"``, or None: the task samples one).
+
+    :param options: ``reset``'s options: None or a dict with at most the key ``"context"``
+    :return: the context, or None
+    :raises TypeError: ``options`` not a dict, or a context not of real numbers (numeric strings, complex values)
+    :raises ValueError: other keys in ``options``
+    """
+    options = {} if options is None else options
+    if not isinstance(options, Mapping):
+        raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
+    unknown = set(options) - {"context"}
+    if unknown:
+        raise ValueError(f"options has unknown keys {sorted(unknown)}; expected a subset of ['context']")
+    context = options.get("context")
+    return None if context is None else as_real_array(context, "options['context']")
 
 
 def checked_actions(actions: np.ndarray, envs: Sequence[MujocoEnv], action_dim: int) -> np.ndarray:

@@ -244,9 +244,10 @@ def test_gating_sums_to_one_and_predict():
     # Bayes with a uniform prior: the gating is the normalised Gaussian context densities
     densities = model.policy.context_probabilities(contexts)  # (K, M)
     np.testing.assert_allclose(gating, (densities / densities.sum(axis=0)).T, rtol=1e-10)
+    # contexts[0] is in the Box, others outside it (SVSL's Gaussians reach there): predict extrapolates on request
     single, state = model.predict(contexts[0], deterministic=True)
     assert single.shape == (2,) and state is None
-    batch, _ = model.predict(contexts, deterministic=True)
+    batch, _ = model.predict(contexts, deterministic=True, extrapolate=True)
     np.testing.assert_allclose(batch[0], single)
     expert = gating.argmax(axis=1)
     policy = model.policy

@@ -15,7 +15,7 @@ import os
 import time
 import warnings
 import zipfile
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from typing import Any, ClassVar, TypeVar
 
@@ -30,9 +30,10 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import open_path, recursive_getattr
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_diskill.common.monitor_rows import episode_monitor, record_monitor_rows
+from sb3_diskill.common.policies import predict_contexts
 from sb3_diskill.common.safe_io import (
     SPEC_KEY,
     atomic_path,
@@ -42,6 +43,7 @@ from sb3_diskill.common.safe_io import (
     zip_target,
 )
 from sb3_diskill.common.updates import StateSnapshot, UpdateResult, transaction
+from sb3_diskill_envs.mp.black_box import check_count, in_box
 
 SelfBlackBoxAlgorithm = TypeVar("SelfBlackBoxAlgorithm", bound="BlackBoxAlgorithm")
 
@@ -107,6 +109,8 @@ class BlackBoxAlgorithm(BaseAlgorithm):
 
     #: methods the env must offer (on ``env.unwrapped``); checked at construction
     required_env_methods: ClassVar[tuple[str, ...]] = ("sample_contexts", "execute")
+    #: keys every ``infos`` of the env's ``execute`` must hold, each a (B,) array; checked by :meth:`_execute`
+    required_info_keys: ClassVar[tuple[str, ...]] = ("success", "executed")
     #: policy class name -> default TensorBoard run name (:meth:`default_tb_log_name`)
     tb_log_names: ClassVar[dict[str, str]] = {}
 
@@ -159,13 +163,11 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         """
         if isinstance(env, VecEnv):
             missing = [name for name in cls.required_env_methods if not env.has_attr(name)]
-            spec = env.get_attr("spec", indices=[0])[0] if env.has_attr("spec") else None
         else:
             missing = [name for name in cls.required_env_methods if not callable(getattr(env.unwrapped, name, None))]
-            spec = env.spec
         if not missing:
             return
-        env_id = getattr(spec, "id", None) or type(env.unwrapped if isinstance(env, gym.Env) else env).__name__
+        env_id = cls._env_name(env)
         black_box_ids = sorted(
             key for key in gym.registry if key.startswith("diskill/") and "Step" not in key.split("/", 1)[1]
         )
@@ -179,6 +181,19 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             f"episode), got {env_id}, which lacks {', '.join(missing)}.{hint} "
             f"Black-box envs: {', '.join(black_box_ids)}"
         )
+
+    @staticmethod
+    def _env_name(env: GymEnv) -> str:
+        """The env's id (``spec.id``), else the class name of the (first) env, for error messages.
+
+        :param env: a gymnasium env or a VecEnv
+        """
+        if isinstance(env, VecEnv):
+            spec = env.get_attr("spec", indices=[0])[0] if env.has_attr("spec") else None
+            inner = env.unwrapped.envs[0].unwrapped if isinstance(env.unwrapped, DummyVecEnv) else env
+        else:
+            spec, inner = env.spec, env.unwrapped
+        return getattr(spec, "id", None) or type(inner).__name__
 
     def _get_policy_from_name(self, policy_name: str) -> type[BasePolicy]:
         if policy_name not in self.policy_aliases:
@@ -208,6 +223,26 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         return self._black_box("sample_contexts", n, np.random.default_rng(self._rng.integers(2**63)))
 
     def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Run a batch of B episodes through the env's ``execute`` and check what it returns.
+
+        Checked here, where the env answers, rather than where the results are read (a bare ``KeyError``
+        inside ``learn``): the returns must be finite, of shape (B,), and ``infos`` a dict holding
+        :attr:`required_info_keys`, each a (B,) array:
+
+        - ``success`` (bool-like): the episode solved the task (``rollout/success_rate``, SB3's
+          ``ep_success_buffer``, the monitor's ``is_success``);
+        - ``executed`` (bool-like): the parameters were executed, not rejected (``rollout/executed_rate``).
+
+        Optional keys read when present: ``trajectory_length`` (simulator steps: ``time/sim_steps``, the
+        monitor's ``l``) and whatever the monitor's ``info_keywords`` name.
+
+        :param contexts: (B, dc)
+        :param params: (B, dtheta)
+        :return: returns (B,) float64 and the env's infos
+        :raises ValueError: non-finite returns or returns of another shape, or required keys missing or of
+            another shape
+        :raises TypeError: ``infos`` is not a dict (a mapping)
+        """
         returns, infos = self._black_box("execute", contexts, params)
         returns = np.asarray(returns, dtype=np.float64)
         if returns.shape != (len(contexts),) or not np.all(np.isfinite(returns)):
@@ -216,7 +251,36 @@ class BlackBoxAlgorithm(BaseAlgorithm):
                 f"the env's execute returned returns of shape {returns.shape} with {bad} non-finite values for "
                 f"{len(contexts)} episodes; returns must be finite (the env should return its rejection penalty)"
             )
+        self._check_infos(infos, len(contexts))
         return returns, infos
+
+    def _check_infos(self, infos: Any, batch: int) -> None:
+        """Raise unless ``infos`` is a dict with :attr:`required_info_keys`, each of shape (``batch``,).
+
+        :param infos: the second value of the env's ``execute``
+        :param batch: the number B of episodes executed
+        """
+        required = list(self.required_info_keys)
+        if not isinstance(infos, Mapping):
+            raise TypeError(
+                f"the execute of {self._env_name(self.env)} returned infos of type {type(infos).__name__}; "
+                f"{type(self).__name__} needs a dict of per-episode arrays with the keys {required}"
+            )
+        missing = [key for key in required if key not in infos]
+        if missing:
+            raise ValueError(
+                f"the execute of {self._env_name(self.env)} returned infos without the keys {missing} (it has "
+                f"{sorted(map(str, infos))}); {type(self).__name__} needs the keys {required}, each an array of "
+                f"shape (B,) with one entry per episode"
+            )
+        shapes = {key: np.shape(infos[key]) for key in required}
+        wrong = {key: shape for key, shape in shapes.items() if shape != (batch,)}
+        if wrong:
+            raise ValueError(
+                f"the execute of {self._env_name(self.env)} returned infos with the keys {sorted(wrong)} of shapes "
+                f"{[wrong[key] for key in sorted(wrong)]} for {batch} episodes; {type(self).__name__} needs each of "
+                f"{required} of shape ({batch},)"
+            )
 
     def _update(
         self,
@@ -293,7 +357,16 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :param reset_num_timesteps: start the episode count (and the TensorBoard run) anew
         :param progress_bar: show a progress bar (needs tqdm and rich)
         :return: the trained model
+        :raises ValueError: ``total_timesteps`` is not a non-negative integer (0 runs no iteration: e.g. a resumed
+            run whose budget is spent) or ``log_interval`` not an integer >= 1 or None
+        :raises TypeError: ``callback`` or ``tb_log_name`` of another type
         """
+        total_timesteps = check_count(total_timesteps, "total_timesteps")
+        if log_interval is not None:
+            log_interval = check_count(log_interval, "log_interval (or None)", minimum=1)
+        self._check_learn_callback(callback)
+        if tb_log_name is not None and not isinstance(tb_log_name, str):
+            raise TypeError(f"tb_log_name must be a str or None, got {tb_log_name!r} ({type(tb_log_name).__name__})")
         tb_log_name = tb_log_name or self.default_tb_log_name()
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
@@ -323,6 +396,72 @@ class BlackBoxAlgorithm(BaseAlgorithm):
                 break
         callback.on_training_end()
         return self
+
+    @staticmethod
+    def _check_learn_callback(callback: MaybeCallback) -> None:
+        """Raise a TypeError unless ``callback`` is what SB3's ``learn`` takes: None, a ``BaseCallback``, a list
+        of them, or a function ``f(locals, globals) -> bool`` (otherwise SB3 fails at the first episode)."""
+        if isinstance(callback, list):
+            if all(isinstance(item, BaseCallback) for item in callback):
+                return
+        elif callback is None or isinstance(callback, BaseCallback) or callable(callback):
+            return
+        raise TypeError(
+            "callback must be None, a BaseCallback, a list of BaseCallbacks or a function (locals, globals) -> "
+            f"bool, got {callback!r}"
+        )
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        *,
+        extrapolate: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Motion-primitive parameters for a context (dc,) or a batch of contexts (M, dc) (SB3's ``predict``).
+
+        The contexts are checked as the env's ``reset`` and ``execute`` check theirs, so that ``predict`` does
+        not answer for a context the env would refuse: real numbers (a ``TypeError`` for numeric strings,
+        complex or object arrays), of shape (dc,) or (M, dc), finite, and inside the env's valid context set
+        (its ``contexts_valid``, e.g. the reacher's disk; without an env, e.g. a model loaded with
+        ``env=None``, the context Box ``observation_space``), each a ``ValueError`` naming ``observation``.
+
+        :param observation: context(s)
+        :param state: unused (no recurrent state)
+        :param episode_start: unused
+        :param deterministic: the chosen expert's mean if True, else a sample
+        :param extrapolate: also answer for finite contexts outside the context set (the networks'
+            extrapolation, which no training episode covered); type, shape and finiteness are still checked
+        :return: parameters (dtheta,) or (M, dtheta), and None
+        """
+        if not extrapolate:
+            contexts_valid, description = self._context_set()
+            predict_contexts(observation, self.observation_space.shape[0], contexts_valid, description)
+        return self.policy.predict(observation, state, episode_start, deterministic)
+
+    def _context_set(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[], str]]:
+        """The valid context set that :meth:`predict` checks: the env's ``contexts_valid`` and
+        ``context_set_description`` where it has them, else the context Box."""
+        space = self.observation_space
+
+        def in_space(contexts: np.ndarray) -> np.ndarray:
+            return in_box(contexts, space)
+
+        def describe_space() -> str:
+            return f"the context Box [{space.low}, {space.high}]"
+
+        if self.env is None or not self.env.has_attr("contexts_valid"):  # a custom env may lack it
+            return in_space, describe_space
+
+        def in_env_set(contexts: np.ndarray) -> np.ndarray:
+            return self._black_box("contexts_valid", contexts)
+
+        def describe_env_set() -> str:
+            return self._black_box("context_set_description")
+
+        return in_env_set, describe_env_set if self.env.has_attr("context_set_description") else describe_space
 
     #: attributes an interrupted iteration puts back (:meth:`_iteration_checkpoint`); subclasses add theirs. (The
     #: logged ``_last_returns``/``_last_infos``/``_train_stats`` are replaced by the next whole iteration anyway.)

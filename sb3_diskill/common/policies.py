@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -15,6 +15,33 @@ from torch import nn
 from sb3_diskill.common import gaussian
 from sb3_diskill.common.critics import ExpertCritics
 from sb3_diskill.common.experts import GaussianExperts
+from sb3_diskill_envs.mp.black_box import as_real_array, check_contexts
+
+
+def predict_contexts(
+    observation: Any,
+    context_dim: int,
+    contexts_valid: Callable[[np.ndarray], np.ndarray] | None = None,
+    description: Callable[[], str] | None = None,
+) -> tuple[np.ndarray, bool]:
+    """The ``observation`` of a ``predict`` as (M, dc) float64 contexts, checked as the black-box envs check
+    theirs (:func:`~sb3_diskill_envs.mp.black_box.check_contexts`).
+
+    :param observation: one context (dc,) or a batch (M, dc)
+    :param context_dim: dc
+    :param contexts_valid: (M, dc) -> (M,) bool, the valid context set (None: any finite context)
+    :param description: the valid set in words, for the error message
+    :return: the contexts (M, dc) and whether ``observation`` was a batch
+    :raises TypeError: not real numbers (numeric strings, complex or object arrays)
+    :raises ValueError: another shape, NaN or inf, or a context outside the valid set
+    """
+    obs = as_real_array(observation, "observation")
+    if obs.ndim not in (1, 2) or obs.shape[-1] != context_dim:
+        raise ValueError(
+            f"observation (the contexts) must have shape ({context_dim},) or (M, {context_dim}), got {obs.shape}"
+        )
+    contexts = check_contexts(obs.reshape(-1, context_dim), "observation", context_dim, contexts_valid, description)
+    return contexts, obs.ndim == 2
 
 
 class ExpertsPolicy(BasePolicy):
@@ -101,7 +128,7 @@ class ExpertsPolicy(BasePolicy):
 
     def _as_contexts(self, contexts: np.ndarray | th.Tensor) -> th.Tensor:
         """Validated contexts as a (M, dc) tensor of the policy's dtype."""
-        contexts = contexts if th.is_tensor(contexts) else th.as_tensor(np.asarray(contexts))
+        contexts = contexts if th.is_tensor(contexts) else th.as_tensor(as_real_array(contexts, "contexts"))
         contexts = contexts.to(dtype=self.dtype, device=self.device)
         if contexts.ndim != 2 or contexts.shape[1] != self.context_dim:
             raise ValueError(f"contexts must have shape (M, {self.context_dim}), got {tuple(contexts.shape)}")
@@ -133,7 +160,9 @@ class ExpertsPolicy(BasePolicy):
         """Motion-primitive parameters for a context (dc,) or a batch of contexts (M, dc).
 
         Unlike SB3's default, the parameters are not clipped to the action space: the black-box
-        envs execute them as they are (as in training).
+        envs execute them as they are (as in training). The contexts must be real, finite and of the right
+        shape (:func:`predict_contexts`); whether they lie in the env's context set is checked by the
+        algorithm's ``predict`` (``model.predict``), not here.
 
         :param observation: context(s)
         :param state: unused (no recurrent state)
@@ -141,12 +170,7 @@ class ExpertsPolicy(BasePolicy):
         :param deterministic: the chosen expert's mean if True, else a sample
         :return: parameters (dtheta,) or (M, dtheta), and None
         """
-        obs = np.asarray(observation, dtype=np.float64)
-        if obs.ndim not in (1, 2) or obs.shape[-1] != self.context_dim:
-            raise ValueError(
-                f"contexts must have shape ({self.context_dim},) or (M, {self.context_dim}), got {obs.shape}"
-            )
-        vectorized = obs.ndim == 2
+        contexts, vectorized = predict_contexts(observation, self.context_dim)
         with th.no_grad():
-            actions = self._predict(obs.reshape(-1, self.context_dim), deterministic=deterministic).cpu().numpy()
+            actions = self._predict(contexts, deterministic=deterministic).cpu().numpy()
         return (actions if vectorized else actions[0]), None

@@ -160,6 +160,12 @@ class MPPolicy(ExpertsPolicy):
     def select_experts(self, contexts: th.Tensor, deterministic: bool) -> th.Tensor:
         """Expert per context: argmax of the gating (deterministic) or a sample from it. (M,) long."""
         log_g = self.log_gating(contexts)  # (K, M)
+        nan = th.isnan(log_g).any(dim=0)  # (M,)
+        if bool(nan.any()):  # else argmax picks an arbitrary expert and multinomial fails without naming why
+            raise ValueError(
+                f"the gating pi(o|c) is NaN for the context {contexts[nan][0].tolist()}: the context networks "
+                f"overflow this far outside the context set"
+            )
         if deterministic:
             return log_g.argmax(dim=0)
         return th.multinomial(log_g.T.exp(), 1).squeeze(-1)

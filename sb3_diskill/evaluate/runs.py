@@ -519,7 +519,8 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         if resume_state is not None:
             summary["resumed_at"] = int(model.num_timesteps)
         _record_attempt(run_dir, event="start", num_timesteps=int(model.num_timesteps))
-        remaining = spec["budget"] * steps_per_episode - model.num_timesteps
+        # <= 0 when a checkpoint of the last iteration resumes (whole iterations overshoot): learn runs none
+        remaining = max(spec["budget"] * steps_per_episode - model.num_timesteps, 0)
         model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=resume_state is None)
         final_state, _ = checkpoint.state()  # before anything else draws: the state a continuation starts from
         model.save(run_dir / "model")

@@ -24,6 +24,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs
 
 from sb3_diskill.common import gaussian
 from sb3_diskill.common.mixture import log_gating
+from sb3_diskill.common.policies import predict_contexts
+from sb3_diskill_envs.mp.black_box import as_real_array
 
 __all__ = ["SVSLPolicy"]
 
@@ -150,7 +152,7 @@ class SVSLPolicy(BasePolicy):
     # -------------------------------------------------------------------------------- densities
     def _as_contexts(self, contexts: np.ndarray | th.Tensor) -> th.Tensor:
         """Validated contexts as a (M, dc) tensor of the policy's dtype."""
-        contexts = contexts if th.is_tensor(contexts) else th.as_tensor(np.asarray(contexts))
+        contexts = contexts if th.is_tensor(contexts) else th.as_tensor(as_real_array(contexts, "contexts"))
         contexts = contexts.to(dtype=self.dtype, device=self.device)
         if contexts.ndim != 2 or contexts.shape[1] != self.context_dim:
             raise ValueError(f"contexts must have shape (M, {self.context_dim}), got {tuple(contexts.shape)}")
@@ -218,13 +220,7 @@ class SVSLPolicy(BasePolicy):
         :param deterministic: the most probable expert's mean if True, else a sample of the mixture
         :return: parameters (dtheta,) or (M, dtheta), and None
         """
-        obs = np.asarray(observation, dtype=np.float64)
-        if obs.ndim not in (1, 2) or obs.shape[-1] != self.context_dim:
-            raise ValueError(
-                f"observation (contexts) must have shape ({self.context_dim},) or (M, {self.context_dim}), "
-                f"got {obs.shape}"
-            )
-        vectorized = obs.ndim == 2
+        contexts, vectorized = predict_contexts(observation, self.context_dim)  # the env's set: model.predict
         with th.no_grad():
-            actions = self._predict(obs.reshape(-1, self.context_dim), deterministic=deterministic).cpu().numpy()
+            actions = self._predict(contexts, deterministic=deterministic).cpu().numpy()
         return (actions if vectorized else actions[0]), None

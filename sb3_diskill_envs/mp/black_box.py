@@ -43,18 +43,60 @@ def as_real_array(value: Any, name: str) -> np.ndarray:
     return np.asarray(array, dtype=np.float64)
 
 
-def check_count(n: Any, name: str = "n") -> int:
-    """A non-negative integer count (Python or numpy integer; not bool, not float).
+def check_count(n: Any, name: str = "n", minimum: int = 0) -> int:
+    """An integer count of at least ``minimum`` (Python or numpy integer; not bool, not float).
 
     :param n: the count
     :param name: the argument's name, for error messages
+    :param minimum: the smallest count allowed
     :return: ``n`` as an int
+    :raises ValueError: not such an integer (also for other types, as the envs' counts always did)
     """
+    expected = "a non-negative integer" if minimum == 0 else f"an integer >= {minimum}"
     if isinstance(n, bool | np.bool_) or not isinstance(n, numbers.Integral):
-        raise ValueError(f"{name} must be a non-negative integer, got {n!r} ({type(n).__name__})")
-    if n < 0:
-        raise ValueError(f"{name} must be a non-negative integer, got {n!r}")
+        raise ValueError(f"{name} must be {expected}, got {n!r} ({type(n).__name__})")
+    if n < minimum:
+        raise ValueError(f"{name} must be {expected}, got {n!r}")
     return int(n)
+
+
+def in_box(contexts: np.ndarray, space: spaces.Box) -> np.ndarray:
+    """Which rows of ``contexts`` (B, dc) lie in the Box ``space`` (bounds included): (B,) bool."""
+    return np.all((contexts >= space.low) & (contexts <= space.high), axis=-1)
+
+
+def check_contexts(
+    contexts: Any,
+    name: str,
+    dim: int,
+    contexts_valid: Callable[[np.ndarray], np.ndarray] | None = None,
+    description: Callable[[], str] | None = None,
+) -> np.ndarray:
+    """``contexts`` as (B, dim) float64, refusing what a black-box env refuses: the one context check of the
+    envs' ``reset``/``execute`` and of the algorithms' ``predict``.
+
+    :param contexts: array-like of real numbers, (B, dim)
+    :param name: the argument's name, for error messages
+    :param dim: the context size dc
+    :param contexts_valid: (B, dc) -> (B,) bool, the valid context set (None: any finite context)
+    :param description: the valid set in words, for the error message (called only when a context is refused)
+    :return: the contexts, float64
+    :raises TypeError: not real numbers (strings, complex or object arrays)
+    :raises ValueError: another shape, NaN or inf, or a context outside the valid set
+    """
+    contexts = as_real_array(contexts, name)
+    if contexts.ndim != 2 or contexts.shape[1] != dim:
+        raise ValueError(f"{name} must have shape (B, {dim}), got {contexts.shape}")
+    if not np.all(np.isfinite(contexts)):
+        raise ValueError(f"{name} must be finite, got NaN or inf")
+    if contexts_valid is None:
+        return contexts
+    with np.errstate(over="ignore", invalid="ignore"):  # huge finite contexts: a task's norms overflow
+        valid = np.asarray(contexts_valid(contexts), dtype=bool).reshape(contexts.shape[0])
+    if not np.all(valid):
+        where = "the valid context set" if description is None else description()
+        raise ValueError(f"{name} must lie in {where}, got {contexts[~valid][0]}")
+    return contexts
 
 
 def _validated_sampler(sample: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
@@ -135,8 +177,7 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
         :param contexts: (B, dc)
         :return: (B,) bool
         """
-        low, high = self.observation_space.low, self.observation_space.high
-        return np.all((contexts >= low) & (contexts <= high), axis=-1)
+        return in_box(contexts, self.observation_space)
 
     def context_set_description(self) -> str:
         """Human-readable valid context set, used in error messages."""
@@ -173,17 +214,7 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _check_contexts(self, contexts: Any, name: str) -> np.ndarray:
         dc = self.observation_space.shape[0]
-        contexts = as_real_array(contexts, name)
-        if contexts.ndim != 2 or contexts.shape[1] != dc:
-            raise ValueError(f"{name} must have shape (B, {dc}), got {contexts.shape}")
-        if not np.all(np.isfinite(contexts)):
-            raise ValueError(f"{name} must be finite, got NaN or inf")
-        with np.errstate(over="ignore", invalid="ignore"):  # huge finite contexts: a task's norms overflow
-            valid = self.contexts_valid(contexts)
-        if not np.all(valid):
-            bad = contexts[~valid][0]
-            raise ValueError(f"{name} must lie in {self.context_set_description()}, got {bad}")
-        return contexts
+        return check_contexts(contexts, name, dc, self.contexts_valid, self.context_set_description)
 
     def _check_params(self, params: Any, name: str, batch: int) -> np.ndarray:
         p = self.action_space.shape[0]

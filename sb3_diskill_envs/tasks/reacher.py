@@ -15,7 +15,7 @@ from gymnasium.utils import EzPickle
 from sb3_diskill_envs.execution import EpisodeRecord
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
-from sb3_diskill_envs.step_batch import checked_actions, simulate, step_one
+from sb3_diskill_envs.step_batch import checked_actions, reset_context, simulate, step_one
 
 GOAL_RADIUS = 0.5  # m: goals anywhere with norm <= 0.5 (all four quadrants)
 HORIZON = 200  # control steps of 0.01 s x frame skip 2 (4 s)
@@ -308,11 +308,7 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
         return np.concatenate([np.cos(q), np.sin(q), goal, qd, tip - goal], axis=1)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        options = dict(options or {})
-        unknown = set(options) - {"context"}
-        if unknown:
-            raise ValueError(f"options has unknown keys {sorted(unknown)}; expected a subset of ['context']")
-        self._reset_context = options.get("context")
+        self._reset_context = reset_context(options)
         return super().reset(seed=seed)
 
     def reset_model(self) -> np.ndarray:
