@@ -67,6 +67,7 @@ class BBRL(BlackBoxAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPPolicy": BBRLPolicy}
+    paper_algos: ClassVar[dict[str, str]] = {"MPPolicy": "bbrl"}
     policy: BBRLPolicy
 
     def __init__(
@@ -133,6 +134,7 @@ class BBRL(BlackBoxAlgorithm):
         self._init_black_box_state(seed)
         if _init_setup_model:
             self._setup_model()
+            self._warn_unlike_paper()
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()

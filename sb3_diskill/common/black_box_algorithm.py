@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import functools
 import importlib
+import inspect
 import io
 import json
 import os
+import sys
 import time
 import warnings
 import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import AbstractContextManager
+from contextvars import ContextVar
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -43,6 +46,7 @@ from sb3_diskill.common.safe_io import (
     zip_target,
 )
 from sb3_diskill.common.updates import StateSnapshot, UpdateResult, transaction
+from sb3_diskill.zoo import PaperSettingsWarning, hyperparams_path, paper_entry, paper_hyperparams
 from sb3_diskill_envs.mp.black_box import check_count, in_box
 
 SelfBlackBoxAlgorithm = TypeVar("SelfBlackBoxAlgorithm", bound="BlackBoxAlgorithm")
@@ -61,6 +65,33 @@ def _contains(callback: MaybeCallback, kind: type[BaseCallback]) -> bool:
 DEFAULT_TORCH_THREADS = 1
 #: iterations between the Figure 2 plots in TensorBoard unless ``tensorboard_analysis_freq`` says otherwise
 DEFAULT_ANALYSIS_FREQ = 100
+#: set while :meth:`BlackBoxAlgorithm.from_paper` constructs: its model runs the entry's settings by design
+_FROM_PAPER: ContextVar[bool] = ContextVar("sb3_diskill_from_paper", default=False)
+
+
+def _built_by_rl_zoo3(depth: int = 12) -> bool:
+    """Whether rl-zoo3 (its ``ExperimentManager``: ``train``, ``-optimize``) is constructing the model: its YAML,
+    ``-params`` and samplers choose the settings on purpose. Looks at the innermost ``depth`` frames (cheap)."""
+    frame = sys._getframe(1)
+    for _ in range(depth):
+        if frame is None:
+            return False
+        if frame.f_globals.get("__name__", "").startswith("rl_zoo3."):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _plain(value: Any) -> Any:
+    """``value`` with tuples as lists (the YAML's form), for comparing and printing settings."""
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+
+def _same(a: Any, b: Any) -> bool:
+    try:
+        return bool(_plain(a) == _plain(b))
+    except Exception:  # e.g. arrays: not a YAML setting
+        return False
 
 
 def _in_torch_threads(learn: Callable[..., Any]) -> Callable[..., Any]:
@@ -113,6 +144,12 @@ class BlackBoxAlgorithm(BaseAlgorithm):
     required_info_keys: ClassVar[tuple[str, ...]] = ("success", "executed")
     #: policy class name -> default TensorBoard run name (:meth:`default_tb_log_name`)
     tb_log_names: ClassVar[dict[str, str]] = {}
+    #: policy alias -> the rl-zoo3 name whose YAML holds the paper's settings (:meth:`from_paper`); the first
+    #: alias is :meth:`from_paper`'s default
+    paper_algos: ClassVar[dict[str, str]] = {}
+    #: the YAML entry's ``n_timesteps`` (episodes) for a model built by :meth:`from_paper`, else None:
+    #: ``model.learn(model.paper_n_timesteps)`` runs the paper's budget
+    paper_n_timesteps: int | None = None
 
     def __init__(
         self,
@@ -153,6 +190,100 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             device=device,
             seed=seed,
             supported_action_spaces=(spaces.Box,),
+        )
+
+    @classmethod
+    def _paper_algo(cls, policy: str | type[BasePolicy] | None) -> str | None:
+        """The rl-zoo3 name of ``policy``'s YAML (:attr:`paper_algos`), None when it has none."""
+        if policy is None:
+            return next(iter(cls.paper_algos.values()), None)
+        if isinstance(policy, str):
+            return cls.paper_algos.get(policy)
+        for klass in getattr(policy, "__mro__", ()):  # a subclass of an alias has its alias's settings
+            for alias, alias_class in cls.policy_aliases.items():
+                if alias_class is klass:
+                    return cls.paper_algos.get(alias)
+        return None
+
+    @classmethod
+    def from_paper(
+        cls: type[SelfBlackBoxAlgorithm],
+        env: GymEnv | str,
+        policy: str | type[BasePolicy] | None = None,
+        **overrides: Any,
+    ) -> SelfBlackBoxAlgorithm:
+        """The model with the paper's settings for a task: the arguments of its entry in our rl-zoo3 YAML
+        (``sb3_diskill/hyperparams/<algo>.yml``, :func:`sb3_diskill.zoo.paper_hyperparams`), the ones
+        ``python -m sb3_diskill.train`` uses.
+
+        The entry's ``n_timesteps`` (episodes) becomes :attr:`paper_n_timesteps`, so that
+        ``model.learn(model.paper_n_timesteps)`` runs the paper's budget::
+
+            model = DiSkilL.from_paper("diskill/TableTennis-v0", seed=0)  # 5 experts x 50 episodes per iteration
+            lin = DiSkilL.from_paper("diskill/Reacher5L-v0", policy="LinearMPPolicy")  # LinDi-SkilL (lindiskill.yml)
+
+        :param env: the task's id, or an env made from it (its ``spec.id`` selects the entry)
+        :param policy: the policy alias (or class) that selects the YAML (:attr:`paper_algos`, e.g. DiSkilL's
+            ``"LinearMPPolicy"``: ``lindiskill.yml``); None: the first alias, with the entry's ``policy``
+        :param overrides: constructor arguments that replace the entry's (``seed``, ``verbose``, ...)
+        :return: the model
+        :raises ValueError: when the YAML has no entry for the task (the message names the ids that have one)
+        """
+        algo = cls._paper_algo(policy)
+        if algo is None:
+            raise ValueError(
+                f"{cls.__name__}.from_paper: no paper settings for policy {policy!r} "
+                f"(policies with settings: {', '.join(cls.paper_algos) or 'none'})"
+            )
+        env_id = env if isinstance(env, str) else cls._env_name(env)
+        kwargs, n_timesteps = paper_hyperparams(algo, env_id)
+        if policy is not None:
+            kwargs["policy"] = policy
+        kwargs.update(overrides)
+        token = _FROM_PAPER.set(True)
+        try:
+            model = cls(env=env, **kwargs)
+        finally:
+            _FROM_PAPER.reset(token)
+        model.paper_n_timesteps = n_timesteps
+        return model
+
+    def _warn_unlike_paper(self) -> None:
+        """Warn (:class:`~sb3_diskill.zoo.PaperSettingsWarning`) when the model runs on a task of our YAML and some
+        of its settings are the class defaults where the task's entry says otherwise.
+
+        Call at the end of a subclass's ``__init__`` (when it sets up the model: ``load`` builds with defaults and
+        then sets the saved values). Only defaults count: arguments that differ from both are the caller's
+        choice. Python's default warning filter shows it once per calling line.
+        """
+        if _FROM_PAPER.get() or self.env is None or _built_by_rl_zoo3():
+            return
+        env_id = self._env_name(self.env)  # an env without a registered id gives its class name: no entry
+        algo = self._paper_algo(self.policy_class)
+        entry = None if algo is None else paper_entry(algo, env_id)
+        if entry is None:
+            return
+        defaults = inspect.signature(type(self).__init__).parameters
+        missing = object()
+        differences = []
+        for key, paper_value in entry.items():
+            parameter = defaults.get(key)
+            value = getattr(self, key, missing)
+            if parameter is None or parameter.default is inspect.Parameter.empty or value is missing:
+                continue  # n_timesteps, policy, or no setting of this class
+            if _same(value, parameter.default) and not _same(value, paper_value):
+                differences.append(f"{key} {_plain(value)!r} (paper {_plain(paper_value)!r})")
+        if not differences:
+            return
+        first_alias = next(iter(self.paper_algos))
+        policy = "" if self.paper_algos[first_alias] == algo else f", policy={entry.get('policy')!r}"
+        warnings.warn(
+            f"{type(self).__name__} on {env_id} runs class defaults that differ from the task's entry in "
+            f"{hyperparams_path(algo).name} (the paper's settings): {', '.join(differences)}. "
+            f"{type(self).__name__}.from_paper({env_id!r}{policy}, **overrides) builds the model with the entry's "
+            f"settings and sets model.paper_n_timesteps, the entry's episode budget.",
+            PaperSettingsWarning,
+            stacklevel=3,  # the caller of the subclass's __init__
         )
 
     @classmethod

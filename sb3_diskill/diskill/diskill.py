@@ -135,6 +135,7 @@ class DiSkilL(BlackBoxAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPPolicy": MPPolicy, "LinearMPPolicy": LinearMPPolicy}
     tb_log_names: ClassVar[dict[str, str]] = {"LinearMPPolicy": "LinDiSkilL"}  # LinDi-SkilL runs apart in TensorBoard
+    paper_algos: ClassVar[dict[str, str]] = {"MPPolicy": "diskill", "LinearMPPolicy": "lindiskill"}
     policy: MPPolicy
 
     def __init__(
@@ -250,6 +251,7 @@ class DiSkilL(BlackBoxAlgorithm):
         self._init_black_box_state(seed)
         if _init_setup_model:
             self._setup_model()
+            self._warn_unlike_paper()
 
     def _policy_kwargs(self) -> dict[str, Any]:
         kwargs = dict(

@@ -120,6 +120,7 @@ class SVSL(BlackBoxAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPPolicy": SVSLPolicy, "SVSLPolicy": SVSLPolicy}
+    paper_algos: ClassVar[dict[str, str]] = {"MPPolicy": "svsl", "SVSLPolicy": "svsl"}
     rollback_attributes: ClassVar[tuple[str, ...]] = (
         *BlackBoxAlgorithm.rollback_attributes,
         "_svsl_iteration",
@@ -233,6 +234,7 @@ class SVSL(BlackBoxAlgorithm):
         self._punishment_fn: Callable[[np.ndarray], np.ndarray] | None = None  # resolved on first use
         if _init_setup_model:
             self._setup_model()
+            self._warn_unlike_paper()
 
     # ------------------------------------------------------------------------------------- setup
     def _setup_model(self) -> None:
