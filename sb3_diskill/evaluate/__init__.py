@@ -7,7 +7,12 @@ every ``--eval-freq`` episodes with :class:`~sb3_diskill.common.evaluation.Black
 ``tb/`` (TensorBoard events and ``progress.csv``; hyperparameters in the HPARAMS tab, per-expert scalars
 ``experts/*``, the Figure 2 plots every ``--analysis-freq`` iterations), ``model.zip``, ``config.json``
 (what was run) and ``summary.json`` (when it finished; a run with one is skipped unless ``--overwrite``).
-Each run prints a progress line every 10% of its budget. ``--eval-freq`` is rounded to a multiple of the
+Each run prints a line when it starts (budget, evaluation frequency and contexts), a progress line every 10% of
+its budget with the training batch's return and success (``train batch``: the last training episodes, with
+exploration; not an evaluation), a line when an evaluation is still running after 10 s, and a final line with its
+last checkpoint's evaluation (``final evaluation at <episodes> episodes (<n> contexts)``), the episodes trained
+(flagged where whole iterations end past the budget) and the seconds spent evaluating (``eval_s`` in
+``summary.json``). ``--eval-freq`` is rounded to a multiple of the
 algorithm's episodes per iteration (evaluations happen at iteration ends), so checkpoints are evenly spaced.
 ``ppo`` (SB3's PPO, the paper's step-based baseline) runs on the task's step-based twin, counted and evaluated in
 episodes (:mod:`sb3_diskill.evaluate.step_based`; no diversity metrics, no Figure 2 plots).
@@ -50,6 +55,11 @@ confidence intervals (rliable) per (algorithm, task, checkpoint), written to ``<
 (final checkpoint, then every checkpoint), ``<out>/results.csv`` and ``<out>/learning_curves.png``. Beside the final
 checkpoint's table, results.md gives one-sided permutation tests of "A > B" for every ordered pair of algorithms on
 a task (:func:`~sb3_diskill.evaluate.aggregate.permutation_test` of the seeds' final values, exact for few seeds).
+Every value in results.md is of the evaluation protocol. Where the algorithms of a task have their final checkpoints
+at different episode counts, or past the budget (BBRL's iterations of 240 episodes end at 2160 of 2000), a note
+gives each one's count (:func:`~sb3_diskill.evaluate.aggregate.budget_notes`); where an (algorithm, task) has 3
+seeds or fewer, one sentence says that its interval is the seeds' range
+(:func:`~sb3_diskill.evaluate.aggregate.few_seeds_sentence`). The same, with each final IQM, is printed at the end.
 
 Example::
 

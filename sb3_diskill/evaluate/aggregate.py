@@ -92,6 +92,80 @@ def collect_runs(
     return runs
 
 
+def run_budgets(out: Path, finished_only: bool = False) -> dict[tuple[str, str], set[int]]:
+    """The budgets (episodes) of the runs under ``out`` by their ``config.json``: (algo, env id) -> budgets.
+
+    :param out: the results folder
+    :param finished_only: only runs with a ``summary.json`` (as :func:`collect_runs`)
+    :return: (algo, env id) -> the set of budgets of its seeds (runs without a ``config.json`` are left out)
+    """
+    budgets: dict[tuple[str, str], set[int]] = {}
+    for config in sorted(out.rglob("config.json")):
+        run_dir = config.parent
+        if not (run_dir / "evaluations.npz").is_file() or (finished_only and not (run_dir / "summary.json").is_file()):
+            continue
+        data = json.loads(config.read_text())
+        if data.get("budget") is not None:
+            budgets.setdefault((data["algo"], data["env_id"]), set()).add(int(data["budget"]))
+    return budgets
+
+
+def budget_notes(finals: dict[str, dict[str, int]], budgets: dict[tuple[str, str], set[int]]) -> list[str]:
+    """Notes on comparisons whose final values were not all taken at the budget.
+
+    A black-box algorithm stops after the iteration that reaches its budget, so its final checkpoint may lie past
+    it (BBRL's 240-episode iterations end at 2160 of 2000 episodes, Di-SkilL's 500 at 2000): per task where the
+    algorithms' final checkpoints differ, or one lies past its budget, a note of the episode counts.
+
+    :param finals: env id -> algo -> episodes of its final checkpoint
+    :param budgets: (algo, env id) -> budgets (:func:`run_budgets`)
+    :return: one sentence per such task
+    """
+    notes = []
+    for env_id in sorted(finals):
+        by_algo = finals[env_id]
+        task_budgets = sorted(set().union(*(budgets.get((algo, env_id), set()) for algo in by_algo)))
+        past = [
+            algo for algo, episodes in by_algo.items() if any(episodes > b for b in budgets.get((algo, env_id), ()))
+        ]
+        if len(set(by_algo.values())) < 2 and not past:
+            continue
+        where = ", ".join(f"{algo} at {episodes}" for algo, episodes in by_algo.items())
+        budget = " / ".join(str(b) for b in task_budgets) if task_budgets else "?"
+        why = f" ({', '.join(past)}: whole iterations end past the budget)" if past else ""
+        notes.append(
+            f"{env_id}: the final values were taken at {where} episodes{why}; they are "
+            f"compared as the algorithms' values at the budget of {budget} episodes."
+        )
+    return notes
+
+
+def few_seeds_sentence(seed_counts: Sequence[int], confidence: float = 0.95) -> str:
+    """The caveat on intervals of 3 seeds or fewer ("" where every (algorithm, task) has more).
+
+    rliable's IQM trims ``int(0.25 n)`` values from each end: none for n <= 3, so the IQM is the seeds' mean, and
+    every bootstrap resample's mean lies between the smallest and the largest seed while the resample of the
+    smallest (or largest) seed alone has probability ``n^-n`` (1/27 for 3 seeds), above each tail's
+    ``(1 - confidence) / 2`` (2.5% for 95%): the interval is exactly the seeds' range (for 1 seed, the value itself).
+    Below a confidence of 1 - 2/27 (about 92.6%) that holds for 1 and 2 seeds only, and the sentence says so.
+
+    :param seed_counts: the number of seeds of each (algorithm, task)
+    :param confidence: size of the confidence intervals
+    :return: the sentence, or ""
+    """
+    tail = (1 - confidence) / 2
+    few = sorted({int(n) for n in seed_counts if 1 <= n <= 3 and (n == 1 or float(n) ** -n >= tail)})
+    if not few:
+        return ""
+    counts = " or ".join(str(n) for n in few)
+    head = "With 3 seeds or fewer" if float(3) ** -3 >= tail else "With 2 seeds or fewer"
+    return (
+        f"{head} (here {counts}), the IQM is the seeds' mean and the {100 * confidence:g}% CI is the seeds' range "
+        "(smallest to largest seed: every bootstrap resample's mean lies between them), not a bootstrap CI in the "
+        "usual sense."
+    )
+
+
 def aggregate(
     out: Path,
     reps: int = 2000,
@@ -146,6 +220,7 @@ def aggregate(
         scores.setdefault(env_id, {})[algo] = {
             "timesteps": timesteps,
             "seeds": [s for s, _ in seeds],
+            "contexts": sorted({int(np.shape(data["results"])[1]) for _, data in seeds}),  # per evaluation
             "return": np.stack([data["mean_reward"][:n] for _, data in seeds]),  # (n_seeds, T)
             "success": np.stack([data["success_rate"][:n] for _, data in seeds]),
             **{
@@ -187,6 +262,7 @@ def aggregate(
                     "checkpoint": t,
                     "episodes": int(episodes),
                     "seeds": len(v["seeds"]),
+                    "eval_contexts": "/".join(str(n) for n in v["contexts"]),
                 }
                 for metric in ("return", "success", *DIVERSITY_METRICS):
                     row[f"{metric}_iqm"] = float(curve[metric][0, t])
@@ -204,8 +280,16 @@ def aggregate(
                     va, vb = scores[env_id][a], scores[env_id][b]
                     p = {m: permutation_test(va[m][:, -1], vb[m][:, -1]) for m in ("return", "success")}
                     tests.append({"env": env_id, "a": a, "b": b, "seeds": (len(va["seeds"]), len(vb["seeds"])), **p})
+    finals = {
+        env_id: {a: int(by_algo[a]["timesteps"][-1]) for a in sorted(by_algo, key=_algo_order)}
+        for env_id, by_algo in scores.items()
+    }
+    notes = budget_notes(finals, run_budgets(out, finished_only))
+    seeds_sentence = few_seeds_sentence([len(v["seeds"]) for by in scores.values() for v in by.values()], confidence)
     _write_csv(out / "results.csv", rows)
-    (out / "results.md").write_text(_markdown(out, rows, reps, confidence, backend, tests))
+    (out / "results.md").write_text(
+        _markdown(out, rows, reps, confidence, backend, tests, notes=notes, seeds_sentence=seeds_sentence)
+    )
     plot_learning_curves(
         curves,
         metrics=(("return", "IQM return"), ("success", "IQM success rate")),
@@ -214,6 +298,17 @@ def aggregate(
     )
     files = ", ".join(str(out / name) for name in ("results.md", "results.csv", "learning_curves.png"))
     log(f"aggregated {len(runs)} (algo, task) pairs ({backend} bootstrap, {reps} reps): {files}")
+    final: dict[tuple[str, str], dict[str, Any]] = {(row["env"], row["algo"]): row for row in rows}  # the last ones
+    for (env_id, algo), row in final.items():
+        log(
+            f"{algo} on {env_id}: evaluation ({row['eval_contexts']} contexts) at the final checkpoint, "
+            f"{row['episodes']} episodes, IQM over {row['seeds']} seeds [{100 * confidence:g}% CI]: return "
+            f"{_fmt(row, 'return')}, success {_fmt(row, 'success')}"
+        )
+    for note in notes:
+        log(f"note: {note}")
+    if seeds_sentence:
+        log(f"note: {seeds_sentence}")
     return rows
 
 
@@ -242,25 +337,35 @@ def _markdown(
     confidence: float,
     backend: str,
     tests: Sequence[dict[str, Any]] = (),
+    notes: Sequence[str] = (),
+    seeds_sentence: str = "",
 ) -> str:
     ci = f"{100 * confidence:g}% CI"
     lines = [
         f"# Evaluation: {out}",
         "",
-        f"IQM over seeds with {ci}s (stratified percentile bootstrap, {reps} reps, {backend}). Each checkpoint "
-        "evaluates contexts from p(c), the expert sampled from the gating pi(o|c), its mean executed.",
+        f"IQM over seeds with {ci}s (stratified percentile bootstrap, {reps} reps, {backend}). Every value is of the "
+        "evaluation protocol, not of the training batches: each checkpoint evaluates contexts from p(c) (their number "
+        "per checkpoint in the column `eval contexts`), the expert sampled from the gating pi(o|c), its mean executed."
+        + (f" {seeds_sentence}" if seeds_sentence else ""),
         "",
         "## Final checkpoint",
         "",
-        f"| task | algorithm | seeds | episodes | return IQM [{ci}] | success rate IQM [{ci}] |",
-        "|---|---|---:|---:|---|---|",
+        f"| task | algorithm | seeds | episodes | eval contexts | evaluation return IQM [{ci}] "
+        f"| evaluation success rate IQM [{ci}] |",
+        "|---|---|---:|---:|---:|---|---|",
     ]
     final: dict[tuple[str, str], dict[str, Any]] = {}
     for row in rows:
         final[(row["env"], row["algo"])] = row  # rows are in checkpoint order: the last one stays
     for (env_id, algo), row in final.items():
-        cells = (env_id, algo, row["seeds"], row["episodes"], _fmt(row, "return"), _fmt(row, "success"))
+        cells = (
+            *(env_id, algo, row["seeds"], row["episodes"], row.get("eval_contexts", "?")),
+            *(_fmt(row, "return"), _fmt(row, "success")),
+        )
         lines.append("| " + " | ".join(str(cell) for cell in cells) + " |")
+    if notes:  # final checkpoints at different episode counts (whole iterations past the budget)
+        lines += ["", *(f"Note: {note}" for note in notes)]
     if tests:
         lines += [
             "",
@@ -295,7 +400,7 @@ def _markdown(
             "",
             f"### {env_id}: {algo}",
             "",
-            f"| checkpoint | episodes | return IQM [{ci}] | success rate IQM [{ci}] |",
+            f"| checkpoint | episodes | evaluation return IQM [{ci}] | evaluation success rate IQM [{ci}] |",
             "|---:|---:|---|---|",
         ]
         lines += [

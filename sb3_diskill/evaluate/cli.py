@@ -131,6 +131,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     log = RunLog(out / "evaluate.log")
     failed = paused = 0
     if not args.aggregate_only:
+        # the first line at once: checking the tasks imports the envs and the algorithms (seconds on a busy machine)
+        log(
+            f"evaluate: {len(args.algos)} algorithms x {len(args.envs)} tasks x {args.seeds} seeds into {out}; "
+            "checking the tasks and hyperparameters"
+        )
         try:
             specs = build_specs(args, log)
         except ValueError as error:

@@ -93,9 +93,19 @@ def _describe(summary: dict[str, Any]) -> str:
     if summary.get("status") != "ok":
         return f"{head}: FAILED after {summary.get('wall_s', 0):.1f} s: {summary.get('error')}"
     episodes = summary.get("episodes", summary["num_timesteps"])
+    budget = summary.get("budget")
+    # whole iterations may end past the budget (BBRL's 240-episode iterations: 2160 of 2000): say so
+    past = f" (budget {budget}: whole iterations end past it)" if budget is not None and episodes > budget else ""
+    # the final values are the last checkpoint's evaluation (the protocol), not the training batch's
+    at = summary.get("final_eval_episodes", episodes)
+    contexts = summary.get("n_eval_contexts")
+    protocol = f" ({contexts} contexts)" if contexts is not None else ""
+    eval_s = summary.get("eval_s")
+    seconds = f"{summary['wall_s']:.1f} s" + (f", of which evaluating {eval_s:.1f} s" if eval_s is not None else "")
     return (
-        f"{head}: {episodes} episodes, {summary['checkpoints']} checkpoints, final return "
-        f"{summary['final_mean_reward']:.4g}, success {summary['final_success_rate']:.3f} ({summary['wall_s']:.1f} s)"
+        f"{head}: trained {episodes} episodes{past}, {summary['checkpoints']} checkpoints; final evaluation at {at} "
+        f"episodes{protocol}: return {summary['final_mean_reward']:.4g}, success {summary['final_success_rate']:.3f} "
+        f"({seconds})"
     )
 
 
@@ -139,7 +149,8 @@ def run_experiments(
     kwargs: dict[str, Any] = dict(max_workers=workers, mp_context=context)
     if sys.version_info >= (3, 11):
         kwargs["max_tasks_per_child"] = int(runs_per_process)
-    log(f"running {len(specs)} runs in {workers} local processes")
+    # each process imports torch and the envs before its run's first line: seconds on a busy machine
+    log(f"running {len(specs)} runs in {workers} local processes (each starts by importing torch and the envs)")
     with ProcessPoolExecutor(initializer=_init_worker, initargs=(threads, stop_event), **kwargs) as pool:
         futures = {pool.submit(run_one, spec): spec for spec in specs}
 

@@ -80,7 +80,9 @@ def make_env(env_id: str, env_kwargs: dict[str, Any], threads: int) -> Any:
 
 
 class RunProgress(BaseCallback):
-    """Print one line per ``every`` share of a run's budget (at iteration ends): episodes, return, time left.
+    """Print one line per ``every`` share of a run's budget (at iteration ends): episodes, the training batch's
+    return and success (the model's rolling window of its last training episodes, labelled as such: the
+    evaluations are another protocol, see :class:`EvaluationWatch`), time left.
 
     :param label: the run's name in the lines (algorithm, task, seed)
     :param budget: the run's episodes
@@ -118,12 +120,63 @@ class RunProgress(BaseCallback):
         left = elapsed * max(self.budget - done, 0) / max(done - self._done_at_start, 1)  # at this attempt's pace
         returns = [info["r"] for info in self.model.ep_info_buffer]
         success = self.model.ep_success_buffer
+        # the rolling window of training episodes (exploration noise, the latest batch), not an evaluation
         print(
             f"[{time.strftime('%H:%M:%S')}] {self.label}: {min(done / self.budget, 1):4.0%} ({done}/{self.budget} "
-            f"episodes), return {np.mean(returns) if returns else float('nan'):.4g}, success "
-            f"{np.mean(success) if success else float('nan'):.2f}, {elapsed:.0f} s, ~{left:.0f} s left",
+            f"episodes), train batch return {np.mean(returns) if returns else float('nan'):.4g}, success "
+            f"{np.mean(success) if success else float('nan'):.2f} (last {len(returns)} training episodes), "
+            f"{elapsed:.0f} s, ~{left:.0f} s left",
             flush=True,
         )
+
+
+class EvaluationWatch:
+    """Time a run's evaluations, and say what the run is doing when one takes long.
+
+    Wraps the evaluation callback's ``evaluate``: an evaluation still running after ``after_s`` seconds prints one
+    line (which checkpoint, how many contexts), so a run that is quiet for a while says why; every evaluation's
+    duration adds to :attr:`seconds` (the summary's ``eval_s``: the share of a run spent evaluating).
+
+    :param callback: the run's :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback`
+    :param label: the run's name in the lines (algorithm, task, seed)
+    :param after_s: seconds an evaluation runs before its line is printed
+    """
+
+    def __init__(self, callback: Any, label: str, after_s: float = 10.0) -> None:
+        self.callback = callback
+        self.label = label
+        self.after_s = float(after_s)
+        self.seconds = 0.0
+        self.count = 0
+        self._evaluate = callback.evaluate
+        callback.evaluate = self._timed  # an instance attribute: the callback's own calls go through it too
+
+    def describe(self) -> str:
+        """The evaluation protocol in words: contexts per checkpoint, and those measured for diversity."""
+        diversity = getattr(self.callback, "n_diversity_contexts", 0)
+        extra = f", diversity on {diversity} of them" if diversity else ""
+        return f"{self.callback.n_eval_contexts} contexts{extra}"
+
+    def _announce(self, episodes: int) -> None:
+        print(
+            f"[{time.strftime('%H:%M:%S')}] {self.label}: evaluating the checkpoint at {episodes} episodes "
+            f"({self.describe()}), {self.after_s:.0f} s so far",
+            flush=True,
+        )
+
+    def _timed(self) -> Any:
+        import threading
+
+        timer = threading.Timer(self.after_s, self._announce, args=(int(self.callback.num_timesteps),))
+        timer.daemon = True
+        start = time.perf_counter()
+        timer.start()
+        try:
+            return self._evaluate()
+        finally:
+            timer.cancel()
+            self.seconds += time.perf_counter() - start
+            self.count += 1
 
 
 #: the spec's entries a resumed run must share with its checkpoint's run (the others do not change the numbers)
@@ -504,6 +557,13 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
             extra_state=extra_state,
         )
         label = f"{spec['algo']} on {spec['env_id']} seed {spec['seed']}"
+        watch = EvaluationWatch(eval_callback, label)
+        first = "" if resume_state is None else f" from {int(model.num_timesteps)} episodes"
+        print(  # the run's first line: a long first iteration or evaluation is then no silence
+            f"[{time.strftime('%H:%M:%S')}] {label}: training{first} to {spec['budget']} episodes, evaluating every "
+            f"{spec['eval_freq']} episodes ({watch.describe()})",
+            flush=True,
+        )
         callbacks = [
             eval_callback,
             checkpoint,
@@ -541,8 +601,12 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
             num_timesteps=int(model.num_timesteps),
             episodes=eval_callback.episodes_done(),
             checkpoints=len(eval_callback.evaluations_timesteps),
-            final_mean_reward=float(np.mean(eval_callback.evaluations_results[-1])),  # the last checkpoint's
+            # the last checkpoint's evaluation (the protocol on n_eval_contexts contexts), not the training batch
+            final_mean_reward=float(np.mean(eval_callback.evaluations_results[-1])),
             final_success_rate=float(np.mean(eval_callback.evaluations_successes[-1])),
+            final_eval_episodes=int(eval_callback.evaluations_timesteps[-1]),
+            n_eval_contexts=int(len(eval_callback.evaluations_results[-1])),
+            eval_s=round(watch.seconds, 2),  # this attempt's evaluations (a resumed run's earlier ones not)
         )
     except RunPaused as paused:
         summary.update(
