@@ -206,7 +206,7 @@ def test_time_limit_pauses_runs_and_leaves_queued_ones(tmp_path):
 
 def test_resume_after_a_kill_shows_each_iteration_once(tmp_path):
     """A kill after the last checkpoint: the iterations it ran are run again on resume. TensorBoard must show them
-    once (the writer purges the steps after the checkpoint), and progress.csv gets no second HPARAMS row."""
+    once (the writer purges the steps after the checkpoint), and progress.csv gets no blank (HPARAMS, image) row."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     run_dir = tmp_path / "run"
@@ -219,7 +219,7 @@ def test_resume_after_a_kill_shows_each_iteration_once(tmp_path):
     assert run_one(_spec(run_dir, "diskill", BANDIT, 24 * 6, 24 * 2, TINY, resume=True))["status"] == "ok"
     with open(run_dir / "tb" / "progress.csv") as f:
         rows = list(csv.DictReader(f))
-    assert sum(not row["time/total_timesteps"] for row in rows) == 1  # the first start's HPARAMS row only
+    assert all(row["time/total_timesteps"] for row in rows)  # hparams and images go to TensorBoard only: no blank row
     straight = tmp_path / "straight"
     assert run_one(_spec(straight, "diskill", BANDIT, 24 * 6, 24 * 2, TINY))["status"] == "ok"
     assert _progress_steps(run_dir) == _progress_steps(straight)

@@ -1,4 +1,5 @@
-"""TensorBoard callback: the run's hyperparameters at the start, the Figure 2 analysis plots every N iterations."""
+"""TensorBoard callback: the run's hyperparameters at the start, the Figure 2 analysis plots every N iterations and
+at the end of training."""
 
 from __future__ import annotations
 
@@ -67,8 +68,9 @@ def model_hparams(model: BaseAlgorithm) -> dict[str, bool | str | float | int | 
 class TensorBoardAnalysisCallback(BaseCallback):
     """Log the hyperparameters (SB3 ``HParam``) at the start and the analysis plots as TensorBoard images.
 
-    Every ``plot_freq`` iterations (at the end of the iteration, after the update) the plots of
-    :mod:`sb3_diskill.plots` are logged with SB3's ``Figure`` type at step ``num_timesteps`` (episodes):
+    Every ``plot_freq`` iterations (at the end of the iteration, after the update), and once at the end of
+    training unless the last periodic plots were made at that step (so that a short run has figures too), the
+    plots of :mod:`sb3_diskill.plots` are logged with SB3's ``Figure`` type at step ``num_timesteps`` (episodes):
 
     - ``eval/context_regions`` (Fig. 2a) and ``eval/active_experts`` (Fig. 2b: experts with gating
       pi(o|c) >= ``threshold``, default 1/(2K), per context); they need a Mixture-of-Experts policy with
@@ -83,12 +85,16 @@ class TensorBoardAnalysisCallback(BaseCallback):
       contexts, solved or not, one panel each: ``contexts``, or ``n_contexts`` sampled once with ``seed``;
       made where ``contexts`` are given or ``plots`` names it.
 
+    The plots degrade to what the task supports: a 1-D context space gets curves over the context line instead
+    of the 2-D context maps; a task without a path extractor (:func:`sb3_diskill.plots.register_path_extractor`)
+    gets no trajectory plot, which the logger's info line says once.
+
     Nothing is drawn when the model logs to no TensorBoard (and no ``save_path`` is given); a plot that
     fails is skipped with a warning, training goes on. The plots leave torch's global random state and the
     envs' generators untouched. The metrics of TensorBoard's HPARAMS tab: ``eval/mean_reward``,
     ``eval/success_rate``, ``rollout/ep_rew_mean``.
 
-    :param plot_freq: plot every ``plot_freq`` iterations (<= 0: never)
+    :param plot_freq: plot every ``plot_freq`` iterations and at the end of training (<= 0: never)
     :param plots: which plots, a subset of ``ANALYSIS_PLOTS`` (None: ``DEFAULT_PLOTS``, plus ``trajectories``
         where ``contexts`` are given)
     :param env: black-box env for the contexts, the candidates' episodes and the paths (None: the model's
@@ -147,6 +153,8 @@ class TensorBoardAnalysisCallback(BaseCallback):
         self.seed = seed
         self.iterations = 0
         self.logged: list[tuple[int, str]] = []  # (num_timesteps, plot name) of every plot made
+        self._last_plot_step: int | None = None  # num_timesteps of the last log_figures
+        self._has_paths: bool | None = None  # whether the env has a path extractor (None: not looked up yet)
 
     def _init_callback(self) -> None:
         # the model's iterations so far: a resumed run or a second learn() plots on the same count
@@ -165,7 +173,7 @@ class TensorBoardAnalysisCallback(BaseCallback):
             hparams = {**model_hparams(self.model), **{k: _hparam_value(v) for k, v in self.hparams.items()}}
             metrics = {"eval/mean_reward": 0.0, "eval/success_rate": 0.0, "rollout/ep_rew_mean": 0.0}
             self.logger.record("hparams", HParam(hparams, metrics), exclude=_EXCLUDE_TEXT)
-            self.logger.dump(self.num_timesteps)
+            self._dump()
         if self.plot_at_start:
             self.log_figures()
 
@@ -176,6 +184,43 @@ class TensorBoardAnalysisCallback(BaseCallback):
         self.iterations += 1
         if self.plot_freq > 0 and self.iterations % self.plot_freq == 0:
             self.log_figures()
+
+    def _on_training_end(self) -> None:
+        # a run shorter than plot_freq iterations (or not ending on a multiple) still gets its final figures
+        if self.plot_freq > 0 and self._last_plot_step != self.num_timesteps:
+            self.log_figures()
+
+    def _paths_available(self) -> bool:
+        """Whether the env has a path extractor; the first time it has none, one info line says so."""
+        from sb3_diskill.plots.task_paths import find_path_extractor
+
+        if self._has_paths is None:
+            try:
+                find_path_extractor(self.env, None)
+                self._has_paths = True
+            except ValueError:
+                self._has_paths = False
+                spec_id = getattr(getattr(self.env, "spec", None), "id", None)
+                self.logger.info(
+                    f"TensorBoardAnalysisCallback: no trajectory plots, {type(self.env).__name__} (id {spec_id}) has "
+                    "no task-space path extractor (sb3_diskill.plots.register_path_extractor)"
+                )
+        return self._has_paths
+
+    def _dump(self) -> None:
+        """Dump the logger at ``num_timesteps``; where only this callback's images and hparams are pending, only
+        to the formats that show them: a text format would get an empty dict (SB3's "Tried to write empty
+        key-value dict" on stdout, an empty row in progress.csv)."""
+        logger = self.logger
+        if logger.name_to_value and all(set(_EXCLUDE_TEXT) <= set(ex or ()) for ex in logger.name_to_excluded.values()):
+            formats = logger.output_formats
+            logger.output_formats = [f for f in formats if isinstance(f, TensorBoardOutputFormat)]
+            try:
+                logger.dump(self.num_timesteps)
+            finally:
+                logger.output_formats = formats
+        else:
+            logger.dump(self.num_timesteps)
 
     def make_figures(self) -> dict[str, Any]:
         """The selected analysis figures of the current policy: name -> matplotlib Figure."""
@@ -199,6 +244,8 @@ class TensorBoardAnalysisCallback(BaseCallback):
                     figures[name] = plots.plot_active_experts(
                         policy, self.env, threshold=self.threshold, resolution=self.resolution
                     )
+                elif not self._paths_available():
+                    continue
                 elif name in _KIND_PLOTS:
                     if candidates is None:
                         candidates = plots.classify_contexts(policy, self.env, self.n_candidates, self.threshold, seed)
@@ -217,10 +264,11 @@ class TensorBoardAnalysisCallback(BaseCallback):
         """Make the plots now and log them (and save them where ``save_path`` is set)."""
         if not self._has_tensorboard() and self.save_path is None:
             return
+        self._last_plot_step = self.num_timesteps
         for name, fig in self.make_figures().items():
             if self.save_path is not None:
                 with atomic_path(self.save_path / f"{name}_{self.num_timesteps}.png") as tmp:  # whole or none
                     fig.savefig(tmp, dpi=100, format="png")
             self.logger.record(f"eval/{name}", Figure(fig, close=True), exclude=_EXCLUDE_TEXT)
             self.logged.append((self.num_timesteps, name))
-        self.logger.dump(self.num_timesteps)
+        self._dump()

@@ -72,11 +72,14 @@ def threshold_text(num_experts: int, threshold: float | None) -> str:
 CONTEXT_NAMES: dict[str, tuple[str, ...]] = {"Reacher5LEnv": ("goal x (m)", "goal y (m)")}
 
 
-def context_labels(env: Any, dims: Sequence[int]) -> tuple[str, str]:
+def context_label(env: Any, dim: int) -> str:
+    """Axis label of context dimension ``dim``: the env's ``context_names``, :data:`CONTEXT_NAMES` or ``context[i]``."""
     names = getattr(env, "context_names", None) or CONTEXT_NAMES.get(type(env).__name__)
-    if names is not None:
-        return names[dims[0]], names[dims[1]]
-    return f"context[{dims[0]}]", f"context[{dims[1]}]"
+    return names[dim] if names is not None else f"context[{dim}]"
+
+
+def context_labels(env: Any, dims: Sequence[int]) -> tuple[str, str]:
+    return context_label(env, dims[0]), context_label(env, dims[1])
 
 
 def new_axes(ax: Axes | None, size: tuple[float, float] = (4.5, 4.0)) -> tuple[Figure, Axes]:

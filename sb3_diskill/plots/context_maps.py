@@ -1,5 +1,6 @@
 """Figure 2a and 2b over a 2-D slice of the context space: the experts' context regions, the active experts and
-the successful skills (or solution modes) per context."""
+the successful skills (or solution modes) per context. A task with a 1-D context gets curves over the context line
+instead (2a and 2b)."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ from matplotlib.figure import Figure
 
 from sb3_diskill.common.diversity import evaluate_diversity
 from sb3_diskill.common.evaluation import _policy_of, black_box_env
+from sb3_diskill.common.mixture import active_threshold
 from sb3_diskill.plots._common import (
     active_expert_mask,
+    context_label,
     context_labels,
     expert_colors,
     log_gating_of,
@@ -95,6 +98,82 @@ def context_grid(
     return ContextGrid(xs, ys, contexts, valid, (int(dims[0]), int(dims[1])))
 
 
+def _context_line(env: Any, resolution: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Grid over a 1-D context space: the Box (the range of 2000 sampled contexts where it is unbounded).
+
+    :param env: the unwrapped black-box env
+    :param resolution: grid points
+    :param seed: seed of the sampled contexts
+    :return: (M,) coordinates and (M,) which of them are valid contexts
+    """
+    if int(resolution) != resolution or resolution < 2:
+        raise ValueError(f"resolution must be an integer >= 2, got {resolution}")
+    low, high = float(env.observation_space.low[0]), float(env.observation_space.high[0])
+    if not (np.isfinite(low) and np.isfinite(high)):
+        samples = np.asarray(env.sample_contexts(2000, np.random.default_rng(seed)), dtype=np.float64)[:, 0]
+        low, high = (low if np.isfinite(low) else samples.min()), (high if np.isfinite(high) else samples.max())
+    xs = np.linspace(low, high, int(resolution))
+    return xs, np.asarray(env.contexts_valid(xs[:, None]), dtype=bool)
+
+
+def _context_dim(env: Any) -> int:
+    return int(env.observation_space.shape[0])
+
+
+def _context_regions_1d(policy: Any, env: Any, ax: Axes | None, resolution: int) -> Figure:
+    """Figure 2a over a 1-D context: per expert, pi(c|o) scaled by its maximum over the valid grid, as curves."""
+    xs, valid = _context_line(env, resolution)
+    with th.no_grad():
+        log_p = policy.log_context_probs(policy._as_contexts(xs[valid, None])).cpu().numpy()  # (K, Mv)
+    num_experts = log_p.shape[0]
+    fig, ax = new_axes(ax, size=(5.5, 3.5))
+    if valid.any():
+        weights = np.exp(log_p - log_p.max(axis=1, keepdims=True))  # (K, Mv) in (0, 1]
+        for o, color in enumerate(expert_colors(num_experts)):
+            ax.plot(xs[valid], weights[o], color=color, lw=1.8, label=f"expert {o}")
+        ax.legend(loc="best", fontsize=7, framealpha=0.7, ncols=1 + (num_experts > 5))
+    ax.set_xlim(xs[0], xs[-1])
+    ax.set_ylim(0.0, 1.05)
+    ax.set_xlabel(context_label(env, 0))
+    ax.set_ylabel("pi(c|o) / max_c pi(c|o)")
+    ax.set_title(f"(a) per-expert context distributions, K={num_experts}")
+    return fig
+
+
+def _active_experts_1d(policy: Any, env: Any, ax: Axes | None, threshold: float | None, resolution: int) -> Figure:
+    """Figure 2b over a 1-D context: the gating pi(o|c) of every expert against the threshold, and the count."""
+    xs, valid = _context_line(env, resolution)
+    log_g = log_gating_of(policy, xs[valid, None])  # (K, Mv)
+    num_experts = log_g.shape[0]
+    fig, ax = new_axes(ax, size=(5.5, 3.5))
+    if valid.any():
+        for o, color in enumerate(expert_colors(num_experts)):
+            ax.plot(xs[valid], np.exp(log_g[o]), color=color, lw=1.8, label=f"expert {o}")
+        value = active_threshold(num_experts, threshold)
+        ax.axhline(value, color="0.4", ls="--", lw=1.0, label=f"threshold {threshold_text(num_experts, threshold)}")
+        counts = ax.twinx()  # the count on its own scale: 0 .. K
+        counts.step(xs[valid], active_expert_mask(log_g, threshold).sum(axis=0), where="mid", color="k", lw=1.0)
+        counts.set_ylim(-0.1, num_experts + 0.3)
+        counts.set_yticks(np.unique(np.linspace(0, num_experts, min(num_experts + 1, 11)).round().astype(int)))
+        counts.set_ylabel("active experts (black)")
+        ax.legend(loc="best", fontsize=7, framealpha=0.7)
+    ax.set_xlim(xs[0], xs[-1])
+    ax.set_ylim(0.0, 1.05)
+    ax.set_xlabel(context_label(env, 0))
+    ax.set_ylabel("gating pi(o|c)")
+    ax.set_title(f"(b) gating and active experts per context, K={num_experts}")
+    return fig
+
+
+def _slice_text(env: Any, grid: ContextGrid) -> str:
+    """Where a slice of a context space of more than 2 dimensions lies, for the title ("" for a 2-D space)."""
+    fixed = [d for d in range(grid.contexts.shape[1]) if d not in grid.dims]
+    if not fixed:
+        return ""
+    values = ", ".join(f"{context_label(env, d)}={grid.contexts[0, d]:.3g}" for d in fixed)
+    return f"\nslice: {values} fixed"
+
+
 def _outline_valid_set(ax: Axes, grid: ContextGrid) -> None:
     if grid.valid.all():  # the whole Box: outline the Box
         x0, x1, y0, y1 = grid.extent
@@ -116,7 +195,9 @@ def plot_context_regions(
 
     Per grid point, w_o = pi(c|o) / max_c' pi(c'|o) over the grid's valid points; the colour is the
     mix of the experts' colours weighted by w_o ** ``sharpness`` and its intensity (against white) is
-    max_o w_o. Invalid contexts stay white.
+    max_o w_o. Invalid contexts stay white. A 1-D context space gets one curve of w_o per expert instead
+    (``dims`` and ``base_context`` unused). The title says which slice a context space of more than 2 dimensions
+    shows.
 
     :param model: DiSkilL model or MPPolicy
     :param env: black-box env (id, env or VecEnv)
@@ -129,6 +210,8 @@ def plot_context_regions(
     """
     policy, env = _policy_of(model), black_box_env(env)
     require_gating(policy, "plot_context_regions")
+    if _context_dim(env) == 1:
+        return _context_regions_1d(policy, env, ax, resolution)
     grid = context_grid(env, resolution, dims, base_context)
     with th.no_grad():
         log_p = policy.log_context_probs(policy._as_contexts(grid.contexts[grid.valid])).cpu().numpy()  # (K, Mv)
@@ -146,7 +229,7 @@ def plot_context_regions(
     ax.set_aspect("equal")
     ax.set_xlabel(context_labels(env, grid.dims)[0])
     ax.set_ylabel(context_labels(env, grid.dims)[1])
-    ax.set_title(f"(a) per-expert context distributions, K={num_experts}")
+    ax.set_title(f"(a) per-expert context distributions, K={num_experts}{_slice_text(env, grid)}")
     return fig
 
 
@@ -161,6 +244,9 @@ def plot_active_experts(
 ) -> Figure:
     """Figure 2b: number of active experts (gating pi(o|c) >= ``threshold``, default 1/(2K)) for every context.
 
+    A 1-D context space gets the gating curves pi(o|c) of the experts, the threshold and the count (black, right
+    axis) over the context line instead (``dims`` and ``base_context`` unused).
+
     :param model: DiSkilL model or MPPolicy
     :param env: black-box env (id, env or VecEnv)
     :param ax: axes to draw into (None: a new figure)
@@ -173,6 +259,8 @@ def plot_active_experts(
     """
     policy, env = _policy_of(model), black_box_env(env)
     require_gating(policy, "plot_active_experts")
+    if _context_dim(env) == 1:
+        return _active_experts_1d(policy, env, ax, threshold, resolution)
     grid = context_grid(env, resolution, dims, base_context)
     log_g = log_gating_of(policy, grid.contexts[grid.valid])  # (K, Mv)
     num_experts = log_g.shape[0]
@@ -227,7 +315,7 @@ def _draw_count_map(
     ax.set_aspect("equal")
     ax.set_xlabel(context_labels(env, grid.dims)[0])
     ax.set_ylabel(context_labels(env, grid.dims)[1])
-    ax.set_title(title)
+    ax.set_title(title + _slice_text(env, grid))
     return fig
 
 

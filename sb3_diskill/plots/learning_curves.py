@@ -42,7 +42,9 @@ def plot_learning_curves(
     envs = list(curves)
     if not envs:
         raise ValueError("curves is empty: no runs to plot")
-    fig = Figure(figsize=(4.5 * len(envs), 3.2 * len(metrics)), layout="constrained")
+    # a title wider than a single column would crowd its panel's title: at least 6.5 in wide then
+    width = max(4.5 * len(envs), 6.5 if title else 0.0)
+    fig = Figure(figsize=(width, 3.2 * len(metrics)), layout="constrained")
     axes = fig.subplots(len(metrics), len(envs), squeeze=False)
     palette = iter(f"C{i}" for i in range(5, 100))
     colors: dict[str, str] = {}
@@ -68,7 +70,7 @@ def plot_learning_curves(
     if handles:
         fig.legend(handles, labels, loc="outside lower center", ncols=len(labels))
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, fontweight="bold")  # set apart from the panels' titles (the env ids) below it
     if path is not None:
         fig.savefig(path, dpi=120)
     return fig

@@ -25,6 +25,8 @@ class TaskPaths:
     :param limits: ((xmin, xmax), (ymin, ymax)) of the axes, or None (automatic)
     :param xlabel: label of the horizontal axis
     :param ylabel: label of the vertical axis
+    :param path_label: legend name of the paths (e.g. ``"ball path"``), or None (no legend entry)
+    :param boundary_label: legend name of the boundary (e.g. ``"table"``), or None (no legend entry)
     """
 
     paths: np.ndarray
@@ -35,6 +37,8 @@ class TaskPaths:
     limits: tuple[tuple[float, float], tuple[float, float]] | None = None
     xlabel: str = "x"
     ylabel: str = "y"
+    path_label: str | None = None
+    boundary_label: str | None = None
     extras: dict[str, Any] = field(default_factory=dict)
 
 

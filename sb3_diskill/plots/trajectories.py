@@ -237,20 +237,31 @@ def _draw_trajectories(
     params = _expert_params(policy, contexts[ctx_idx], experts, is_mean, rng)  # (R, dtheta)
     tp = find_path_extractor(env, path_fn)(env, contexts[ctx_idx], params)
     if tp.boundary is not None:
-        ax.plot(tp.boundary[:, 0], tp.boundary[:, 1], color="red", lw=1.0)
+        ax.plot(tp.boundary[:, 0], tp.boundary[:, 1], color="red", lw=1.0, label=tp.boundary_label or "_boundary")
     order = np.argsort(is_mean, kind="stable")  # samples first, means on top
+    labelled = tp.path_label is None  # the first mean path carries the paths' legend entry
     for r in order:
         color, path = colors[experts[r]], tp.paths[r]
         if path.shape[0] == 1:
             ax.scatter(*path[0], color=color, s=40 if is_mean[r] else 10, marker="o" if is_mean[r] else ".", zorder=3)
         else:
+            label = "_path"
+            if is_mean[r] and not labelled:
+                label, labelled = f"{tp.path_label} (colour: expert)", True
             ax.plot(
-                path[:, 0], path[:, 1], color=color, lw=2.0 if is_mean[r] else 0.7, alpha=1.0 if is_mean[r] else 0.5
+                path[:, 0],
+                path[:, 1],
+                color=color,
+                lw=2.0 if is_mean[r] else 0.7,
+                alpha=1.0 if is_mean[r] else 0.5,
+                label=label,
             )
         if is_mean[r] and tp.poses is not None:
             ax.plot(tp.poses[r, :, 0], tp.poses[r, :, 1], color=color, lw=1.5, marker="o", ms=2.5)
     if tp.targets is not None:
         _draw_targets(ax, np.asarray(tp.targets), tp.target_labels)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=7, framealpha=0.7)
     if tp.limits is not None:
         ax.set_xlim(*tp.limits[0])
         ax.set_ylim(*tp.limits[1])
@@ -279,7 +290,6 @@ def _draw_targets(ax: Axes, targets: np.ndarray, labels: tuple[str, ...] | None)
         ax.scatter(
             slots[:, j, 0], slots[:, j, 1], marker=marker, s=size, color=color, edgecolor="k", zorder=4, label=label
         )
-    ax.legend(loc="best", fontsize=7, framealpha=0.7)
 
 
 def plot_trajectory_panels(
@@ -328,4 +338,10 @@ def plot_trajectory_panels(
         fig.suptitle(candidates.title(kind))
         if contexts.shape[0] == 0:
             _say_none(axes[0], candidates.none_text(kind), "")
+    if contexts.shape[0]:
+        # equal-aspect panels wider than tall (a table seen from above) would leave the rest of the height blank
+        (x0, x1), (y0, y1) = axes[0].get_xlim(), axes[0].get_ylim()
+        ratio = abs(y1 - y0) / max(abs(x1 - x0), 1e-12)
+        extra = 1.9 if kind is not None else 1.3  # titles, tick and axis labels (and the figure's title)
+        fig.set_size_inches(4.3 * ncols, float(np.clip(3.6 * ratio + extra, 2.6, 4.4)))
     return fig

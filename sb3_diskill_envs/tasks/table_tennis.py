@@ -394,7 +394,16 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
         paths = np.take_along_axis(ball, rows[..., None], axis=1)[:, :: self.frame_skip]  # (B, T + 1, 2)
         corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]]) * [TABLE_HALF_LENGTH, TABLE_HALF_WIDTH]
         _, _, goal = self._split(np.asarray(contexts, dtype=np.float64))
-        return {"paths": paths, "targets": goal, "boundary": corners, "xlabel": "x (m)", "ylabel": "y (m)"}
+        return {
+            "paths": paths,
+            "targets": goal,
+            "target_labels": ("goal",),
+            "boundary": corners,
+            "boundary_label": "table",
+            "path_label": "ball path",
+            "xlabel": "x (m)",
+            "ylabel": "y (m)",
+        }
 
     # --------------------------------------------------------------------------------------- returns
     def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
