@@ -14,6 +14,13 @@ last checkpoint's evaluation (``final evaluation at <episodes> episodes (<n> con
 (flagged where whole iterations end past the budget) and the seconds spent evaluating (``eval_s`` in
 ``summary.json``). ``--eval-freq`` is rounded to a multiple of the
 algorithm's episodes per iteration (evaluations happen at iteration ends), so checkpoints are evenly spaced.
+The contexts of an evaluation follow the budget unless given, so that evaluating stays under a tenth of a run at any
+budget (:func:`~sb3_diskill.evaluate.specs.default_eval_contexts`): ``--n-eval-contexts`` ``min(500, max(10, budget
+// 200))`` and ``--n-diversity-contexts`` a fifth of that, ``min(100, max(2, budget // 1000))``: 500 and 100 from
+100,000 episodes on, 100 and 20 at 20,000, 10 and 2 at 2,000 (measured on Reacher5L-v0 in CPU time: diskill trains
+at 9.4 ms an episode and evaluates at 5 ms a context plus 45 ms a diversity context, so the ~11 evaluations of the
+default ``--eval-freq`` cost about 8% of training; BBRL about 4%). ``--resume`` and ``--extend`` keep a run's own
+values from its ``config.json`` where the flags are not given (the log says so when they differ from the default).
 ``ppo`` (SB3's PPO, the paper's step-based baseline) runs on the task's step-based twin, counted and evaluated in
 episodes (:mod:`sb3_diskill.evaluate.step_based`; no diversity metrics, no Figure 2 plots).
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from sb3_diskill.evaluate.aggregate import aggregate
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
 from sb3_diskill.evaluate.launch import run_experiments
-from sb3_diskill.evaluate.runs import extendable_budget, resume_mismatch
+from sb3_diskill.evaluate.runs import extendable_budget, keep_saved_settings, resume_mismatch
 from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, build_specs
 
 
@@ -45,9 +45,17 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed-offset", type=int, default=0, help="first seed")
     parser.add_argument("--budget", type=int, help="episodes per run (default: the YAML's n_timesteps)")
     parser.add_argument("--eval-freq", type=int, help="evaluate every this many episodes (default: budget / 10)")
-    parser.add_argument("--n-eval-contexts", type=int, default=500, help="contexts per evaluation")
     parser.add_argument(
-        "--n-diversity-contexts", type=int, default=100, help="of those, measured for diversity (0: none)"
+        "--n-eval-contexts",
+        type=int,
+        help="contexts per evaluation (default: min(500, max(10, budget // 200)), 500 from 100,000 episodes on, so "
+        "that evaluating stays under a tenth of a run; a resumed or extended run keeps its config.json's)",
+    )
+    parser.add_argument(
+        "--n-diversity-contexts",
+        type=int,
+        help="of those, measured for diversity (0: none; default: a fifth of the default contexts, min(100, max(2, "
+        "budget // 1000)); a resumed or extended run keeps its config.json's)",
     )
     parser.add_argument("--out", required=True, help="results folder")
     parser.add_argument("--workers", type=int, help="parallel processes (default: CPU cores; 0: in this process)")
@@ -101,10 +109,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         parser.error("--algos and --envs are required unless --aggregate-only")
     if args.aggregate_only and not Path(args.out).is_dir():
         parser.error(f"--out {args.out}: no such folder (--aggregate-only reads the runs in it)")
-    if args.n_diversity_contexts < 0:
+    if args.n_diversity_contexts is not None and args.n_diversity_contexts < 0:
         parser.error(f"--n-diversity-contexts must be >= 0, got {args.n_diversity_contexts}")
-    for name in ("seeds", "threads", "n_eval_contexts", "reps", "runs_per_process"):
-        if getattr(args, name) < 1:
+    for name in ("seeds", "threads", "n_eval_contexts", "reps", "runs_per_process"):  # None: the budget's default
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("budget", "eval_freq"):  # None: the YAML's n_timesteps / budget // 10
         if getattr(args, name) is not None and getattr(args, name) < 1:
@@ -143,9 +151,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         todo, unfinished = [], []
         deadline = None if args.time_limit is None else time.time() + args.time_limit
+        # settings whose defaults follow the budget: a run continued (--resume, --extend) keeps its own unless given
+        defaulted = tuple(key for key in ("n_eval_contexts", "n_diversity_contexts") if getattr(args, key) is None)
         for spec in specs:
             run_dir, name = Path(spec.run_dir), f"{spec.algo} on {spec.env_id} seed {spec.seed}"
             finished_at = None if args.overwrite else extendable_budget(run_dir)
+            continued = finished_at is not None or (run_dir / CHECKPOINT_NAME).is_file()
+            if (args.resume or args.extend) and continued and defaulted:
+                kept = keep_saved_settings(spec, run_dir, defaulted)
+                if kept:
+                    log(f"{name}: keeping the run's own settings ({'; '.join(kept)})")
             if finished_at is not None and args.extend and finished_at < spec.budget:
                 mismatch = resume_mismatch(asdict(spec), run_dir, extend=True)
                 if mismatch:

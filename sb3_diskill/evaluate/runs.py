@@ -222,6 +222,28 @@ def resume_mismatch(spec: dict[str, Any], run_dir: Path, extend: bool = False) -
     ]
 
 
+def keep_saved_settings(spec: Any, run_dir: Path, keys: tuple[str, ...]) -> list[str]:
+    """Set ``keys`` of ``spec`` to the values of the run folder's ``config.json``: a resumed or extended run keeps
+    the settings it was made with where the command line did not give them (a default that follows the budget, as
+    the evaluation contexts' do, would otherwise differ from the run's and :func:`resume_mismatch` refuse it).
+
+    :param spec: the run's :class:`~sb3_diskill.evaluate.specs.RunSpec` (changed in place)
+    :param run_dir: its folder
+    :param keys: the spec's fields whose command-line flags were not given
+    :return: "key: default -> saved" per value changed (none without a ``config.json``)
+    """
+    config = run_dir / "config.json"
+    if not config.is_file():
+        return []
+    saved = {**_spec_defaults(), **json.loads(config.read_text())}  # a key added since the run started: its default
+    changed = []
+    for key in keys:
+        if key in saved and saved[key] != getattr(spec, key):
+            changed.append(f"{key}: {getattr(spec, key)!r} -> {saved[key]!r}")
+            setattr(spec, key, saved[key])
+    return changed
+
+
 def finished_summaries(run_dir: Path) -> dict[int, Path]:
     """The summaries a run folder keeps of the budgets its run finished at: budget -> ``summary_<budget>.json``
     (the earlier budgets of an extended run) or ``summary.json`` (the last one, while it is the run's verdict)."""

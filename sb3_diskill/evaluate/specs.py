@@ -197,6 +197,32 @@ def episodes_per_iteration(cls: type, hyperparams: dict[str, Any]) -> int | None
     return None
 
 
+#: the evaluation defaults of large budgets (the paper's protocol): contexts per evaluation, of them for diversity
+EVAL_CONTEXTS, DIVERSITY_CONTEXTS = 500, 100
+#: budget episodes per default evaluation context: below 200 x 500 = 100,000 episodes the defaults shrink with the
+#: budget. Measured (CPU time, Reacher5L-v0, diskill at the YAML's settings): training 9.4 ms an episode, an
+#: evaluation 5 ms a context plus 45 ms a diversity context, i.e. 14 ms a context at one diversity context in five;
+#: with the ~11 evaluations of the default --eval-freq (budget / 10) that is 11 x 14 / 200 = 0.8 ms a budget
+#: episode, about 8% of training (BBRL: 4 ms a context, diversity nearly free, 5.4 ms an episode of training: 4%)
+EPISODES_PER_EVAL_CONTEXT = 200
+#: the fewest default contexts per evaluation (tiny budgets: a final value of fewer would say little)
+MIN_EVAL_CONTEXTS = 10
+
+
+def default_eval_contexts(budget: int) -> tuple[int, int]:
+    """The default ``--n-eval-contexts`` and ``--n-diversity-contexts`` of a run of ``budget`` episodes.
+
+    ``min(500, max(10, budget // 200))`` contexts per evaluation, diversity on a fifth of them (``min(100, max(2,
+    budget // 1000))``): 500 and 100 from 100,000 episodes on (the campaigns' settings, unchanged), 100 and 20 at
+    20,000, 10 and 2 at 2,000, so that evaluating stays under a tenth of a run (:data:`EPISODES_PER_EVAL_CONTEXT`).
+
+    :param budget: the run's episode budget
+    :return: (contexts per evaluation, contexts of them measured for diversity)
+    """
+    contexts = min(EVAL_CONTEXTS, max(MIN_EVAL_CONTEXTS, int(budget) // EPISODES_PER_EVAL_CONTEXT))
+    return contexts, contexts * DIVERSITY_CONTEXTS // EVAL_CONTEXTS
+
+
 def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[RunSpec]:
     """Resolve hyperparameters and check them against the constructors, before anything starts."""
     overrides = parse_overrides(args.hyperparams_overrides or [])
@@ -254,6 +280,18 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                 aligned = round(eval_freq / per_iteration) * per_iteration
                 log(f"{algo} on {env_id}: eval_freq {eval_freq} -> {aligned} (a multiple of {per_iteration} episodes)")
                 eval_freq = aligned
+            # None: not given; the budget's default (a resumed or extended run keeps its own: cli.main)
+            n_eval, n_diversity = default_eval_contexts(int(budget))
+            given_eval = getattr(args, "n_eval_contexts", None)
+            given_diversity = getattr(args, "n_diversity_contexts", None)
+            if given_eval is None or given_diversity is None:
+                log(
+                    f"{algo} on {env_id}: {n_eval if given_eval is None else given_eval} contexts per evaluation, "
+                    f"diversity on {n_diversity if given_diversity is None else given_diversity} "
+                    f"(the defaults of a budget of {int(budget)} episodes where not given)"
+                )
+            n_eval = n_eval if given_eval is None else int(given_eval)
+            n_diversity = n_diversity if given_diversity is None else int(given_diversity)
             for seed in range(args.seed_offset, args.seed_offset + args.seeds):
                 specs.append(
                     RunSpec(
@@ -262,7 +300,7 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                         seed=seed,
                         budget=int(budget),
                         eval_freq=int(eval_freq),
-                        n_eval_contexts=args.n_eval_contexts,
+                        n_eval_contexts=n_eval,
                         run_dir=str(run_dir_of(Path(args.out), algo, env_id, seed)),
                         policy=policy,
                         hyperparams=hyperparams,
@@ -272,7 +310,7 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                         analysis_freq=args.analysis_freq,
                         threads=args.threads,
                         verbose=args.verbose,
-                        n_diversity_contexts=int(getattr(args, "n_diversity_contexts", 100)),
+                        n_diversity_contexts=n_diversity,
                         resume=bool(getattr(args, "resume", False) or getattr(args, "extend", False)),
                         extend=bool(getattr(args, "extend", False)),
                         checkpoint_interval=float(getattr(args, "checkpoint_interval", 600.0)),
