@@ -132,11 +132,7 @@ def _context_regions_1d(policy: Any, env: Any, ax: Axes | None, resolution: int)
         for o, color in enumerate(expert_colors(num_experts)):
             ax.plot(xs[valid], weights[o], color=color, lw=1.8, label=f"expert {o}")
         ax.legend(loc="best", fontsize=7, framealpha=0.7, ncols=1 + (num_experts > 5))
-    ax.set_xlim(xs[0], xs[-1])
-    ax.set_ylim(0.0, 1.05)
-    ax.set_xlabel(context_label(env, 0))
-    ax.set_ylabel("pi(c|o) / max_c pi(c|o)")
-    ax.set_title(f"(a) per-expert context distributions, K={num_experts}")
+    _label_line_axes(ax, env, xs, "pi(c|o) / max_c pi(c|o)", f"(a) per-expert context distributions, K={num_experts}")
     return fig
 
 
@@ -157,12 +153,17 @@ def _active_experts_1d(policy: Any, env: Any, ax: Axes | None, threshold: float 
         counts.set_yticks(np.unique(np.linspace(0, num_experts, min(num_experts + 1, 11)).round().astype(int)))
         counts.set_ylabel("active experts (black)")
         ax.legend(loc="best", fontsize=7, framealpha=0.7)
+    _label_line_axes(ax, env, xs, "gating pi(o|c)", f"(b) gating and active experts per context, K={num_experts}")
+    return fig
+
+
+def _label_line_axes(ax: Axes, env: Any, xs: np.ndarray, ylabel: str, title: str) -> None:
+    """Axes of a curve over a 1-D context line: the line's extent, values in [0, 1], labels and title."""
     ax.set_xlim(xs[0], xs[-1])
     ax.set_ylim(0.0, 1.05)
     ax.set_xlabel(context_label(env, 0))
-    ax.set_ylabel("gating pi(o|c)")
-    ax.set_title(f"(b) gating and active experts per context, K={num_experts}")
-    return fig
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
 
 
 def _slice_text(env: Any, grid: ContextGrid) -> str:
