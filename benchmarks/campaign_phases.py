@@ -49,7 +49,9 @@ import torch as th  # noqa: E402, F401  (the imports of a worker, timed below)
 from stable_baselines3.common import logger as sb3_logger  # noqa: E402
 
 import sb3_diskill_envs  # noqa: E402, F401
-from sb3_diskill.common import black_box_algorithm, diversity, evaluation, tb_callbacks  # noqa: E402
+from sb3_diskill.analysis import diversity, evaluation  # noqa: E402
+from sb3_diskill.callbacks import tensorboard as tb_callbacks  # noqa: E402
+from sb3_diskill.common import black_box_algorithm  # noqa: E402
 from sb3_diskill.common.black_box_algorithm import BlackBoxAlgorithm  # noqa: E402
 from sb3_diskill.evaluate import checkpoints, runs  # noqa: E402
 from sb3_diskill.evaluate.cli import parse_args  # noqa: E402

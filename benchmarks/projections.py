@@ -16,7 +16,7 @@ import time
 import torch
 from machine import describe_machine  # benchmarks/machine.py (the script's folder is on sys.path)
 
-from sb3_diskill.common.projections import TrustRegionProjection, project_cov_kl, trust_region_loss
+from sb3_diskill.moe.projections import TrustRegionProjection, project_cov_kl, trust_region_loss
 
 
 def _random_factors(k: int, d: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

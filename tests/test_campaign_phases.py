@@ -130,8 +130,8 @@ def test_diversity_takes_the_protocols_episodes_and_gives_the_same_result(env_id
     import numpy as np
 
     from sb3_diskill import DiSkilL
-    from sb3_diskill.common.diversity import evaluate_diversity
-    from sb3_diskill.common.evaluation import black_box_env, evaluate_black_box
+    from sb3_diskill.analysis.diversity import evaluate_diversity
+    from sb3_diskill.analysis.evaluation import black_box_env, evaluate_black_box
 
     env = gym.make(env_id)
     model = DiSkilL("MPPolicy", env, seed=0, **TINY)

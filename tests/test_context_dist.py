@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_diskill.common.context_dist import EnergyContextDistribution
+from sb3_diskill.moe.context_dist import EnergyContextDistribution
 
 K, DC = 3, 2
 

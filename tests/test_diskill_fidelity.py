@@ -11,12 +11,12 @@ import torch as th
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
 from sb3_diskill import DiSkilL
-from sb3_diskill.common import gaussian
-from sb3_diskill.common.context_dist import EnergyContextDistribution
-from sb3_diskill.common.expert_objective import ExpertObjective
-from sb3_diskill.common.mixture import log_gating
-from sb3_diskill.common.projections import TrustRegionProjection, kl_mean_part, trust_region_loss
 from sb3_diskill.diskill.diskill import sampled_log_context_probs
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.context_dist import EnergyContextDistribution
+from sb3_diskill.moe.expert_objective import ExpertObjective
+from sb3_diskill.moe.mixture import log_gating
+from sb3_diskill.moe.projections import TrustRegionProjection, kl_mean_part, trust_region_loss
 from tests.sizes import TINY
 
 BANDIT = "diskill/MultimodalBandit-v0"

@@ -15,13 +15,13 @@ from stable_baselines3.common.logger import configure
 
 import sb3_diskill_envs  # noqa: F401  (registers the ids)
 from sb3_diskill import BBRL, DiSkilL
-from sb3_diskill.common.diversity import (
+from sb3_diskill.analysis.diversity import (
     THRESHOLD_RTOL,
     active_threshold,
     diversity_from_outcomes,
     evaluate_diversity,
 )
-from sb3_diskill.common.evaluation import BlackBoxEvalCallback, load_evaluations
+from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback, load_evaluations
 from sb3_diskill.evaluate.aggregate import aggregate
 from sb3_diskill_envs.execution import EpisodeRecord
 from sb3_diskill_envs.tasks.box_pushing_rules import BOX_START

@@ -17,10 +17,10 @@ import pytest
 import torch as th
 
 from sb3_diskill import DiSkilL
-from sb3_diskill.common.energy_backprop import EnergyBackprop, supports_energy_backprop
-from sb3_diskill.common.networks import BatchedMLP
 from sb3_diskill.diskill.context_objective import ContextObjective
 from sb3_diskill.diskill.diskill import sampled_log_context_probs
+from sb3_diskill.moe.energy_backprop import EnergyBackprop, supports_energy_backprop
+from sb3_diskill.moe.networks import BatchedMLP
 from tests.sizes import TINY
 
 BANDIT = "diskill/MultimodalBandit-v0"

@@ -18,8 +18,8 @@ from stable_baselines3.common.logger import configure
 
 from sb3_diskill import BBRL, DiSkilL
 from sb3_diskill import evaluate as cli
-from sb3_diskill.common.aggregation import iqm, iqm_interval_estimates, rliable_available
-from sb3_diskill.common.evaluation import BlackBoxEvalCallback, evaluate_black_box
+from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback, evaluate_black_box
+from sb3_diskill.evaluate.aggregation import iqm, iqm_interval_estimates, rliable_available
 from tests.sizes import TINY, TINY_BBRL
 
 BANDIT = "diskill/MultimodalBandit-v0"

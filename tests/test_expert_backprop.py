@@ -10,11 +10,11 @@ import pytest
 import torch as th
 
 from sb3_diskill import BBRL, DiSkilL
-from sb3_diskill.common import gaussian
-from sb3_diskill.common.expert_objective import ExpertObjective
-from sb3_diskill.common.experts import GaussianExperts
-from sb3_diskill.common.projections import TrustRegionProjection
-from sb3_diskill.common.updates import expert_update, normalize_per_expert
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.expert_objective import ExpertObjective
+from sb3_diskill.moe.experts import GaussianExperts
+from sb3_diskill.moe.projections import TrustRegionProjection
+from sb3_diskill.moe.updates import expert_update, normalize_per_expert
 from tests.sizes import TINY, TINY_BBRL
 
 BANDIT = "diskill/MultimodalBandit-v0"

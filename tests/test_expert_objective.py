@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_diskill.common import gaussian
-from sb3_diskill.common.expert_objective import ExpertObjective
-from sb3_diskill.common.projections import TrustRegionProjection, kl_eta_from_spectrum, trust_region_loss
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.expert_objective import ExpertObjective
+from sb3_diskill.moe.projections import TrustRegionProjection, kl_eta_from_spectrum, trust_region_loss
 
 F64 = th.float64
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import torch as th
 
-from sb3_diskill.common import gaussian
-from sb3_diskill.common.critics import ExpertCritics
-from sb3_diskill.common.experts import GaussianExperts
-from sb3_diskill.common.projections import TrustRegionProjection
-from sb3_diskill.common.updates import (
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.critics import ExpertCritics
+from sb3_diskill.moe.experts import GaussianExperts
+from sb3_diskill.moe.projections import TrustRegionProjection
+from sb3_diskill.moe.updates import (
     clip_grad_norm_per_member,
     critic_update,
     expert_update,
@@ -79,7 +79,7 @@ def test_critic_update_fits_returns():
 
 
 def test_torch_threads_restores_the_thread_count():
-    from sb3_diskill.common.updates import torch_threads
+    from sb3_diskill.moe.updates import torch_threads
 
     before = th.get_num_threads()
     with torch_threads(1):

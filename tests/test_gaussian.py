@@ -1,4 +1,4 @@
-"""Tests for sb3_diskill.common.gaussian (full-covariance Gaussian utilities)."""
+"""Tests for sb3_diskill.moe.gaussian (full-covariance Gaussian utilities)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.distributions import MultivariateNormal, kl_divergence
 
-from sb3_diskill.common.gaussian import (
+from sb3_diskill.moe.gaussian import (
     CholeskyParameter,
     _tril_solve_vec,
     entropy,

@@ -7,8 +7,8 @@ import math
 import pytest
 import torch as th
 
-from sb3_diskill.common.context_dist import EnergyContextDistribution
-from sb3_diskill.common.mixture import active_experts, effective_num_experts, log_gating, log_responsibilities
+from sb3_diskill.moe.context_dist import EnergyContextDistribution
+from sb3_diskill.moe.mixture import active_experts, effective_num_experts, log_gating, log_responsibilities
 
 
 def test_gating_sums_to_one_for_every_context():

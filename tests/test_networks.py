@@ -9,8 +9,8 @@ import pytest
 import torch as th
 from torch import nn
 
-from sb3_diskill.common.critics import ExpertCritics
-from sb3_diskill.common.networks import BatchedMLP, BoxNormalizer, Tanh, get_activation_class
+from sb3_diskill.moe.critics import ExpertCritics
+from sb3_diskill.moe.networks import BatchedMLP, BoxNormalizer, Tanh, get_activation_class
 
 
 def _member_as_sequential(net: BatchedMLP, k: int) -> nn.Sequential:

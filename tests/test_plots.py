@@ -17,9 +17,9 @@ from stable_baselines3.common.logger import configure
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_diskill import BBRL, DiSkilL, plots
-from sb3_diskill.common.diversity import evaluate_diversity
-from sb3_diskill.common.mixture import active_threshold
-from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback, model_hparams
+from sb3_diskill.analysis.diversity import evaluate_diversity
+from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback, model_hparams
+from sb3_diskill.moe.mixture import active_threshold
 from sb3_diskill.plots import analysis
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
 from sb3_diskill_envs.tasks.reacher import LINK_LENGTHS

@@ -1,4 +1,4 @@
-"""Tests for sb3_diskill.common.projections (differentiable trust-region projection layers)."""
+"""Tests for sb3_diskill.moe.projections (differentiable trust-region projection layers)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from sb3_diskill.common.gaussian import CholeskyParameter, kl, kl_cov_part, kl_mean_part
-from sb3_diskill.common.projections import (
+from sb3_diskill.moe.gaussian import CholeskyParameter, kl, kl_cov_part, kl_mean_part
+from sb3_diskill.moe.projections import (
     TrustRegionProjection,
     euclidean_mean_distance,
     frob_cov_distance,
@@ -205,7 +205,7 @@ def test_gradcheck_kl_cov_wrt_old_and_scalar(gen):
 
 def test_implicit_gradient_matters(gen):
     """The gradient through eta is not negligible: detaching eta would give a different gradient."""
-    from sb3_diskill.common import projections as proj_mod
+    from sb3_diskill.moe import projections as proj_mod
 
     chol_old = _rand_chol(1, 3, gen)
     chol = _perturb(chol_old, 0.5, gen).requires_grad_()

@@ -29,7 +29,7 @@ from sb3_diskill.common.safe_io import (
     resolve_inside,
     safe_custom_objects,
 )
-from sb3_diskill.common.updates import NonFiniteUpdateError, StateSnapshot, transaction
+from sb3_diskill.moe.updates import NonFiniteUpdateError, StateSnapshot, transaction
 from tests.sizes import TINY
 
 BANDIT = "diskill/MultimodalBandit-v0"

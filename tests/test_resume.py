@@ -365,7 +365,7 @@ def test_diverse_episodes_pick_the_context_with_most_modes():
     import gymnasium as gym
 
     from sb3_diskill import DiSkilL
-    from sb3_diskill.common.diversity import evaluate_diversity
+    from sb3_diskill.analysis.diversity import evaluate_diversity
     from sb3_diskill.evaluate.export import diverse_episodes
 
     env = gym.make(BANDIT, success_radius=1.2)

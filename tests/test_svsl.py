@@ -11,7 +11,7 @@ import torch as th
 from gymnasium.envs.registration import registry
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
-from sb3_diskill.common import gaussian
+from sb3_diskill.moe import gaussian
 from sb3_diskill.svsl import SVSL, SVSLPolicy
 from sb3_diskill.svsl.more import (
     fit_quadratic_surrogate,

@@ -20,8 +20,8 @@ import pytest
 from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
+from sb3_diskill.analysis.evaluation import EvalResult, evaluate_black_box
 from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
-from sb3_diskill.common.evaluation import EvalResult, evaluate_black_box
 from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.export import env_name
 from sb3_diskill.evaluate.specs import load_algo_class

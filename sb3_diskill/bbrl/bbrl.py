@@ -14,10 +14,10 @@ from torch import nn
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.bbrl.policies import BBRLPolicy
-from sb3_diskill.common import gaussian
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
-from sb3_diskill.common.projections import TrustRegionProjection
-from sb3_diskill.common.updates import check_expert_update_backend, critic_update, expert_update, normalize_per_expert
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.projections import TrustRegionProjection
+from sb3_diskill.moe.updates import check_expert_update_backend, critic_update, expert_update, normalize_per_expert
 
 
 class BBRL(BlackBoxAlgorithm):
@@ -49,7 +49,7 @@ class BBRL(BlackBoxAlgorithm):
         is overwritten with its projection after every update anyway
     :param expert_update_backend: how the expert update's epochs compute the gradient of Eq. 7: ``"fused"`` (the
         closed-form gradient of the KL projection's objective,
-        :meth:`~sb3_diskill.common.expert_objective.ExpertObjective.loss_and_grads`; the same update to rounding),
+        :meth:`~sb3_diskill.moe.expert_objective.ExpertObjective.loss_and_grads`; the same update to rounding),
         ``"autograd"`` (``loss.backward()``, the reference) or ``"auto"`` (default: fused for the KL projection,
         autograd for W2 and Frobenius)
     :param normalize_advantages: standardise the advantages

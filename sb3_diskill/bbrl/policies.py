@@ -9,7 +9,7 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
-from sb3_diskill.common.policies import ExpertsPolicy
+from sb3_diskill.moe.policies import ExpertsPolicy
 
 
 class BBRLPolicy(ExpertsPolicy):

@@ -36,7 +36,6 @@ from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_diskill.common.monitor_rows import episode_monitor, record_monitor_rows
-from sb3_diskill.common.policies import predict_contexts
 from sb3_diskill.common.safe_io import (
     SPEC_KEY,
     atomic_path,
@@ -45,7 +44,8 @@ from sb3_diskill.common.safe_io import (
     safe_custom_objects,
     zip_target,
 )
-from sb3_diskill.common.updates import StateSnapshot, UpdateResult, transaction
+from sb3_diskill.moe.policies import predict_contexts
+from sb3_diskill.moe.updates import StateSnapshot, UpdateResult, transaction
 from sb3_diskill.zoo import PaperSettingsWarning, hyperparams_path, paper_entry, paper_hyperparams
 from sb3_diskill_envs.mp.black_box import check_count, in_box
 
@@ -132,7 +132,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         torch's threads wait for each other at every operation, so a second one gains little on an idle machine
         and collapses when another process takes a core (README, "Threads"; ``benchmarks/threads.py``)
     :param tensorboard_analysis_freq: when the run logs to TensorBoard, :meth:`learn` adds a
-        :class:`~sb3_diskill.common.tb_callbacks.TensorBoardAnalysisCallback`: the hyperparameters at the start and
+        :class:`~sb3_diskill.callbacks.tensorboard.TensorBoardAnalysisCallback`: the hyperparameters at the start and
         the paper's Figure 2 plots every ``tensorboard_analysis_freq`` iterations (``eval/context_regions``,
         ``eval/active_experts``, ``eval/trajectories_solved``, ``eval/trajectories_unsolved``); 0 adds none (a
         callback of that class passed to ``learn`` replaces it)
@@ -420,7 +420,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         optimizers: Sequence[th.optim.Optimizer] = (),
         attributes: Sequence[str] = (),
     ) -> AbstractContextManager[UpdateResult]:
-        """One update as a transaction (:func:`~sb3_diskill.common.updates.transaction`): a non-finite loss,
+        """One update as a transaction (:func:`~sb3_diskill.moe.updates.transaction`): a non-finite loss,
         gradient or new parameter undoes it (``modules``, ``optimizers`` and the model's ``attributes``), counts it
         in ``train/skipped_updates`` and training goes on.
 
@@ -622,7 +622,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         """SB3's callback set-up, plus the default TensorBoard analysis callback (``tensorboard_analysis_freq``)."""
-        from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback  # it imports plotting lazily
+        from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback  # it imports plotting lazily
 
         freq = getattr(self, "tensorboard_analysis_freq", DEFAULT_ANALYSIS_FREQ)  # older files lack it
         logs_tensorboard = any(isinstance(f, TensorBoardOutputFormat) for f in self.logger.output_formats)

@@ -268,7 +268,7 @@ def describe(value: Any, policy_aliases: Mapping[str, type] | None = None) -> di
     from gymnasium import spaces
     from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule, LinearSchedule
 
-    from sb3_diskill.common.projections import TrustRegionProjection
+    from sb3_diskill.moe.projections import TrustRegionProjection
     from sb3_diskill.svsl.punishment import BallDistancePunishment, BoxDistancePunishment, NearestValidPunishment
 
     aliases = dict(policy_aliases or {})
@@ -381,7 +381,7 @@ def rebuild(spec: Any, policy_aliases: Mapping[str, type], where: str) -> Any:
     from gymnasium import spaces
     from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule, LinearSchedule
 
-    from sb3_diskill.common.projections import TrustRegionProjection
+    from sb3_diskill.moe.projections import TrustRegionProjection
     from sb3_diskill.svsl.punishment import BallDistancePunishment, BoxDistancePunishment, NearestValidPunishment
 
     if not isinstance(spec, dict) or not isinstance(spec.get("kind"), str):

@@ -18,7 +18,7 @@ Gradients, per expert, with ``dl_j / dphi_i = delta_ij - p_i``:
   onto the batch, ``d/dphi = A - p sum(a)`` for ``"env_batch"`` (``A`` the scatter of ``a``) and the scatter of
   ``a - q sum(a)`` for ``"expert_samples"`` (``q`` the softmax over the n samples).
 
-:class:`~sb3_diskill.common.energy_backprop.EnergyBackprop` carries ``dL/dphi`` through the networks. The autograd
+:class:`~sb3_diskill.moe.energy_backprop.EnergyBackprop` carries ``dL/dphi`` through the networks. The autograd
 path (``DiSkilL(context_update_backend="autograd")``) computes the same loss with ``loss.backward()``; the two agree
 to rounding (``tests/test_energy_backprop.py``).
 """

@@ -13,20 +13,20 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
-from sb3_diskill.common import gaussian
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
-from sb3_diskill.common.energy_backprop import EnergyBackprop, supports_energy_backprop
-from sb3_diskill.common.mixture import active_experts, log_gating, log_responsibilities
-from sb3_diskill.common.projections import TrustRegionProjection
-from sb3_diskill.common.updates import (
+from sb3_diskill.diskill.context_objective import ContextObjective
+from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.energy_backprop import EnergyBackprop, supports_energy_backprop
+from sb3_diskill.moe.mixture import active_experts, log_gating, log_responsibilities
+from sb3_diskill.moe.projections import TrustRegionProjection
+from sb3_diskill.moe.updates import (
     check_expert_update_backend,
     clip_grad_norm_per_member,
     critic_update,
     expert_update,
     normalize_per_expert,
 )
-from sb3_diskill.diskill.context_objective import ContextObjective
-from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
 
 SelfDiSkilL = TypeVar("SelfDiSkilL", bound="DiSkilL")
 
@@ -97,7 +97,7 @@ class DiSkilL(BlackBoxAlgorithm):
         is overwritten with its projection after every update anyway
     :param expert_update_backend: how the expert update's epochs compute the gradient of Eq. 7: ``"fused"`` (the
         closed-form gradient of the KL projection's objective,
-        :meth:`~sb3_diskill.common.expert_objective.ExpertObjective.loss_and_grads`; the same update to rounding),
+        :meth:`~sb3_diskill.moe.expert_objective.ExpertObjective.loss_and_grads`; the same update to rounding),
         ``"autograd"`` (``loss.backward()``, the reference) or ``"auto"`` (default: fused for the KL projection,
         autograd for W2 and Frobenius)
     :param normalize_advantages: standardise the experts' advantages per expert
@@ -116,7 +116,7 @@ class DiSkilL(BlackBoxAlgorithm):
     :param curriculum: False gives the ablations Di-SkilL V2/V3: log pi~(o|c) = 0 in Eq. 8 (use with
         a large ``beta``, 2000 in the paper)
     :param context_update_backend: how the context update's epochs compute their gradients: ``"fused"`` (the
-        closed-form backward of the tanh energy networks, :class:`~sb3_diskill.common.energy_backprop.EnergyBackprop`
+        closed-form backward of the tanh energy networks, :class:`~sb3_diskill.moe.energy_backprop.EnergyBackprop`
         with :class:`~sb3_diskill.diskill.context_objective.ContextObjective`: the same update to rounding, about
         0.4x the time), ``"autograd"`` (``loss.backward()``, the reference) or ``"auto"`` (default: fused where the
         energy networks are tanh MLPs, autograd for other activations)

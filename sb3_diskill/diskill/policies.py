@@ -15,9 +15,9 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
-from sb3_diskill.common.context_dist import EnergyContextDistribution
-from sb3_diskill.common.mixture import log_gating
-from sb3_diskill.common.policies import ExpertsPolicy
+from sb3_diskill.moe.context_dist import EnergyContextDistribution
+from sb3_diskill.moe.mixture import log_gating
+from sb3_diskill.moe.policies import ExpertsPolicy
 
 
 class MPPolicy(ExpertsPolicy):

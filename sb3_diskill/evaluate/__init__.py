@@ -1,7 +1,7 @@
 """``python -m sb3_diskill.evaluate``: N seeds x algorithms x tasks, evaluated with the paper's protocol and aggregated.
 
 Every run trains one algorithm on one task with one seed for ``--budget`` episodes and evaluates it
-every ``--eval-freq`` episodes with :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback`
+every ``--eval-freq`` episodes with :class:`~sb3_diskill.analysis.evaluation.BlackBoxEvalCallback`
 (contexts from p(c), expert sampled from the gating, the expert's mean executed). A run writes to
 ``<out>/<algo>/<env id>/seed_<k>/``: ``evaluations.npz`` (SB3's EvalCallback layout plus ``successes``),
 ``tb/`` (TensorBoard events and ``progress.csv``; hyperparameters in the HPARAMS tab, per-expert scalars

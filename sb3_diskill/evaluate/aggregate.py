@@ -12,7 +12,7 @@ import numpy as np
 
 from sb3_diskill.evaluate.specs import ALGOS
 
-#: Diversity metrics of :func:`~sb3_diskill.common.evaluation.load_evaluations` (per checkpoint, averaged over the
+#: Diversity metrics of :func:`~sb3_diskill.analysis.evaluation.load_evaluations` (per checkpoint, averaged over the
 #: diversity contexts; NaN where a run has none): key (column prefix in results.csv) -> header in results.md
 DIVERSITY_METRICS = {
     "successful_skills": "successful skills per context",
@@ -70,7 +70,7 @@ def collect_runs(
     :param out: the results folder
     :param finished_only: only runs with a ``summary.json`` (unfinished runs of a campaign left out)
     """
-    from sb3_diskill.common.evaluation import load_evaluations
+    from sb3_diskill.analysis.evaluation import load_evaluations
 
     runs: dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]] = {}
     for npz in sorted(out.rglob("evaluations.npz")):
@@ -181,7 +181,7 @@ def aggregate(
 
     Seeds of one (algorithm, task) are cut to their common number of checkpoints (a warning says so). Besides
     return and success rate, the diversity metrics (:data:`DIVERSITY_METRICS`, see
-    :mod:`sb3_diskill.common.diversity`) get the same IQM and bootstrap CIs; they are NaN for an (algorithm, task)
+    :mod:`sb3_diskill.analysis.diversity`) get the same IQM and bootstrap CIs; they are NaN for an (algorithm, task)
     where a seed has no value (runs without diversity arrays; ``solution_modes`` of tasks without mode labels).
 
     :param out: the results folder
@@ -191,12 +191,12 @@ def aggregate(
     :param algos: only these algorithms (None: all found)
     :param envs: only these tasks (None: all found)
     :param log: where messages go
-    :param backend: bootstrap of :func:`~sb3_diskill.common.aggregation.iqm_interval_estimates`: ``"auto"``
+    :param backend: bootstrap of :func:`~sb3_diskill.evaluate.aggregation.iqm_interval_estimates`: ``"auto"``
         (rliable where it imports), ``"rliable"`` or ``"numpy"`` (the same bootstrap, vectorised: much faster)
     :param finished_only: aggregate only finished runs (with a ``summary.json``)
     :return: one row per (task, algorithm, checkpoint)
     """
-    from sb3_diskill.common.aggregation import iqm_interval_estimates, rliable_available
+    from sb3_diskill.evaluate.aggregation import iqm_interval_estimates, rliable_available
     from sb3_diskill.plots import plot_learning_curves
 
     runs = {

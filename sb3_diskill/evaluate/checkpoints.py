@@ -8,7 +8,7 @@ A checkpoint (``<run folder>/checkpoint.zip``) holds everything the rest of the 
 - ``state.json``: the random states that live outside the model (torch's global generator, CUDA's where it is in
   use, numpy's global generator, Python's ``random``, both envs' ``np_random``, the model's own generator, to be
   sure), the evaluation callback's history and generator
-  (:meth:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback.state_dict`), the model's device and the episode
+  (:meth:`~sb3_diskill.analysis.evaluation.BlackBoxEvalCallback.state_dict`), the model's device and the episode
   count.
 
 Resuming loads the model, puts every random state back once ``learn`` has set itself up (SB3's ``_setup_learn``
@@ -50,7 +50,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_diskill.common.evaluation import BlackBoxEvalCallback
+from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback
 from sb3_diskill.common.safe_io import atomic_write_bytes
 
 #: name of the checkpoint in a run folder
@@ -248,7 +248,7 @@ def read_final_state(path: Path) -> dict[str, Any]:
 
 
 def eval_state_from_npz(path: Path, upto: int, rng_seed: int) -> dict[str, Any]:
-    """A :meth:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback.state_dict` rebuilt from ``evaluations.npz``,
+    """A :meth:`~sb3_diskill.analysis.evaluation.BlackBoxEvalCallback.state_dict` rebuilt from ``evaluations.npz``,
     for a run that finished before ``final_state.json`` kept it.
 
     Everything but the generator is in the file: the ``evaluations_*`` histories (checkpoints after ``upto``
@@ -356,7 +356,7 @@ class RunCheckpoint(BaseCallback):
 
     A checkpoint is written when an iteration that evaluated, paused or came ``interval_s`` after the last
     checkpoint is complete: at the start of the next one (or at the end of training), when ``learn`` has counted it
-    and logged it. Put it after the :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback` in the callback
+    and logged it. Put it after the :class:`~sb3_diskill.analysis.evaluation.BlackBoxEvalCallback` in the callback
     list: its ``on_rollout_end`` decides from the evaluation of the same iteration.
 
     :param path: the checkpoint file

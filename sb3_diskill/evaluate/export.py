@@ -75,7 +75,7 @@ def solved_episode(model: Any, env: Any, n_candidates: int = 64, seed: int = 0) 
     :param seed: seed of the contexts and the expert choice
     :return: context (dc,), parameters (P,), whether it is solved (else the highest-return candidate)
     """
-    from sb3_diskill.common.evaluation import evaluate_black_box, expert_params
+    from sb3_diskill.analysis.evaluation import evaluate_black_box, expert_params
 
     result = evaluate_black_box(model, env, n_candidates, np.random.default_rng(seed))
     solved = np.flatnonzero(result.successes)
@@ -96,7 +96,7 @@ def diverse_episodes(
     """The successful skills of the model in one context, for a side-by-side GIF of its diversity.
 
     Among ``n_candidates`` seeded contexts, the one with the most distinct solution modes among its successful
-    skills (then the most successful skills; :func:`~sb3_diskill.common.diversity.evaluate_diversity`), and the
+    skills (then the most successful skills; :func:`~sb3_diskill.analysis.diversity.evaluate_diversity`), and the
     mean parameters of those skills, one skill per mode first.
 
     :param model: the algorithm
@@ -109,8 +109,8 @@ def diverse_episodes(
     """
     import torch as th
 
-    from sb3_diskill.common.diversity import evaluate_diversity
-    from sb3_diskill.common.evaluation import black_box_env, expert_params
+    from sb3_diskill.analysis.diversity import evaluate_diversity
+    from sb3_diskill.analysis.evaluation import black_box_env, expert_params
 
     bb_env = black_box_env(env)
     contexts = np.asarray(bb_env.sample_contexts(n_candidates, np.random.default_rng(seed)), dtype=np.float64)

@@ -137,7 +137,7 @@ class EvaluationWatch:
     line (which checkpoint, how many contexts), so a run that is quiet for a while says why; every evaluation's
     duration adds to :attr:`seconds` (the summary's ``eval_s``: the share of a run spent evaluating).
 
-    :param callback: the run's :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback`
+    :param callback: the run's :class:`~sb3_diskill.analysis.evaluation.BlackBoxEvalCallback`
     :param label: the run's name in the lines (algorithm, task, seed)
     :param after_s: seconds an evaluation runs before its line is printed
     """
@@ -451,8 +451,8 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.logger import configure
 
-    from sb3_diskill.common.evaluation import BlackBoxEvalCallback
-    from sb3_diskill.common.tb_callbacks import TensorBoardAnalysisCallback
+    from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback
+    from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback
 
     run_dir = Path(spec["run_dir"])
     summary: dict[str, Any] = {k: spec[k] for k in ("algo", "env_id", "seed", "budget", "policy")}

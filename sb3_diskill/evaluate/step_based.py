@@ -39,8 +39,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
+from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback, EvalResult
 from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
-from sb3_diskill.common.evaluation import BlackBoxEvalCallback, EvalResult
 
 #: evaluate's step-based algorithms (class "module:Name", policy)
 STEP_BASED_ALGOS: dict[str, tuple[str, str]] = {"ppo": ("stable_baselines3.ppo:PPO", "MlpPolicy")}
@@ -211,14 +211,14 @@ def eval_batch(n: int) -> int:
 
 
 class StepBasedEvalCallback(BlackBoxEvalCallback):
-    """:class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback` for a step-based model: episodes from its steps
+    """:class:`~sb3_diskill.analysis.evaluation.BlackBoxEvalCallback` for a step-based model: episodes from its steps
     (:func:`episodes_done`), contexts from the black-box env's p(c), episodes on the step-based twin
     (:func:`evaluate_step_based`). No diversity metrics (one policy).
 
     :param eval_env: the black-box env (id or env) whose ``sample_contexts`` draws the evaluation contexts
     :param twin: its step-based id
     :param env_kwargs: keyword arguments of the twin's evaluation envs
-    :param kwargs: the other arguments of :class:`~sb3_diskill.common.evaluation.BlackBoxEvalCallback`
+    :param kwargs: the other arguments of :class:`~sb3_diskill.analysis.evaluation.BlackBoxEvalCallback`
     """
 
     def __init__(self, eval_env: Any, twin: str, env_kwargs: dict[str, Any] | None = None, **kwargs: Any) -> None:

@@ -11,7 +11,7 @@ Figure 2 of the paper (Sec. 4.4, 5-link reacher):
 - (b) :func:`plot_active_experts`: the number of active experts for every context.
 - (b') :func:`plot_successful_skills`: the same map with success required, the number of *successful skills*
   (active experts whose mean succeeds) or of distinct solution modes for every context (the numbers of
-  :func:`sb3_diskill.common.diversity.evaluate_diversity`), for every algorithm (a single expert: 0 or 1).
+  :func:`sb3_diskill.analysis.diversity.evaluate_diversity`), for every algorithm (a single expert: 0 or 1).
 - (c) :func:`plot_trajectories` / :func:`plot_trajectory_panels`: diverse solutions for fixed contexts: the
   task-space path of the mean of every active expert (thick, with its final pose where the task has one) and
   of a few samples of the mixture (thin; expert drawn from the gating, parameters from that expert), coloured
@@ -21,7 +21,7 @@ Figure 2 of the paper (Sec. 4.4, 5-link reacher):
   were solved.
 
 An expert o is *active* in a context c when its gating pi(o|c) >= 1/(2K) (K experts; half the uniform
-gating, :func:`~sb3_diskill.common.mixture.active_threshold`), unless a ``threshold`` is given: the definition
+gating, :func:`~sb3_diskill.moe.mixture.active_threshold`), unless a ``threshold`` is given: the definition
 of the "successful skills per context" metric too. With it every context has at least one active expert
 (max_o pi(o|c) >= 1/K).
 

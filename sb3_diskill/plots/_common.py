@@ -12,7 +12,7 @@ from matplotlib.axes import Axes
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 
-from sb3_diskill.common.mixture import active_mask, active_threshold
+from sb3_diskill.moe.mixture import active_mask, active_threshold
 
 
 def expert_colors(num_experts: int) -> np.ndarray:
@@ -50,7 +50,7 @@ def log_gating_of(policy: Any, contexts: np.ndarray) -> np.ndarray:
 
 def active_expert_mask(log_gating: np.ndarray | th.Tensor, threshold: float | None = None) -> np.ndarray:
     """Which experts are active in which context: pi(o|c) >= ``threshold`` (default ``1 / (2K)``), up to rounding
-    (:func:`sb3_diskill.common.mixture.active_mask`, the definition of the diversity metrics).
+    (:func:`sb3_diskill.moe.mixture.active_mask`, the definition of the diversity metrics).
 
     :param log_gating: (K, N) log pi(o|c)
     :param threshold: gating threshold (None: ``1 / (2K)``)

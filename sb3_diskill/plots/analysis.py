@@ -12,7 +12,7 @@ from matplotlib.font_manager import FontProperties
 from matplotlib.textpath import TextToPath
 from matplotlib.ticker import MaxNLocator
 
-from sb3_diskill.common.evaluation import _policy_of, black_box_env
+from sb3_diskill.analysis.evaluation import _policy_of, black_box_env
 from sb3_diskill.plots._common import has_gating
 from sb3_diskill.plots.context_maps import plot_active_experts, plot_context_regions
 from sb3_diskill.plots.task_paths import PathExtractor

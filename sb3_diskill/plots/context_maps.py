@@ -14,9 +14,9 @@ from matplotlib.axes import Axes
 from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgba
 from matplotlib.figure import Figure
 
-from sb3_diskill.common.diversity import evaluate_diversity
-from sb3_diskill.common.evaluation import _policy_of, black_box_env
-from sb3_diskill.common.mixture import active_threshold
+from sb3_diskill.analysis.diversity import evaluate_diversity
+from sb3_diskill.analysis.evaluation import _policy_of, black_box_env
+from sb3_diskill.moe.mixture import active_threshold
 from sb3_diskill.plots._common import (
     active_expert_mask,
     context_label,
@@ -252,7 +252,7 @@ def plot_active_experts(
     :param env: black-box env (id, env or VecEnv)
     :param ax: axes to draw into (None: a new figure)
     :param threshold: gating probability from which an expert counts as active (None: 1/(2K), see
-        :func:`~sb3_diskill.common.mixture.active_threshold`)
+        :func:`~sb3_diskill.moe.mixture.active_threshold`)
     :param resolution: grid points per axis
     :param dims: the two plotted context dimensions
     :param base_context: (dc,) values of the other dimensions (see :func:`context_grid`)
@@ -335,7 +335,7 @@ def plot_successful_skills(
 ) -> Figure:
     """Figure 2b with success required: the number of successful skills (active experts, gating >= 1/(2K), whose
     mean succeeds when executed) for every context, or of distinct solution modes among them
-    (:func:`sb3_diskill.common.diversity.evaluate_diversity`, one batched ``execute`` of every active pair on the
+    (:func:`sb3_diskill.analysis.diversity.evaluate_diversity`, one batched ``execute`` of every active pair on the
     grid's valid contexts; no random number drawn). 0 is grey. The title gives the mean over the valid grid contexts
     and the share of them with >= 2.
 

@@ -12,7 +12,7 @@ import torch as th
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from sb3_diskill.common.evaluation import _policy_of, black_box_env, expert_params
+from sb3_diskill.analysis.evaluation import _policy_of, black_box_env, expert_params
 from sb3_diskill.plots._common import active_expert_mask, expert_colors, log_gating_of, new_axes, threshold_text
 from sb3_diskill.plots.task_paths import TARGET_MARKERS, PathExtractor, find_path_extractor
 
@@ -113,7 +113,7 @@ def classify_contexts(
     :param model: DiSkilL or BBRL model (or policy)
     :param env: black-box env (id, env or VecEnv)
     :param n_candidates: N
-    :param threshold: gating threshold (None: 1/(2K), see :func:`~sb3_diskill.common.mixture.active_threshold`)
+    :param threshold: gating threshold (None: 1/(2K), see :func:`~sb3_diskill.moe.mixture.active_threshold`)
     :param seed: seed of the candidates
     :return: the classified candidates
     """

@@ -22,9 +22,9 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
 
-from sb3_diskill.common import gaussian
-from sb3_diskill.common.mixture import log_gating
-from sb3_diskill.common.policies import predict_contexts
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.mixture import log_gating
+from sb3_diskill.moe.policies import predict_contexts
 from sb3_diskill_envs.mp.black_box import as_real_array
 
 __all__ = ["SVSLPolicy"]

@@ -19,10 +19,10 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
-from sb3_diskill.common import gaussian
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
-from sb3_diskill.common.mixture import active_experts, log_gating, log_responsibilities
-from sb3_diskill.common.updates import all_finite
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.mixture import active_experts, log_gating, log_responsibilities
+from sb3_diskill.moe.updates import all_finite
 from sb3_diskill.svsl.more import MOREResult, more_linear_gaussian_update
 from sb3_diskill.svsl.policies import SVSLPolicy
 from sb3_diskill.svsl.punishment import BallDistancePunishment, BoxDistancePunishment, NearestValidPunishment

@@ -9,8 +9,8 @@ bias gradients, and a fresh allocation for every intermediate. :class:`EnergyBac
 gradients with preallocated buffers, products laid out with ``N`` as the long side and the bias gradients as
 products with a row of ones (``benchmarks/iteration_cost.py``: the reacher's context update in about 0.4x the time).
 
-The forward pass reproduces :class:`~sb3_diskill.common.networks.BatchedMLP` with the package's
-:class:`~sb3_diskill.common.networks.Tanh` (``2 sigmoid(2x) - 1``); the backward pass is tanh's, ``1 - h^2`` of the
+The forward pass reproduces :class:`~sb3_diskill.moe.networks.BatchedMLP` with the package's
+:class:`~sb3_diskill.moe.networks.Tanh` (``2 sigmoid(2x) - 1``); the backward pass is tanh's, ``1 - h^2`` of the
 computed value, as there. The values agree with the autograd path to rounding (``tests/test_energy_backprop.py``).
 """
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import torch as th
 
-from sb3_diskill.common.networks import BatchedMLP, Tanh
+from sb3_diskill.moe.networks import BatchedMLP, Tanh
 
 __all__ = ["EnergyBackprop", "supports_energy_backprop"]
 

@@ -35,12 +35,12 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_diskill.common.evaluation import EvalResult, _policy_of, black_box_env, expert_params
-from sb3_diskill.common.mixture import THRESHOLD_ULPS, active_mask, active_threshold
+from sb3_diskill.analysis.evaluation import EvalResult, _policy_of, black_box_env, expert_params
+from sb3_diskill.moe.mixture import THRESHOLD_ULPS, active_mask, active_threshold
 
 __all__ = ["DiversityResult", "active_mask", "active_threshold", "diversity_from_outcomes", "evaluate_diversity"]
 
-#: the activity test's rounding allowance for float64 gatings (:data:`~sb3_diskill.common.mixture.THRESHOLD_ULPS`)
+#: the activity test's rounding allowance for float64 gatings (:data:`~sb3_diskill.moe.mixture.THRESHOLD_ULPS`)
 THRESHOLD_RTOL = THRESHOLD_ULPS * float(np.finfo(np.float64).eps)
 
 
@@ -197,7 +197,7 @@ def evaluate_diversity(
     :param contexts: (n, dc) valid contexts, n >= 1
     :param executed: episodes already run at the first rows of ``contexts`` (row i: ``executed.contexts[i]`` with
         expert ``executed.experts[i]``'s parameters ``executed.params[i]``), e.g. the evaluation's
-        :func:`~sb3_diskill.common.evaluation.evaluate_black_box` on them (None: execute every pair)
+        :func:`~sb3_diskill.analysis.evaluation.evaluate_black_box` on them (None: execute every pair)
     :return: the per-context counts and their averages
     """
     policy, bb_env = _policy_of(model), black_box_env(env)

@@ -53,7 +53,7 @@ def log_gating(log_ctx_probs: th.Tensor, log_prior: th.Tensor | None = None) -> 
     ``log pi(o|c) = log pi(c|o) + log pi(o) - logsumexp_o' [log pi(c|o') + log pi(o')]``.
 
     The ``log pi(c|o)`` of the different experts must be normalised over the same context batch (see
-    :meth:`~sb3_diskill.common.context_dist.EnergyContextDistribution.log_probs`); a normalisation constant
+    :meth:`~sb3_diskill.moe.context_dist.EnergyContextDistribution.log_probs`); a normalisation constant
     shared by all experts cancels.
 
     :param log_ctx_probs: ``log pi(c|o)`` of shape ``(K, N)`` (or ``(K, *B)``): row ``o``, column ``i`` is the
@@ -105,7 +105,7 @@ def active_threshold(num_experts: int, threshold: float | None = None) -> float:
 
     Half the uniform gating 1/K, so that it means the same for every K: the most probable expert (pi(o|c) >= 1/K)
     is always active, and an expert with half a uniform share of the context still is. The one definition of the
-    diversity metrics (:mod:`sb3_diskill.common.diversity`), the Fig. 2 plots and ``train/active_experts``.
+    diversity metrics (:mod:`sb3_diskill.analysis.diversity`), the Fig. 2 plots and ``train/active_experts``.
 
     :param num_experts: K >= 1
     :param threshold: an explicit threshold in (0, 1] (None: ``1 / (2K)``)

@@ -16,7 +16,7 @@ import numpy as np
 import torch as th
 from torch import nn
 
-from sb3_diskill.common.networks import BatchedMLP, BoxNormalizer
+from sb3_diskill.moe.networks import BatchedMLP, BoxNormalizer
 
 __all__ = ["EnergyContextDistribution"]
 
@@ -25,7 +25,7 @@ class EnergyContextDistribution(nn.Module):
     """
     ``K`` energy-based per-expert context distributions ``pi(c|o) = exp(phi_o(c)) / Z_o`` (paper Eq. 6).
 
-    The energies ``phi_o`` are the members of one :class:`~sb3_diskill.common.networks.BatchedMLP` with a scalar
+    The energies ``phi_o`` are the members of one :class:`~sb3_diskill.moe.networks.BatchedMLP` with a scalar
     output (the released setup: MLP ``[16, 16]`` tanh), so all experts are evaluated in one pass.
     When ``context_low`` and ``context_high`` are given, contexts are mapped affinely from the box
     ``[context_low, context_high]`` onto ``[-1, 1]`` before entering the network (typically the bounds of the

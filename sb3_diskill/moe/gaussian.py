@@ -4,7 +4,7 @@ All functions are batched over arbitrary leading dimensions and follow the usual
 batch shape of a mean ``(..., d)`` and the batch shape of a Cholesky factor ``(..., d, d)``.  In Di-SkilL the
 covariance of an expert is context independent: with per-context means of shape ``(K, n, d)`` and per-expert factors
 of shape ``(K, d, d)``, pass ``chol.unsqueeze(-3)`` (shape ``(K, 1, d, d)``) so that the batch shapes broadcast.
-(The projection layers in :mod:`sb3_diskill.common.projections` insert that context dimension themselves.)
+(The projection layers in :mod:`sb3_diskill.moe.projections` insert that context dimension themselves.)
 
 Only triangular solves are used, never explicit inverses.  The KL divergence ``KL(new || old)`` between
 ``N(mu, Sigma)`` and ``N(mu_old, Sigma_old)`` is split, as in Otto et al. (2021), into a mean part

@@ -17,7 +17,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam, TensorBoardOutputFormat
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_diskill.common.evaluation import black_box_env
+from sb3_diskill.analysis.evaluation import black_box_env
 from sb3_diskill.common.safe_io import atomic_path
 
 __all__ = ["ANALYSIS_PLOTS", "DEFAULT_PLOTS", "TensorBoardAnalysisCallback", "model_hparams"]

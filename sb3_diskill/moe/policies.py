@@ -12,9 +12,9 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
-from sb3_diskill.common import gaussian
-from sb3_diskill.common.critics import ExpertCritics
-from sb3_diskill.common.experts import GaussianExperts
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.critics import ExpertCritics
+from sb3_diskill.moe.experts import GaussianExperts
 from sb3_diskill_envs.mp.black_box import as_real_array, check_contexts
 
 

@@ -14,7 +14,7 @@ takes the *argmax* expert of the gating (not a sample), it evaluates one context
 in the middle of an iteration, before the policy has been updated with that iteration's episodes. (Its
 ``eval/success_rate`` reads ``info["is_success"]``, which the black-box ``step`` sets.)
 
-The aggregation of many seeds' evaluations (IQM, bootstrap CIs) is in :mod:`sb3_diskill.common.aggregation`.
+The aggregation of many seeds' evaluations (IQM, bootstrap CIs) is in :mod:`sb3_diskill.evaluate.aggregation`.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_diskill.common.safe_io import atomic_path
 
 if TYPE_CHECKING:
-    from sb3_diskill.common.diversity import DiversityResult
+    from sb3_diskill.analysis.diversity import DiversityResult
 
 __all__ = [
     "BlackBoxEvalCallback",
@@ -211,7 +211,7 @@ class BlackBoxEvalCallback(BaseCallback):
     ``timesteps`` (N,), ``results`` (N, n) returns, ``successes`` (N, n), ``ep_lengths`` (N, n)
     simulator steps.
 
-    Diversity (:func:`~sb3_diskill.common.diversity.evaluate_diversity`) on the first ``n_diversity_contexts`` of
+    Diversity (:func:`~sb3_diskill.analysis.diversity.evaluate_diversity`) on the first ``n_diversity_contexts`` of
     each evaluation's contexts (no further random draws: the run's random streams are the same with and without
     it): logged as ``eval/successful_skills`` (successful skills per context), ``eval/multi_skill_contexts``
     (fraction with >= 2), ``eval/mean_active_experts`` (``eval/active_experts`` is the analysis callback's
@@ -322,7 +322,7 @@ class BlackBoxEvalCallback(BaseCallback):
         result = self._run_protocol()
         diversity = None
         if self.n_diversity_contexts > 0:
-            from sb3_diskill.common.diversity import evaluate_diversity
+            from sb3_diskill.analysis.diversity import evaluate_diversity
 
             # the protocol's episodes of active experts are the same episodes: not executed twice
             contexts = result.contexts[: self.n_diversity_contexts]
@@ -437,7 +437,7 @@ class BlackBoxEvalCallback(BaseCallback):
 def load_evaluations(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Per-checkpoint summaries of one run's ``evaluations.npz``.
 
-    The diversity summaries (:mod:`sb3_diskill.common.diversity`) are NaN where the file has no diversity arrays
+    The diversity summaries (:mod:`sb3_diskill.analysis.diversity`) are NaN where the file has no diversity arrays
     (older runs, ``n_diversity_contexts=0``) and at checkpoints without diversity (made before a resume from a
     checkpoint older than the diversity metrics); ``solution_modes`` also where the task has no mode labels.
 

@@ -13,7 +13,7 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_diskill.common.networks import BatchedMLP, BoxNormalizer
+from sb3_diskill.moe.networks import BatchedMLP, BoxNormalizer
 
 __all__ = ["ExpertCritics"]
 
@@ -22,9 +22,9 @@ class ExpertCritics(nn.Module):
     """
     One value function ``V_o(c)`` per expert, all ``K`` evaluated in one batched pass.
 
-    Each critic is a member of a :class:`~sb3_diskill.common.networks.BatchedMLP` (orthogonal initialisation,
+    Each critic is a member of a :class:`~sb3_diskill.moe.networks.BatchedMLP` (orthogonal initialisation,
     scalar output) whose input is the context only. As in
-    :class:`~sb3_diskill.common.context_dist.EnergyContextDistribution`, contexts are mapped from
+    :class:`~sb3_diskill.moe.context_dist.EnergyContextDistribution`, contexts are mapped from
     ``[context_low, context_high]`` onto ``[-1, 1]`` when the bounds are given (not clipped). ``num_experts=1``
     gives a single critic (the BBRL baseline). This module only computes values and the loss; the algorithm runs
     the optimiser and the epochs. Inputs are converted to the dtype and device of the parameters.

@@ -3,9 +3,9 @@
 The expert update (paper Eq. 7) takes 100 full-batch Adam steps on tensors of a few hundred rows, where every torch
 operation costs microseconds of overhead and the autograd engine adds its own (graph nodes, gradient accumulation) to
 each. With the objective's gradient in closed form
-(:meth:`~sb3_diskill.common.expert_objective.ExpertObjective.loss_and_grads`), :class:`ExpertBackprop` does the
+(:meth:`~sb3_diskill.moe.expert_objective.ExpertObjective.loss_and_grads`), :class:`ExpertBackprop` does the
 rest by hand: the mean networks' forward pass keeps its activations, and the backward pass of tanh layers
-(``1 - h^2`` of the computed value, as :class:`~sb3_diskill.common.networks.Tanh`'s own backward) and of the
+(``1 - h^2`` of the computed value, as :class:`~sb3_diskill.moe.networks.Tanh`'s own backward) and of the
 Cholesky parameterisation (``L = strict_lower(raw) + diag(softplus(diag(raw)) + min_std + offset)``) writes every
 parameter's ``.grad``. Values and gradients equal autograd's (``tests/test_expert_backprop.py``).
 """
@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import torch as th
 
-from sb3_diskill.common.experts import GaussianExperts
-from sb3_diskill.common.networks import Tanh
+from sb3_diskill.moe.experts import GaussianExperts
+from sb3_diskill.moe.networks import Tanh
 
 __all__ = ["ExpertBackprop", "supports_expert_backprop"]
 

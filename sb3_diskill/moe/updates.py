@@ -15,12 +15,12 @@ from dataclasses import dataclass, field
 import torch as th
 from torch import nn
 
-from sb3_diskill.common import gaussian
-from sb3_diskill.common.critics import ExpertCritics
-from sb3_diskill.common.expert_backprop import ExpertBackprop, supports_expert_backprop
-from sb3_diskill.common.expert_objective import ExpertObjective
-from sb3_diskill.common.experts import GaussianExperts
-from sb3_diskill.common.projections import TrustRegionProjection
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.critics import ExpertCritics
+from sb3_diskill.moe.expert_backprop import ExpertBackprop, supports_expert_backprop
+from sb3_diskill.moe.expert_objective import ExpertObjective
+from sb3_diskill.moe.experts import GaussianExperts
+from sb3_diskill.moe.projections import TrustRegionProjection
 
 
 @contextmanager
@@ -71,7 +71,7 @@ def expert_update(
     uses the projected density; no ratio clipping. After the epochs the Cholesky parameter is overwritten
     with the projected one. The epochs run on one torch thread (:func:`torch_threads`).
     The per-expert losses are summed: experts share no weights, so each gets its own gradient. The loss is
-    :class:`~sb3_diskill.common.expert_objective.ExpertObjective` (pi_old factorised once per update).
+    :class:`~sb3_diskill.moe.expert_objective.ExpertObjective` (pi_old factorised once per update).
 
     :param experts: the K experts (updated in place)
     :param optimizer: Adam over the experts' parameters
@@ -85,8 +85,8 @@ def expert_update(
     :param full_kl_regression: the regression term with the full KL; False (default) keeps its mean part only, as
         the authors' release runs (``contextual_std: 0``)
     :param backend: where the objective's gradients come from: ``"fused"`` (the closed-form gradient of the KL
-        projection's objective, :meth:`~sb3_diskill.common.expert_objective.ExpertObjective.loss_and_grads`, and
-        the networks' backward by hand, :class:`~sb3_diskill.common.expert_backprop.ExpertBackprop`, for tanh or
+        projection's objective, :meth:`~sb3_diskill.moe.expert_objective.ExpertObjective.loss_and_grads`, and
+        the networks' backward by hand, :class:`~sb3_diskill.moe.expert_backprop.ExpertBackprop`, for tanh or
         linear mean networks, autograd through other networks), ``"autograd"`` (``loss.backward()`` through the whole
         objective, the reference) or ``"auto"`` (fused for the KL projection, autograd for W2 and Frobenius)
     :return: statistics for the logger

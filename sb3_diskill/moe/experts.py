@@ -13,8 +13,8 @@ import numpy as np
 import torch as th
 from torch import nn
 
-from sb3_diskill.common.gaussian import CholeskyParameter
-from sb3_diskill.common.networks import BatchedMLP, BoxNormalizer
+from sb3_diskill.moe.gaussian import CholeskyParameter
+from sb3_diskill.moe.networks import BatchedMLP, BoxNormalizer
 
 
 class GaussianExperts(nn.Module):

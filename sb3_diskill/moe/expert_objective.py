@@ -1,6 +1,6 @@
 """The experts' trust-region objective of one update (paper Eq. 7), with everything about pi_old computed once.
 
-:func:`sb3_diskill.common.updates.expert_update` takes 100 full-batch Adam steps on this objective. Each step needs
+:func:`sb3_diskill.moe.updates.expert_update` takes 100 full-batch Adam steps on this objective. Each step needs
 the projected Gaussian only through its log-density at the executed parameters, its entropy and the trust-region
 regression term, and those do not need the projected Cholesky factor. For the KL projection (Otto et al., 2021) the
 projected precision is ``Sigma~^-1 = (Sigma^-1 + eta Sigma_old^-1) / (1 + eta)``, so with ``L`` the raw factor and
@@ -8,11 +8,11 @@ projected precision is ``Sigma~^-1 = (Sigma^-1 + eta Sigma_old^-1) / (1 + eta)``
 
 - ``v^T Sigma~^-1 v = (||L^-1 v||^2 + eta ||L_old^-1 v||^2) / (1 + eta)``
 - ``log|Sigma~| = 2 sum log L_ii + d log(1 + eta) - log|G|``
-- ``kl_cov_part(Sigma~ || Sigma_old)`` as in :func:`sb3_diskill.common.projections._kl_projected_parts`.
+- ``kl_cov_part(Sigma~ || Sigma_old)`` as in :func:`sb3_diskill.moe.projections._kl_projected_parts`.
 
 ``L_old^-1`` is formed once per update, the spectrum of ``A`` (for the root ``eta*``) is one batched ``eigvalsh``
 per step, and no QR or projected factor is built inside the loop: the Cholesky parameter is overwritten with the
-projected factor once, after the update (:class:`~sb3_diskill.common.projections.TrustRegionProjection`). The
+projected factor once, after the update (:class:`~sb3_diskill.moe.projections.TrustRegionProjection`). The
 values equal those of the public projection layer and Gaussian functions (tested to 1e-10, also the gradients).
 
 W2 and Frobenius projections have closed forms; for them the objective uses the projection layer directly.
@@ -30,8 +30,8 @@ import math
 import numpy as np
 import torch as th
 
-from sb3_diskill.common import gaussian
-from sb3_diskill.common.projections import TrustRegionProjection, kl_eta_from_spectrum, trust_region_loss
+from sb3_diskill.moe import gaussian
+from sb3_diskill.moe.projections import TrustRegionProjection, kl_eta_from_spectrum, trust_region_loss
 
 __all__ = ["ExpertObjective"]
 

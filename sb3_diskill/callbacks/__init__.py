@@ -1,0 +1,1 @@
+"""Callbacks that log analysis to TensorBoard while a black-box algorithm learns."""
