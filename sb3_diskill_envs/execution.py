@@ -95,6 +95,17 @@ def control_bound_violation(control: np.ndarray, gear: np.ndarray) -> np.ndarray
     return excess
 
 
+def state_qpos_indices(model: mujoco.MjModel, *joints: str) -> np.ndarray:
+    """Indices of the named joints' qpos in a :data:`STATE_SPEC` state vector ([time, qpos, qvel, ...]); for a free
+    or ball joint the index of its first coordinate.
+
+    :param model: the model
+    :param joints: joint names
+    :return: (len(joints),) int
+    """
+    return 1 + np.array([model.jnt_qposadr[model.joint(name).id] for name in joints])
+
+
 def sensor_slices(model: mujoco.MjModel) -> dict[str, slice]:
     """Map each named sensor to its slice of ``sensordata``."""
     out = {}

@@ -92,13 +92,15 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     - ``p_gains``, ``d_gains``: PD gains of the tracking controller, (D,);
     - ``reward_terms``: names of the reward terms that :meth:`episode_returns` reports (0 for rejected
       trajectories);
+    - ``check_joint_limits`` (optional, default True): whether a desired trajectory that leaves the joint limits
+      is rejected; False executes every trajectory and leaves the limits to the simulator;
     - ``mode_names`` (optional): the task's solution modes; :meth:`episode_returns` then reports ``mode`` (int64
       labels of the executed episodes, from their recorded sensors; -1 for rejected trajectories).
 
-    A desired trajectory is rejected before simulation (``executed=False``) when it leaves the joint limits,
-    when a learned duration leaves its bounds, or when one of its servo controls is beyond what MuJoCo
-    executes (NaN or ``|ctrl| > mjMAXVAL = 1e10``: MuJoCo would zero the controls, warning BADCTRL), so an
-    episode flagged executed ran as given. ``execute`` simulates a batch in chunks of ``chunk_size``
+    A desired trajectory is rejected before simulation (``executed=False``) when it leaves the joint limits (with
+    ``check_joint_limits``), when a learned duration leaves its bounds, or when one of its servo controls is
+    beyond what MuJoCo executes (NaN or ``|ctrl| > mjMAXVAL = 1e10``: MuJoCo would zero the controls, warning
+    BADCTRL), so an episode flagged executed ran as given. ``execute`` simulates a batch in chunks of ``chunk_size``
     episodes (an attribute; by default about 16 MiB of controls and sensors, at least 8 episodes per thread)
     and records only the sensors, so its peak memory does not grow with the batch; the chunking does not
     change any result.
@@ -122,6 +124,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     p_gains: np.ndarray
     d_gains: np.ndarray
     reward_terms: tuple[str, ...]
+    check_joint_limits: bool = True
 
     def __init__(
         self,
@@ -154,7 +157,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         self.chunk_size = max(CHUNK_BYTES // episode_bytes, 8 * self._rollout.num_threads)
         self._sensors = sensor_slices(self.model)
         jnt = self.model.actuator_trnid[:, 0]  # (D,) tracked joints
-        limited = self.model.jnt_limited[jnt].astype(bool)
+        limited = self.model.jnt_limited[jnt].astype(bool) & self.check_joint_limits
         self.joint_low = np.where(limited, self.model.jnt_range[jnt, 0], -np.inf)  # (D,)
         self.joint_high = np.where(limited, self.model.jnt_range[jnt, 1], np.inf)  # (D,)
         self._qpos_adr = 1 + self.model.jnt_qposadr[jnt]  # state indices of the tracked joints
@@ -194,7 +197,8 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
 
         :param contexts: (B, dc)
         :param record: the recorded sensors of the B episodes
-        :return: returns (B,), infos: name -> (B,) with ``success``, ``trajectory_length`` and each term
+        :return: returns (B,), infos: name -> (B,) with ``success`` and each term, and ``trajectory_length``
+            (physics steps) where an episode ends before the horizon (default: ``horizon * frame_skip``)
         """
         raise NotImplementedError
 
@@ -298,6 +302,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             record = EpisodeRecord(sensordata, self._sensors, self.frame_skip)
             ret_valid, terms = self.episode_returns(contexts[valid], record)
             returns[valid] = ret_valid
+            infos["trajectory_length"][valid] = self.horizon * self.frame_skip  # unless the task ends it earlier
             for key, value in terms.items():
                 if key not in infos:
                     infos[key] = np.zeros((batch, *np.shape(value)[1:]), dtype=np.asarray(value).dtype)

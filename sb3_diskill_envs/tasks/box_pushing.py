@@ -3,23 +3,19 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from importlib import resources
 from typing import Any
 
 import mujoco
 import numpy as np
 from gymnasium import spaces
-from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.utils import EzPickle
 
-from sb3_diskill_envs.execution import EpisodeRecord, sensor_slices
-from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
+from sb3_diskill_envs.execution import EpisodeRecord, sensor_slices, state_qpos_indices
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
-from sb3_diskill_envs.step_batch import checked_actions, reset_context, simulate, step_one
+from sb3_diskill_envs.step_batch import ContextualStepEnv, checked_actions, simulate
 from sb3_diskill_envs.tasks.box_pushing_rules import (
     BOX_START,
     CLEARANCE,
-    CONTEXT_DISTRIBUTIONS,
     CONTEXT_HIGH,
     CONTEXT_LOW,
     FINAL_TERMS,
@@ -31,18 +27,13 @@ from sb3_diskill_envs.tasks.box_pushing_rules import (
     box_pushing_final_terms,
     box_pushing_return,
     box_pushing_step_terms,
+    check_context_distribution,
     check_variant,
     contexts_valid,
     goal_poses,
     sample_contexts,
 )
-from sb3_diskill_envs.tasks.panda import (
-    ACTION_SENSORS,
-    PANDA_D_GAINS,
-    PANDA_JOINTS,
-    PANDA_P_GAINS,
-    torque_cost,
-)
+from sb3_diskill_envs.tasks.panda import PANDA_JOINTS, PandaBlackBoxEnv, torque_cost
 from sb3_diskill_envs.tasks.passing_side import passing_side
 
 MODEL_FILE = "box_pushing_obstacle.xml"
@@ -84,12 +75,7 @@ def box_pushing_mp_config(num_params: int = 35) -> ProDMPConfig:
     )
 
 
-def _state_indices(model: mujoco.MjModel, joints: tuple[str, ...]) -> np.ndarray:
-    """Indices of the joints' qpos in a ``mjSTATE_FULLPHYSICS`` state vector ([time, qpos, ...])."""
-    return 1 + np.array([model.jnt_qposadr[model.joint(name).id] for name in joints])
-
-
-class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
+class BoxPushingObstacleEnv(PandaBlackBoxEnv, EzPickle):
     """
     ## Description
     A Franka Emika Panda with a rod as end effector pushes a box (0.1 m square, 2 kg) over a table to a goal
@@ -183,20 +169,16 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
     :param variant: ``"release"`` (default, the authors' released reward) or ``"paper"`` (the appendix's
         reward), see Rewards
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
-    :param render_mode: ``None`` or ``"rgb_array"``
-    :param width: width of rendered frames
-    :param height: height of rendered frames
-    :param camera: MJCF camera to render from: ``"overview"`` (default) or ``"top"``
+    :param kwargs: rendering options of :class:`~sb3_diskill_envs.mp.mujoco_black_box.MuJoCoBlackBoxEnv`:
+        ``render_mode``, ``width``, ``height``, ``camera`` (``"overview"``, the default, or ``"top"``)
     """
 
-    render_camera = "overview"
     model_file = MODEL_FILE
     frame_skip = FRAME_SKIP
     horizon = HORIZON
-    p_gains = PANDA_P_GAINS
-    d_gains = PANDA_D_GAINS
     reward_terms = STEP_TERMS + FINAL_TERMS + ("box_goal_distance", "box_goal_rotation")
     mode_names = MODE_NAMES
+    check_joint_limits = False  # the authors execute every desired trajectory (no validity check for box pushing)
 
     def __init__(
         self,
@@ -204,10 +186,7 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
         context_distribution: str = "authors",
         variant: str = "release",
         num_threads: int | None = None,
-        render_mode: str | None = None,
-        width: int = 480,
-        height: int = 480,
-        camera: str | None = None,
+        **kwargs: Any,
     ) -> None:
         EzPickle.__init__(
             self,
@@ -215,31 +194,14 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
             context_distribution=context_distribution,
             variant=variant,
             num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-            camera=camera,
+            **kwargs,
         )
-        if context_distribution not in CONTEXT_DISTRIBUTIONS:
-            raise ValueError(
-                f"context_distribution must be one of {CONTEXT_DISTRIBUTIONS}, got {context_distribution!r}"
-            )
+        check_context_distribution(context_distribution)
         check_variant(variant)
         self.context_distribution = context_distribution
         self.variant = variant
-        super().__init__(
-            box_pushing_mp_config(num_params),
-            param_bound=10.0,
-            num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-            camera=camera,
-        )
+        super().__init__(box_pushing_mp_config(num_params), param_bound=10.0, num_threads=num_threads, **kwargs)
         self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, dtype=np.float64)
-        # The authors execute every desired trajectory (no validity check for box pushing).
-        self.joint_low = np.full(7, -np.inf)
-        self.joint_high = np.full(7, np.inf)
         self._start_state, self._context_adr, self._context_offset = _start_state(self.model, self._template_state)
 
     def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -279,8 +241,7 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
         }
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
-        # (B, T): tau_t averaged over the physics steps of each control step
-        action_cost = record.per_control_step_mean(torque_cost(record.physics(*ACTION_SENSORS)))
+        action_cost = self.action_costs(record)  # (B, T)
         after = slice(1, None)  # states after each control step
         goal_pos, goal_quat = goal_poses(contexts)
         box_pos = record.control("box_pos")  # (B, T + 1, 3): the start and the state after each control step
@@ -296,7 +257,6 @@ class BoxPushingObstacleEnv(MuJoCoBlackBoxEnv, EzPickle):
             goal_quat,
             self.variant,
         )
-        terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
         terms["mode"] = passing_side(box_pos[..., :2], contexts[:, 0:2], contexts[:, 3:5])
         return returns, terms
 
@@ -308,16 +268,16 @@ def _start_state(model: mujoco.MjModel, template: np.ndarray) -> tuple[np.ndarra
         and the offsets to subtract from the context (the bodies' default positions; 0 for the yaw)
     """
     state = template.copy()
-    state[_state_indices(model, PANDA_JOINTS)] = INIT_QPOS
-    box_adr = 1 + model.jnt_qposadr[model.joint("box_joint").id]
+    state[state_qpos_indices(model, *PANDA_JOINTS)] = INIT_QPOS
+    (box_adr,) = state_qpos_indices(model, "box_joint")
     state[box_adr : box_adr + 7] = np.concatenate([BOX_START, BOX_START_QUAT])
-    adr = _state_indices(model, ("goal_x", "goal_y", "goal_yaw", "obstacle_x", "obstacle_y"))
+    adr = state_qpos_indices(model, "goal_x", "goal_y", "goal_yaw", "obstacle_x", "obstacle_y")
     goal_body, obstacle_body = model.body("goal").pos, model.body("obstacle").pos
     offset = np.array([goal_body[0], goal_body[1], 0.0, obstacle_body[0], obstacle_body[1]])
     return state, adr, offset
 
 
-class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
+class BoxPushingObstacleStepEnv(ContextualStepEnv, EzPickle):
     """
     ## Description
     The step-based version of :class:`BoxPushingObstacleEnv` for step-based RL (SB3's PPO): the same model,
@@ -353,54 +313,22 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
 
     :param context_distribution: ``"authors"`` (default) or ``"uniform"``: where ``reset`` samples contexts
     :param variant: ``"release"`` (default) or ``"paper"``: the reward, see :class:`BoxPushingObstacleEnv`
-    :param render_mode: ``None``, ``"human"``, ``"rgb_array"``, ``"depth_array"`` or ``"rgbd_tuple"``
-    :param width: width of rendered frames
-    :param height: height of rendered frames
+    :param kwargs: rendering options of :class:`~sb3_diskill_envs.step_batch.ContextualStepEnv`: ``render_mode``,
+        ``width``, ``height``
     """
 
-    metadata = {"render_modes": ["human", "rgb_array", "depth_array", "rgbd_tuple"], "render_fps": 50}
+    context_dim = 5
 
-    def __init__(
-        self,
-        context_distribution: str = "authors",
-        variant: str = "release",
-        render_mode: str | None = None,
-        width: int = 480,
-        height: int = 480,
-    ) -> None:
-        EzPickle.__init__(
-            self,
-            context_distribution=context_distribution,
-            variant=variant,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-        )
-        if context_distribution not in CONTEXT_DISTRIBUTIONS:
-            raise ValueError(
-                f"context_distribution must be one of {CONTEXT_DISTRIBUTIONS}, got {context_distribution!r}"
-            )
+    def __init__(self, context_distribution: str = "authors", variant: str = "release", **kwargs: Any) -> None:
+        EzPickle.__init__(self, context_distribution=context_distribution, variant=variant, **kwargs)
+        check_context_distribution(context_distribution)
         check_variant(variant)
         self.context_distribution = context_distribution
         self.variant = variant
-        path = resources.files("sb3_diskill_envs") / "assets" / MODEL_FILE
-        obs_space = spaces.Box(-np.inf, np.inf, shape=(38,), dtype=np.float64)
-        with resources.as_file(path) as p:
-            MujocoEnv.__init__(
-                self,
-                str(p),
-                FRAME_SKIP,
-                observation_space=obs_space,
-                render_mode=render_mode,
-                width=width,
-                height=height,
-                camera_name="overview",
-            )
+        super().__init__(MODEL_FILE, FRAME_SKIP, 38, "overview", **kwargs)
         template = np.empty(mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
         mujoco.mj_getState(self.model, self.data, template, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         self._start_state, self._context_adr, self._context_offset = _start_state(self.model, template)
-        self._steps = 0
-        self._reset_context: np.ndarray | None = None
         self._context = np.full(5, np.nan)  # set by every reset
         self._goal_pos, self._goal_quat = goal_poses(CONTEXT_LOW[None])
         self._obstacle_pos = np.zeros(3)
@@ -439,20 +367,20 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
             axis=1,
         )
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        self._reset_context = reset_context(options)
-        return super().reset(seed=seed)
+    def _sample_context(self) -> np.ndarray:
+        return sample_contexts(1, self.np_random, self.context_distribution)[0]
+
+    def _context_valid(self, context: np.ndarray) -> bool:
+        return bool(contexts_valid(context[None])[0])
+
+    def _context_words(self) -> str:
+        return (
+            f"context in the Box [{CONTEXT_LOW}, {CONTEXT_HIGH}] with the obstacle at least {CLEARANCE} m from the "
+            "box start and the goal"
+        )
 
     def reset_model(self) -> np.ndarray:
-        if self._reset_context is None:
-            context = sample_contexts(1, self.np_random, self.context_distribution)[0]
-        else:
-            context = np.asarray(self._reset_context, dtype=np.float64)
-            if context.shape != (5,) or not np.all(np.isfinite(context)) or not contexts_valid(context[None])[0]:
-                raise ValueError(
-                    f"options['context'] must be a finite (5,) context in the Box [{CONTEXT_LOW}, {CONTEXT_HIGH}] "
-                    f"with the obstacle at least {CLEARANCE} m from the box start and the goal, got {context}"
-                )
+        context = self._episode_context()
         state = self._start_state.copy()
         state[self._context_adr] = context - self._context_offset
         mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
@@ -463,24 +391,12 @@ class BoxPushingObstacleStepEnv(MujocoEnv, EzPickle):
         self._steps = 0
         return self._get_obs()
 
-    @property
-    def context(self) -> np.ndarray:
-        """The current episode's context (5,): ``reset(options={"context": env.context})`` starts it again."""
-        return self._context.copy()
-
-    def step(self, action: np.ndarray):
-        return step_one(self, action, 7)
-
     @classmethod
     def step_batch(
         cls, envs: Sequence[BoxPushingObstacleStepEnv], actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
-        """Step several envs at once (:mod:`sb3_diskill_envs.step_batch`); ``step`` is the case of one env.
-
-        :param envs: n envs of this class, all of one ``variant``
-        :param actions: (n, 7) normalised torques
-        :return: observations (n, 38), rewards (n,), terminated (n,) and one info per env, as ``step`` gives them
-        """
+        """:meth:`ContextualStepEnv.step_batch` of envs of one ``variant``: actions (n, 7) normalised torques,
+        observations (n, 38)."""
         a = checked_actions(actions, envs, 7)  # (n, 7) in [-1, 1]
         variant = envs[0].variant
         if any(env.variant != variant for env in envs):

@@ -77,8 +77,7 @@ def sample_contexts(n: int, rng: np.random.Generator, distribution: str = "autho
         goal, see :func:`_authors_accept`; a subset of the valid set); ``"uniform"``: uniform on the valid set
     :return: (n, 5) valid contexts
     """
-    if distribution not in CONTEXT_DISTRIBUTIONS:
-        raise ValueError(f"distribution must be one of {CONTEXT_DISTRIBUTIONS}, got {distribution!r}")
+    check_context_distribution(distribution, "distribution")
     accepted: list[np.ndarray] = []
     count = 0
     while count < n:
@@ -89,6 +88,12 @@ def sample_contexts(n: int, rng: np.random.Generator, distribution: str = "autho
         accepted.append(draws[keep])
         count += int(keep.sum())
     return np.concatenate(accepted)[:n]
+
+
+def check_context_distribution(distribution: str, name: str = "context_distribution") -> None:
+    """Refuse a context distribution other than :data:`CONTEXT_DISTRIBUTIONS` (``ValueError`` naming ``name``)."""
+    if distribution not in CONTEXT_DISTRIBUTIONS:
+        raise ValueError(f"{name} must be one of {CONTEXT_DISTRIBUTIONS}, got {distribution!r}")
 
 
 def check_variant(variant: str) -> None:

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from typing import Any
 
-import mujoco
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
-from sb3_diskill_envs.execution import EpisodeRecord
+from sb3_diskill_envs.execution import EpisodeRecord, state_qpos_indices
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
 
@@ -233,9 +232,8 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
     :param check_joint_limits: reject desired trajectories that leave the joint limits with r_traj
         (default False: execute every trajectory, as the authors)
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
-    :param render_mode: ``None`` or ``"rgb_array"``
-    :param width: width of rendered frames
-    :param height: height of rendered frames
+    :param kwargs: rendering options of :class:`~sb3_diskill_envs.mp.mujoco_black_box.MuJoCoBlackBoxEnv`:
+        ``render_mode``, ``width``, ``height``, ``camera`` (default ``"side"``)
     """
 
     render_camera = "side"
@@ -252,9 +250,7 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
         contact_distance_weight: float = CONTACT_DISTANCE_WEIGHT,
         check_joint_limits: bool = False,
         num_threads: int | None = None,
-        render_mode: str | None = None,
-        width: int = 480,
-        height: int = 480,
+        **kwargs: Any,
     ) -> None:
         EzPickle.__init__(
             self,
@@ -262,9 +258,7 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
             contact_distance_weight=contact_distance_weight,
             check_joint_limits=check_joint_limits,
             num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
+            **kwargs,
         )
         for name, value in (
             ("goal_distance_weight", goal_distance_weight),
@@ -272,27 +266,12 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
         ):
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be a finite float >= 0, got {value!r}")
-        super().__init__(
-            hopper_jump_mp_config(),
-            param_bound=10.0,
-            num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-        )
         self.goal_distance_weight = float(goal_distance_weight)
         self.contact_distance_weight = float(contact_distance_weight)
-        self.check_joint_limits = bool(check_joint_limits)
-        if not self.check_joint_limits:
-            self.joint_low = np.full(3, -np.inf)
-            self.joint_high = np.full(3, np.inf)
+        self.check_joint_limits = bool(check_joint_limits)  # read by the base's __init__
+        super().__init__(hopper_jump_mp_config(), param_bound=10.0, num_threads=num_threads, **kwargs)
         self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, dtype=np.float64)
-
-        def qpos_adr(joint: str) -> int:
-            return 1 + int(self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, joint)])
-
-        self._rootz_adr = qpos_adr("rootz")
-        self._goal_adr = qpos_adr("goal_x")
+        self._rootz_adr, self._goal_adr = (int(i) for i in state_qpos_indices(self.model, "rootz", "goal_x"))
 
     def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return sample_hopper_contexts(n, rng)
@@ -348,5 +327,4 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
             self.goal_distance_weight,
             self.contact_distance_weight,
         )
-        terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
         return returns, terms

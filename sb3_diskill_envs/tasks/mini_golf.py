@@ -8,10 +8,9 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
-from sb3_diskill_envs.execution import EpisodeRecord
-from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
+from sb3_diskill_envs.execution import EpisodeRecord, state_qpos_indices
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
-from sb3_diskill_envs.tasks.panda import ACTION_SENSORS, PANDA_D_GAINS, PANDA_JOINTS, PANDA_P_GAINS, torque_cost
+from sb3_diskill_envs.tasks.panda import PANDA_JOINTS, PandaBlackBoxEnv
 from sb3_diskill_envs.tasks.passing_side import passing_side
 
 MODEL_FILE = "mini_golf.xml"
@@ -200,7 +199,7 @@ def mini_golf_mp_config() -> ProDMPConfig:
     )
 
 
-class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
+class MiniGolfEnv(PandaBlackBoxEnv, EzPickle):
     """
     ## Description
     A Franka Emika Panda with a golf club has to hit a ball through a tight goal (a 0.056 m gap for a
@@ -284,19 +283,14 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     :param cond3: ``None`` (default: the variant's, ``"authors"`` for ``"release"``, ``"paper"`` for
         ``"paper"``), ``"authors"`` or ``"paper"``: the cond. 3 reward alone, see Rewards
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
-    :param render_mode: ``None`` or ``"rgb_array"``
-    :param width: width of rendered frames
-    :param height: height of rendered frames
-    :param camera: MJCF camera to render from: ``"overview"`` (default) or ``"top"``
+    :param kwargs: rendering options of :class:`~sb3_diskill_envs.mp.mujoco_black_box.MuJoCoBlackBoxEnv`:
+        ``render_mode``, ``width``, ``height``, ``camera`` (``"overview"``, the default, or ``"top"``)
     """
 
-    render_camera = "overview"
     mode_names = MODE_NAMES
     model_file = MODEL_FILE
     frame_skip = FRAME_SKIP
     horizon = HORIZON
-    p_gains = PANDA_P_GAINS
-    d_gains = PANDA_D_GAINS
     reward_terms = (
         "reward_ctrl",
         "reward_task",
@@ -307,25 +301,9 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
     )
 
     def __init__(
-        self,
-        variant: str = "release",
-        cond3: str | None = None,
-        num_threads: int | None = None,
-        render_mode: str | None = None,
-        width: int = 480,
-        height: int = 480,
-        camera: str | None = None,
+        self, variant: str = "release", cond3: str | None = None, num_threads: int | None = None, **kwargs: Any
     ) -> None:
-        EzPickle.__init__(
-            self,
-            variant=variant,
-            cond3=cond3,
-            num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-            camera=camera,
-        )
+        EzPickle.__init__(self, variant=variant, cond3=cond3, num_threads=num_threads, **kwargs)
         _check_variant(variant)
         if cond3 is None:
             cond3 = "authors" if variant == "release" else "paper"
@@ -336,26 +314,16 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
         self._context_low, self._context_high = (
             (CONTEXT_LOW, CONTEXT_HIGH) if variant == "release" else (PAPER_CONTEXT_LOW, PAPER_CONTEXT_HIGH)
         )
-        super().__init__(
-            mini_golf_mp_config(),
-            param_bound=10.0,
-            num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-            camera=camera,
-        )
+        super().__init__(mini_golf_mp_config(), param_bound=10.0, num_threads=num_threads, **kwargs)
         self.observation_space = spaces.Box(self._context_low, self._context_high, dtype=np.float64)
         model = self.model
         state = self._template_state.copy()
-        state[1 + np.array([model.jnt_qposadr[model.joint(j).id] for j in PANDA_JOINTS])] = INIT_QPOS
-        ball_adr = 1 + model.jnt_qposadr[model.joint("ball_joint").id]
+        state[state_qpos_indices(model, *PANDA_JOINTS)] = INIT_QPOS
+        (ball_adr,) = state_qpos_indices(model, "ball_joint")
         state[ball_adr : ball_adr + 7] = [0.0, BALL_START_Y, BALL_Z, 1.0, 0.0, 0.0, 0.0]
         self._start_state = state
         # context -> state: [ball x, obstacle x, obstacle y, goal x] minus the bodies' default positions
-        self._context_adr = np.array(
-            [ball_adr] + [1 + model.jnt_qposadr[model.joint(j).id] for j in ("obstacle_x", "obstacle_y", "goal_x")]
-        )
+        self._context_adr = state_qpos_indices(model, "ball_joint", "obstacle_x", "obstacle_y", "goal_x")
         obstacle, goal = model.body("obstacle").pos, model.body("goal").pos
         self._context_offset = np.array([0.0, obstacle[0], obstacle[1], goal[0]])
         #: (2,) the blue post's (x, y): a worldbody geom, so its ``pos`` is in world coordinates
@@ -411,8 +379,7 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
         }
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
-        # (B, T): tau_t averaged over the physics steps of each control step
-        action_cost = record.per_control_step_mean(torque_cost(record.physics(*ACTION_SENSORS)))
+        action_cost = self.action_costs(record)  # (B, T)
         goal_pos = goal_centre(contexts)  # (B, 3)
         returns, terms = mini_golf_return(
             record.physics("ball_pos"),
@@ -422,7 +389,6 @@ class MiniGolfEnv(MuJoCoBlackBoxEnv, EzPickle):
             goal_pos,
             self.cond3,
         )
-        terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
         terms["mode"] = mini_golf_modes(
             record.control("ball_pos")[..., :2], contexts, terms["ball_hit"] > 0, self.static_obstacle_xy
         )

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from sb3_diskill_envs.execution import EpisodeRecord
+from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
+
 # Franka's published joint position limits (rad) and velocity limits (rad/s); the position limits are the
 # arm's joint ranges in panda.xml and the bounds of the tasks' err(q, qd) terms and validity checks.
 PANDA_Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
@@ -72,3 +75,19 @@ def yaw_quat(yaw: np.ndarray) -> np.ndarray:
     yaw = np.asarray(yaw, dtype=np.float64)
     zeros = np.zeros_like(yaw)
     return np.stack([np.cos(0.5 * yaw), zeros, zeros, np.sin(0.5 * yaw)], axis=-1)
+
+
+class PandaBlackBoxEnv(MuJoCoBlackBoxEnv):
+    """Base of the black-box Panda tasks (box pushing, mini golf): the arm of ``panda.xml`` tracked with the
+    authors' PD gains (:data:`PANDA_P_GAINS`, :data:`PANDA_D_GAINS`), seen from the MJCF camera ``overview``.
+
+    A task declares the rest of :class:`~sb3_diskill_envs.mp.mujoco_black_box.MuJoCoBlackBoxEnv`'s attributes.
+    """
+
+    render_camera = "overview"
+    p_gains = PANDA_P_GAINS
+    d_gains = PANDA_D_GAINS
+
+    def action_costs(self, record: EpisodeRecord) -> np.ndarray:
+        """tau_t of :func:`torque_cost` for each control step, averaged over its physics steps: (B, T)."""
+        return record.per_control_step_mean(torque_cost(record.physics(*ACTION_SENSORS)))

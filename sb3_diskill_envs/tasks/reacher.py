@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from importlib import resources
 from typing import Any
 
 import mujoco
 import numpy as np
 from gymnasium import spaces
-from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.utils import EzPickle
 
-from sb3_diskill_envs.execution import EpisodeRecord
+from sb3_diskill_envs.execution import EpisodeRecord, state_qpos_indices
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig
-from sb3_diskill_envs.step_batch import checked_actions, reset_context, simulate, step_one
+from sb3_diskill_envs.step_batch import ContextualStepEnv, checked_actions, simulate
 
 GOAL_RADIUS = 0.5  # m: goals anywhere with norm <= 0.5 (all four quadrants)
 HORIZON = 200  # control steps of 0.01 s x frame skip 2 (4 s)
@@ -170,9 +168,8 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
 
     :param num_params: 30 (default, authors' runs) or 25 (paper text)
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
-    :param render_mode: ``None`` or ``"rgb_array"``
-    :param width: width of rendered frames
-    :param height: height of rendered frames
+    :param kwargs: rendering options of :class:`~sb3_diskill_envs.mp.mujoco_black_box.MuJoCoBlackBoxEnv`:
+        ``render_mode``, ``width``, ``height``, ``camera`` (default ``"top"``)
     """
 
     render_camera = "top"
@@ -184,36 +181,13 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
     d_gains = np.full(5, 0.1)
     reward_terms = REWARD_TERMS + ("distance",)
     mode_names = MODE_NAMES
+    check_joint_limits = False  # no trajectory check (the release has none): joint 5's limit acts in the simulator
 
-    def __init__(
-        self,
-        num_params: int = 30,
-        num_threads: int | None = None,
-        render_mode: str | None = None,
-        width: int = 480,
-        height: int = 480,
-    ) -> None:
-        EzPickle.__init__(
-            self, num_params=num_params, num_threads=num_threads, render_mode=render_mode, width=width, height=height
-        )
-        super().__init__(
-            reacher_mp_config(num_params),
-            param_bound=10.0,
-            num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-        )
+    def __init__(self, num_params: int = 30, num_threads: int | None = None, **kwargs: Any) -> None:
+        EzPickle.__init__(self, num_params=num_params, num_threads=num_threads, **kwargs)
+        super().__init__(reacher_mp_config(num_params), param_bound=10.0, num_threads=num_threads, **kwargs)
         self.observation_space = spaces.Box(-GOAL_RADIUS, GOAL_RADIUS, shape=(2,), dtype=np.float64)
-        # no trajectory check (the release has none): joint 5's limit is left to the simulator
-        self.joint_low = np.full_like(self.joint_low, -np.inf)
-        self.joint_high = np.full_like(self.joint_high, np.inf)
-        self._target_adr = (
-            1
-            + self.model.jnt_qposadr[
-                [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ("target_x", "target_y")]
-            ]
-        )
+        self._target_adr = state_qpos_indices(self.model, "target_x", "target_y")
 
     def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return sample_goals(n, rng)
@@ -239,12 +213,11 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
             record.final("qvel0", "qvel1", "qvel2", "qvel3", "qvel4"),
         )
         terms["success"] = terms["distance"] < SUCCESS_DISTANCE
-        terms["trajectory_length"] = np.full(contexts.shape[0], self.horizon * self.frame_skip)
         terms["mode"] = reacher_modes(record.final("qpos1", "qpos2", "qpos3", "qpos4"))
         return returns, terms
 
 
-class Reacher5LStepEnv(MujocoEnv, EzPickle):
+class Reacher5LStepEnv(ContextualStepEnv, EzPickle):
     """
     ## Description
     The step-based version of :class:`Reacher5LEnv` for step-based RL (SB3's PPO): the same model,
@@ -272,27 +245,17 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
     ## Version history
     - v0: first version. Changed in place (sb3-diskill 0.2): the model of :class:`Reacher5LEnv` (fingertip
       0.11 m, only joint 5 limited).
+
+    :param kwargs: rendering options of :class:`~sb3_diskill_envs.step_batch.ContextualStepEnv`: ``render_mode``,
+        ``width``, ``height``
     """
 
-    metadata = {"render_modes": ["human", "rgb_array", "depth_array", "rgbd_tuple"], "render_fps": 50}
+    context_dim = 2
 
-    def __init__(self, render_mode: str | None = None, width: int = 480, height: int = 480) -> None:
-        EzPickle.__init__(self, render_mode=render_mode, width=width, height=height)
-        path = resources.files("sb3_diskill_envs") / "assets" / "reacher5l.xml"
-        obs_space = spaces.Box(-np.inf, np.inf, shape=(19,), dtype=np.float64)
-        with resources.as_file(path) as p:
-            MujocoEnv.__init__(
-                self,
-                str(p),
-                FRAME_SKIP,
-                observation_space=obs_space,
-                render_mode=render_mode,
-                width=width,
-                height=height,
-                camera_name="top",
-            )
-        self._steps = 0
-        self._goal = np.zeros(2)
+    def __init__(self, **kwargs: Any) -> None:
+        EzPickle.__init__(self, **kwargs)
+        super().__init__("reacher5l.xml", FRAME_SKIP, 19, "top", **kwargs)
+        self._context = np.zeros(2)  # the goal
         self._tip_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "fingertip")
 
     def _get_obs(self) -> np.ndarray:
@@ -303,48 +266,32 @@ class Reacher5LStepEnv(MujocoEnv, EzPickle):
         """The observations of several envs, (n, 19) (see the class docstring)."""
         q = np.stack([env.data.qpos[:5] for env in envs])  # (n, 5)
         qd = np.stack([env.data.qvel[:5] for env in envs])  # (n, 5)
-        goal = np.stack([env._goal for env in envs])  # (n, 2)
+        goal = np.stack([env._context for env in envs])  # (n, 2)
         tip = np.stack([env.data.site_xpos[env._tip_id, :2] for env in envs])  # (n, 2)
         return np.concatenate([np.cos(q), np.sin(q), goal, qd, tip - goal], axis=1)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        self._reset_context = reset_context(options)
-        return super().reset(seed=seed)
+    def _sample_context(self) -> np.ndarray:
+        return sample_goals(1, self.np_random)[0]
+
+    def _context_valid(self, context: np.ndarray) -> bool:
+        return bool(np.linalg.norm(context) <= GOAL_RADIUS + 1e-12)
+
+    def _context_words(self) -> str:
+        return f"goal with norm <= {GOAL_RADIUS}"
 
     def reset_model(self) -> np.ndarray:
-        if self._reset_context is None:
-            goal = sample_goals(1, self.np_random)[0]
-        else:
-            goal = np.asarray(self._reset_context, dtype=np.float64)
-            if goal.shape != (2,) or not np.all(np.isfinite(goal)) or np.linalg.norm(goal) > GOAL_RADIUS + 1e-12:
-                raise ValueError(
-                    f"options['context'] must be a finite (2,) goal with norm <= {GOAL_RADIUS}, got {goal}"
-                )
-        self._goal = goal
+        self._context = self._episode_context()
         qpos = self.init_qpos.copy()
-        qpos[5:7] = goal
+        qpos[5:7] = self._context
         self.set_state(qpos, self.init_qvel.copy())
         self._steps = 0
         return self._get_obs()
-
-    @property
-    def context(self) -> np.ndarray:
-        """The current episode's context, the goal (2,): ``reset(options={"context": env.context})`` starts it again."""
-        return self._goal.copy()
-
-    def step(self, action: np.ndarray):
-        return step_one(self, action, 5)
 
     @classmethod
     def step_batch(
         cls, envs: Sequence[Reacher5LStepEnv], actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
-        """Step several envs at once (:mod:`sb3_diskill_envs.step_batch`); ``step`` is the case of one env.
-
-        :param envs: n envs of this class
-        :param actions: (n, 5) normalised torques
-        :return: observations (n, 19), rewards (n,), terminated (n,) and one info per env, as ``step`` gives them
-        """
+        """:meth:`ContextualStepEnv.step_batch`: actions (n, 5) normalised torques, observations (n, 19)."""
         a = checked_actions(actions, envs, 5)  # (n, 5) in [-1, 1]
         simulate(envs, a)
         for env in envs:

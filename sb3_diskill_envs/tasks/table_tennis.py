@@ -18,7 +18,7 @@ import torch
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
-from sb3_diskill_envs.execution import EpisodeRecord
+from sb3_diskill_envs.execution import EpisodeRecord, state_qpos_indices
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig, prodmp_trajectory
 from sb3_diskill_envs.tasks.table_tennis_rules import (
@@ -214,10 +214,9 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     :param variant: ``"release"`` (default) or ``"paper"``, see Arguments
     :param ball: ``"release"`` (default) or ``"regulation"``, see Arguments
     :param num_threads: simulation threads for ``execute``; ``None`` uses every core
-    :param render_mode: ``None`` or ``"rgb_array"``
-    :param width: width of rendered frames
-    :param height: height of rendered frames
-    :param camera: MJCF camera to render from: ``"side"`` (default) or ``"behind_robot"``
+    :param kwargs: rendering options of :class:`~sb3_diskill_envs.mp.mujoco_black_box.MuJoCoBlackBoxEnv`:
+        ``render_mode``, ``width`` (default 640), ``height``, ``camera`` (``"side"``, the default, or
+        ``"behind_robot"``)
     """
 
     render_camera = "side"
@@ -232,40 +231,17 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     random_velocity = False
 
     def __init__(
-        self,
-        variant: str = "release",
-        ball: str = "release",
-        num_threads: int | None = None,
-        render_mode: str | None = None,
-        width: int = 640,
-        height: int = 480,
-        camera: str | None = None,
+        self, variant: str = "release", ball: str = "release", num_threads: int | None = None, **kwargs: Any
     ) -> None:
         check_variant(variant)
         if ball not in BALLS:
             raise ValueError(f"ball must be one of {tuple(BALLS)}, got {ball!r}")
-        EzPickle.__init__(
-            self,
-            variant=variant,
-            ball=ball,
-            num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-            camera=camera,
-        )
+        kwargs.setdefault("width", 640)  # frames wider than high: the table's length across
+        EzPickle.__init__(self, variant=variant, ball=ball, num_threads=num_threads, **kwargs)
         self.variant = variant
         self.ball = ball
         self.model_file = BALLS[ball]
-        super().__init__(
-            table_tennis_mp_config(),
-            param_bound=5.0,
-            num_threads=num_threads,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-            camera=camera,
-        )
+        super().__init__(table_tennis_mp_config(), param_bound=5.0, num_threads=num_threads, **kwargs)
         self.ball_radius = float(self.model.geom_size[self.model.geom("ball").id, 0])  # m
         goal_low, goal_high = (GOAL_LOW, GOAL_HIGH) if variant == "release" else (PAPER_GOAL_LOW, PAPER_GOAL_HIGH)
         low = [*BALL_LOW, *([VEL_X_RANGE[0]] if self.random_velocity else []), *goal_low]
@@ -281,8 +257,7 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
             qpos, dof = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]
         self._ball_qpos = 1 + qpos  # state indices (the state starts with the time)
         self._ball_qvel = 1 + self.model.nq + dof
-        gx, gy = (self.model.joint(name).id for name in ("goal_x", "goal_y"))
-        self._goal_qpos = 1 + self.model.jnt_qposadr[[gx, gy]]
+        self._goal_qpos = state_qpos_indices(self.model, "goal_x", "goal_y")
         # valid fraction of the Box (sizes sample_contexts' draws); a fixed probe, so that sample_contexts(n, rng)
         # depends on n and rng only
         probe = np.random.default_rng(0).uniform(low, high, size=(4096, len(low)))
