@@ -11,7 +11,8 @@ innermost timed phase (a TensorBoard write inside an analysis plot is the plot's
 
 It prints a table: phase, seconds, calls, share of the run's wall time (``run_one``, the time ``attempts.jsonl``'s
 ``wall_s`` measures), then the share of everything that is not training. The process start (imports) of a
-campaign's worker is outside ``wall_s`` and is printed separately.
+campaign's worker is outside ``wall_s`` and is printed separately; so is the run's CPU time (this process's user +
+system time: on a loaded machine the phases' wall times grow together, the CPU time hardly).
 
 A short run shows more of the per-run costs (start-up, the evaluation at episode 0, the final model) than a whole
 one; evaluations and plots come at their own intervals (``--eval-freq``, ``--analysis-freq``), so a run that
@@ -366,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
         start_from(timer, ours.init_from)
     profiler = cProfile.Profile() if ours.profile else None
     try:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         with timer.phase(RUN_PHASE):
             if profiler is not None:
                 profiler.enable()
@@ -374,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
             if profiler is not None:
                 profiler.disable()
         wall_s = time.perf_counter() - start
+        cpu_s = time.process_time() - cpu_start  # this process's CPU time: what a loaded machine's wall time hides
     finally:
         timer.restore()
     if profiler is not None:
@@ -388,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     title = (
         f"{spec['algo']} on {spec['env_id']} seed {spec['seed']}: {episodes} episodes "
         f"({timer.calls.get(ITERATION_PHASE, 0)} iterations) in {wall_s:.1f} s = {episodes / wall_s:.1f} episodes/s "
-        f"(run_one's wall_s {summary.get('wall_s')}); eval_freq {spec['eval_freq']}, analysis_freq "
+        f"(run_one's wall_s {summary.get('wall_s')}; CPU {cpu_s:.1f} s); eval_freq {spec['eval_freq']}, analysis_freq "
         f"{spec['analysis_freq']}, threads {spec['threads']}; {sim_steps} simulator steps per training episode; "
         f"{start_params}; imports before the run (a worker's process start, outside wall_s): {IMPORT_S:.1f} s"
     )
@@ -414,7 +416,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     if ours.json:
         Path(ours.json).write_text(
-            json.dumps({"title": title, "wall_s": wall_s, "rows": rows, "projected": projected}, indent=2)
+            json.dumps(
+                {"title": title, "wall_s": wall_s, "cpu_s": cpu_s, "rows": rows, "projected": projected}, indent=2
+            )
         )
     return 0
 

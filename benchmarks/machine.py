@@ -30,3 +30,7 @@ def describe_machine() -> str:
         f"{cpu_model()}, {os.cpu_count()} cores, torch {th.__version__} ({th.backends.cpu.get_cpu_capability()} "
         f"kernels, {th.get_num_threads()} threads), MuJoCo {mujoco.__version__}"
     )
+
+
+if __name__ == "__main__":
+    print(describe_machine())

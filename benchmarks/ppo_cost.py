@@ -26,7 +26,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import sb3_diskill_envs  # noqa: F401  (registers the ids)
 from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
-from sb3_diskill.common.safe_io import eval_policy_kwargs
+from sb3_diskill.evaluate.policy_kwargs import eval_policy_kwargs
 from sb3_diskill.zoo import load_hyperparams
 from sb3_diskill_envs import STEP_BASED_IDS
 

@@ -25,7 +25,7 @@ import sys
 import types
 from collections.abc import Sequence
 
-from sb3_diskill.common.safe_io import SafeLoading
+from sb3_diskill.common.loading import SafeLoading
 from sb3_diskill.zoo import (
     BLACK_BOX_ALGORITHMS,
     ModelNotFoundError,
@@ -101,7 +101,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     """Run rl-zoo3's ``enjoy()`` on ``argv`` (default: the command line) with our algorithms added.
 
     :param argv: command-line arguments without the program name; ``--unsafe-load`` (ours) loads the model with
-        SB3's unpickling instead of ``load(safe=True)`` (only for files you trust: README, "Reliability")
+        SB3's unpickling instead of ``load(safe=True)`` (only for files you trust: docs/RELIABILITY.md)
     :raises ModelNotFoundError: without ``-f``, when neither ``logs`` nor the shipped models have the run
     """
     algos = register_algorithms()

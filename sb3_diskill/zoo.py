@@ -14,10 +14,11 @@ rl-zoo3 looks algorithms up by name in one dict, ``rl_zoo3.ALGOS`` (the same obj
 
 The hyperparameters (one YAML per algorithm, keys = env ids, values from the paper's tables) ship
 inside the package, in :data:`HYPERPARAMS_DIR` (``sb3_diskill/hyperparams/``), so that they are found
-the same way from an editable install and from a wheel. :func:`zoo_argv` adds our defaults to a
-command line (``--conf-file`` = our YAML, ``--gym-packages sb3_diskill_envs``, ...) without touching
-anything the user wrote; ``python -m sb3_diskill.train`` and ``python -m sb3_diskill.enjoy`` are then
-rl-zoo3's own ``train()`` and ``enjoy()``.
+the same way from an editable install and from a wheel; reading them (:func:`load_hyperparams`,
+:func:`paper_hyperparams`, ...) is :mod:`sb3_diskill.common.paper_settings`, re-exported here.
+:func:`zoo_argv` adds our defaults to a command line (``--conf-file`` = our YAML, ``--gym-packages
+sb3_diskill_envs``, ...) without touching anything the user wrote; ``python -m sb3_diskill.train`` and
+``python -m sb3_diskill.enjoy`` are then rl-zoo3's own ``train()`` and ``enjoy()``.
 
 The Optuna search (``-optimize``) has samplers for our algorithms (:mod:`sb3_diskill.hyperparams_opt`), which
 :func:`register_algorithms` adds to rl-zoo3's ``HYPERPARAMS_SAMPLER`` the same way.
@@ -33,7 +34,6 @@ The black-box algorithms count *episodes*: ``n_timesteps``, ``-n``, ``--eval-fre
 from __future__ import annotations
 
 import argparse
-import copy
 import functools
 import importlib
 import os
@@ -42,7 +42,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import yaml
+from sb3_diskill.common.paper_settings import (
+    HYPERPARAMS_DIR,
+    PaperSettingsWarning,
+    chosen_settings,
+    hyperparams_path,
+    load_hyperparams,
+    paper_entry,
+    paper_hyperparams,
+)
 
 __all__ = [
     "ABLATIONS",
@@ -66,9 +74,6 @@ __all__ = [
     "shipped_models_dirs",
     "zoo_argv",
 ]
-
-#: Folder of the YAML hyperparameter files, one per algorithm (``<algo>.yml``).
-HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 
 #: rl-zoo3 name -> ``module:Class`` of our algorithms.
 ALGORITHMS: dict[str, str] = {
@@ -144,7 +149,9 @@ def register_algorithms() -> dict[str, Any]:
 
     Idempotent. Importable algorithms are registered as their classes, the others (e.g. ``svsl`` while
     ``sb3_diskill.svsl`` cannot be imported) as a :class:`LazyAlgorithm`. Their Optuna samplers (``-optimize``)
-    are registered as well (:func:`sb3_diskill.hyperparams_opt.register_samplers`).
+    are registered as well (:func:`sb3_diskill.hyperparams_opt.register_samplers`), and rl-zoo3's
+    ``ExperimentManager`` builds our models with :func:`~sb3_diskill.common.paper_settings.chosen_settings` (its
+    settings are chosen on purpose: no :class:`PaperSettingsWarning`).
 
     :return: rl-zoo3's (updated) algorithm table
     """
@@ -161,104 +168,35 @@ def register_algorithms() -> dict[str, Any]:
         except ImportError:
             algos[name] = lazy
     register_samplers()
+    _build_with_chosen_settings()
     return algos
 
 
-def hyperparams_path(algo: str) -> Path:
-    """Our YAML file of an algorithm (it may not exist, e.g. for rl-zoo3's ``sac``).
+#: the methods of rl-zoo3's ``ExperimentManager`` that construct a model from its settings (train, ``-optimize``)
+_CONSTRUCTING_METHODS = ("setup_experiment", "objective")
 
-    :param algo: rl-zoo3 algorithm name
-    :return: ``HYPERPARAMS_DIR / f"{algo}.yml"``
+
+def _build_with_chosen_settings() -> None:
+    """Make rl-zoo3's ``ExperimentManager`` construct models inside
+    :func:`~sb3_diskill.common.paper_settings.chosen_settings`: its YAML, ``-params`` and Optuna samplers choose the
+    settings on purpose, so our models warn of no difference to the paper's entry (:class:`PaperSettingsWarning`).
+
+    Idempotent: each method is wrapped once (marked by ``_sb3_diskill_chosen_settings``).
     """
-    return HYPERPARAMS_DIR / f"{algo}.yml"
+    from rl_zoo3.exp_manager import ExperimentManager
 
+    for name in _CONSTRUCTING_METHODS:
+        method = getattr(ExperimentManager, name)
+        if getattr(method, "_sb3_diskill_chosen_settings", False):
+            continue
 
-def load_hyperparams(algo: str) -> dict[str, dict[str, Any]]:
-    """Read our YAML file of an algorithm (:func:`hyperparams_path`), as rl-zoo3's ``train`` reads it.
+        @functools.wraps(method)
+        def constructing(self: Any, *args: Any, _method: Callable[..., Any] = method, **kwargs: Any) -> Any:
+            with chosen_settings():
+                return _method(self, *args, **kwargs)
 
-    Each entry holds the constructor arguments of the task (values from the paper's tables; the comment above
-    the entry names its table), ``policy`` and rl-zoo3's ``n_timesteps`` (episodes, for our algorithms). To
-    build a model with an entry's settings, use the algorithm's ``from_paper`` (e.g.
-    ``DiSkilL.from_paper("diskill/TableTennis-v0")``, :func:`paper_hyperparams`).
-
-    :param algo: rl-zoo3 algorithm name (``"diskill"``, ``"lindiskill"``, ``"bbrl"``, ``"svsl"``, ``"ppo"``)
-    :return: env id (or ``"default"``) -> hyperparameters (a fresh dict: the caller may change it)
-    :raises FileNotFoundError: when the package has no YAML for ``algo``
-    """
-    with open(hyperparams_path(algo)) as file:
-        return yaml.safe_load(file)
-
-
-class PaperSettingsWarning(UserWarning):
-    """A model built directly on a task of our YAML runs class defaults that differ from that task's entry."""
-
-
-@functools.cache
-def _cached_hyperparams(path: Path) -> dict[str, dict[str, Any]]:
-    """:func:`load_hyperparams` read once per file (the construction-time check runs on every model); do not
-    change the result."""
-    with open(path) as file:
-        return yaml.safe_load(file)
-
-
-def paper_entry(algo: str, env_id: str) -> dict[str, Any] | None:
-    """The YAML entry of ``env_id`` for ``algo`` (read once; do not change it), None when there is none.
-
-    :param algo: rl-zoo3 algorithm name
-    :param env_id: env id (``"default"`` is no task: None)
-    """
-    path = hyperparams_path(algo)
-    if env_id == "default" or not path.is_file():
-        return None
-    return _cached_hyperparams(path).get(env_id)
-
-
-def paper_hyperparams(algo: str, env_id: str) -> tuple[dict[str, Any], int | None]:
-    """The constructor arguments of ``env_id``'s entry in our YAML of ``algo``, preprocessed as rl-zoo3's
-    ``train`` does (``policy`` included; schedule strings such as ``"lin_3e-4"`` and ``policy_kwargs``
-    strings converted by rl-zoo3's own code), and its ``n_timesteps``.
-
-    :param algo: rl-zoo3 algorithm name
-    :param env_id: a task id with an entry (not ``"default"``, which is no paper setting)
-    :return: (keyword arguments of the algorithm's constructor, ``n_timesteps`` or None when the entry has none)
-    :raises ValueError: when the YAML has no entry for ``env_id`` (naming the ids that have one), or the entry
-        holds rl-zoo3 keys that are no constructor arguments of a black-box algorithm
-    """
-    entry = paper_entry(algo, env_id)
-    if entry is None:
-        tasks = [
-            key
-            for key in (_cached_hyperparams(hyperparams_path(algo)) if hyperparams_path(algo).is_file() else {})
-            if key != "default"
-        ]
-        raise ValueError(
-            f"{hyperparams_path(algo).name} has no entry for {env_id!r}: the paper's settings for --algo {algo} are "
-            f"known for {', '.join(tasks) or 'no task'}"
-        )
-    kwargs = copy.deepcopy(entry)
-    n_timesteps = kwargs.pop("n_timesteps", None)
-    unsupported = sorted(set(kwargs) & _ZOO_ONLY_KEYS)
-    if unsupported:
-        raise ValueError(
-            f"{algo} on {env_id}: the entry's {unsupported} are rl-zoo3 settings, no constructor arguments"
-        )
-    schedules = {key: value for key, value in kwargs.items() if isinstance(value, str) and key in _SCHEDULE_KEYS}
-    if schedules or isinstance(kwargs.get("policy_kwargs"), str):
-        import rl_zoo3.exp_manager  # heavy (optuna, ...): only for the entries that need it
-
-        kwargs.update(rl_zoo3.exp_manager.ExperimentManager._preprocess_schedules(schedules))
-        if isinstance(kwargs.get("policy_kwargs"), str):  # rl-zoo3 evaluates it in its module (nn, th, ...)
-            kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], vars(rl_zoo3.exp_manager))  # noqa: S307
-    return kwargs, None if n_timesteps is None else int(n_timesteps)
-
-
-#: rl-zoo3 keys that its ``train`` consumes itself (envs, wrappers, callbacks): none in our black-box YAMLs
-_ZOO_ONLY_KEYS = frozenset(
-    ("n_envs", "normalize", "normalize_kwargs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback")
-    + ("monitor_kwargs", "env_kwargs")
-)
-#: the keys rl-zoo3 turns into schedules (``ExperimentManager._preprocess_schedules``)
-_SCHEDULE_KEYS = frozenset(("learning_rate", "clip_range", "clip_range_vf", "delta_std"))
+        constructing._sb3_diskill_chosen_settings = True  # type: ignore[attr-defined]
+        setattr(ExperimentManager, name, constructing)
 
 
 def _uses_our_config(algo: str, env_id: str) -> bool:

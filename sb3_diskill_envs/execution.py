@@ -1,6 +1,7 @@
 """Batched execution of whole episodes in MuJoCo.
 
-The black-box tasks know their whole desired trajectory before an episode starts (DESIGN section 4).
+The black-box tasks know their whole desired trajectory before an episode starts (the ProDMP is
+generated from the parameters, paper Sec. 3).
 With the PD tracking law living inside MuJoCo as one servo actuator per joint, the controls are
 open-loop in the desired trajectory, so a batch of episodes is one call of MuJoCo's native
 ``mujoco.rollout`` (C++ threads, no Python per simulator step). Rewards are computed afterwards,

@@ -1,4 +1,16 @@
-"""Small model sizes shared by the tests: a Di-SkilL iteration of 3 experts x 8 episodes in milliseconds."""
+"""What the tests share: small model sizes (a Di-SkilL iteration of 3 experts x 8 episodes in milliseconds), one
+tiny model per algorithm and policy, random inputs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+
+from sb3_diskill import BBRL, SVSL, DiSkilL
+
+BANDIT = "diskill/MultimodalBandit-v0"
+REACHER = "diskill/Reacher5L-v0"
 
 TINY = dict(
     num_experts=3,
@@ -15,3 +27,46 @@ TINY = dict(
 
 #: BBRL (one expert) at the same scale: 20 episodes per iteration
 TINY_BBRL = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
+
+#: LinDi-SkilL: linear experts (no hidden layer), otherwise Di-SkilL's sizes
+TINY_LINEAR = {**TINY, "expert_hidden_sizes": []}
+
+#: SVSL with its one initial component: 20 episodes per iteration (closed-form updates, no networks)
+TINY_SVSL = dict(samples_per_component=20)
+
+#: every algorithm and policy: name -> (algorithm class, policy alias, tiny kwargs, episodes per iteration)
+ALGORITHMS: dict[str, tuple[type, str, dict[str, Any], int]] = {
+    "diskill": (DiSkilL, "MPPolicy", TINY, 24),
+    "lindiskill": (DiSkilL, "LinearMPPolicy", TINY_LINEAR, 24),
+    "bbrl": (BBRL, "MPPolicy", TINY_BBRL, 20),
+    "svsl": (SVSL, "MPPolicy", TINY_SVSL, 20),
+}
+
+
+def algorithm_class(name: str) -> type:
+    """The class of :data:`ALGORITHMS` ``name``."""
+    return ALGORITHMS[name][0]
+
+
+def tiny_model(name: str, env: Any = BANDIT, seed: int | None = 0, **kwargs: Any) -> Any:
+    """A tiny model of :data:`ALGORITHMS` ``name`` on ``env``, its settings overridden by ``kwargs``.
+
+    :param name: key of :data:`ALGORITHMS`
+    :param env: env id or env
+    :param seed: seed of the model
+    :param kwargs: constructor arguments that replace the tiny ones
+    :return: the model
+    """
+    _, policy, settings, _ = ALGORITHMS[name]
+    return algorithm_class(name)(policy, env, seed=seed, **{**settings, **kwargs})
+
+
+def per_iteration(name: str) -> int:
+    """Episodes one iteration of the tiny model ``name`` runs."""
+    return ALGORITHMS[name][3]
+
+
+def random_chol(*batch: int, d: int, generator: th.Generator, dtype: th.dtype = th.float64) -> th.Tensor:
+    """Random well-conditioned Cholesky factors (*batch, d, d): chol(A A^T / d + I / 2) of a Gaussian A."""
+    a = th.randn(*batch, d, d, generator=generator, dtype=dtype)
+    return th.linalg.cholesky(a @ a.mT / d + 0.5 * th.eye(d, dtype=dtype))

@@ -161,7 +161,8 @@ def run_context_update(model: DiSkilL, captured: dict, backend: str) -> tuple[di
     if backend == "fused":  # its gradient is exactly zero: Adam leaves it where it was
         assert th.equal(output_bias, captured["state"][OUTPUT_BIAS].to(output_bias.dtype))
     moved = th.cat([p.detach().flatten().double() for p in context_dist.parameters() if p is not output_bias])
-    log_probs = context_dist.log_probs(captured["args"][0]).detach().double()  # (K, N) over the env batch
+    (batch,) = captured["args"]  # the iteration's DiSkilLBatch
+    log_probs = context_dist.log_probs(batch.env_contexts).detach().double()  # (K, N) over the env batch
     return stats, moved, log_probs
 
 
@@ -211,18 +212,16 @@ def test_fused_context_update_equals_autograd_small(options):
     assert_backends_agree(model)
 
 
-PAPER = dict(
-    num_experts=10,
-    samples_per_expert=50,
-    context_batch_size=5000,
-    num_reference_contexts=5000,
-    expert_hidden_sizes=[16],
-    critic_hidden_sizes=[8],
-    context_hidden_sizes=[16, 16],
-    expert_epochs=5,
-    critic_epochs=5,
-    context_epochs=100,
-)
+#: the paper's context update (K = 10, [16, 16], 5000 contexts, 100 epochs) on TINY's experts and critics
+PAPER = {
+    **TINY,
+    "num_experts": 10,
+    "samples_per_expert": 50,
+    "context_batch_size": 5000,
+    "num_reference_contexts": 5000,
+    "context_hidden_sizes": [16, 16],
+    "context_epochs": 100,
+}
 
 
 def test_fused_context_update_equals_autograd_paper_sized():

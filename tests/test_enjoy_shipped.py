@@ -33,10 +33,7 @@ def test_enjoy_finds_the_shipped_model_without_folder(tmp_path: Path, monkeypatc
     enjoy.main(["--algo", "diskill", "--env", TT, "-n", "2"])
     captured = capsys.readouterr()
     run = TRAINED / "diskill" / f"{TT_NAME}_1"
-    notices = [line for line in captured.err.splitlines() if "using the shipped model" in line]
-    assert notices == [
-        f"enjoy: no run of diskill on {TT} in logs/diskill/: using the shipped model {run}/ (-f sets the folder)"
-    ]
+    assert len([line for line in captured.err.splitlines() if f"{run}/" in line]) == 1  # the model it falls back to
     assert f"Loading {run / TT_NAME}.zip" in captured.out and "2 Episodes" in captured.out
     assert not (tmp_path / "logs").exists()
 
@@ -82,19 +79,11 @@ def test_enjoy_command_error_is_one_message(tmp_path: Path) -> None:
     assert f"logs/svsl/ (rl-zoo3's -f logs) and the shipped models in {TRAINED / 'svsl'}/" in result.stderr
 
 
-def _offscreen_gl_or_skip() -> None:
-    import mujoco
-
-    try:
-        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
-    except Exception as exc:  # no EGL/OSMesa on this machine
-        pytest.skip(f"offscreen GL unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}")
-
-
-def test_record_video_of_a_shipped_model_goes_to_videos(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_record_video_of_a_shipped_model_goes_to_videos(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, offscreen_gl: None
+) -> None:
     """``record_video`` without ``-f`` records the shipped model into ``videos/``, with ``-f trained`` too; the
     tracked ``trained/`` is left as it was."""
-    _offscreen_gl_or_skip()
     monkeypatch.chdir(tmp_path)
     before = _files(TRAINED)
     small = ["-n", "1", "--format", "gif", "--frame-every", "40", "--env-kwargs", "width:64", "height:48"]

@@ -215,6 +215,28 @@ def test_failed_run_is_reported_not_raised(tmp_path):
     assert (tmp_path / "run" / "error.txt").is_file() and not (tmp_path / "run" / "summary.json").exists()
 
 
+def test_a_reused_worker_process_gives_the_numbers_of_a_fresh_one(tmp_path):
+    """By default a worker process runs one run after another (its start paid once): the second run's numbers are
+    those of the same run in a fresh process."""
+
+    def spec(seed: int, name: str) -> cli.RunSpec:
+        run = cli.RunSpec("diskill", BANDIT, seed, 48, 24, 10, str(tmp_path / name), "MPPolicy", dict(TINY))
+        run.tensorboard, run.analysis_freq = False, 0
+        return run
+
+    quiet = lambda message: None  # noqa: E731
+    reused = cli.run_experiments([spec(0, "first"), spec(1, "second")], workers=1, log=quiet)
+    fresh = cli.run_experiments([spec(1, "fresh")], workers=1, log=quiet, runs_per_process=1)
+    assert [s["status"] for s in reused + fresh] == ["ok"] * 3
+    with np.load(tmp_path / "second" / "evaluations.npz") as a, np.load(tmp_path / "fresh" / "evaluations.npz") as b:
+        assert a.files == b.files
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    second, alone = DiSkilL.load(tmp_path / "second" / "model.zip"), DiSkilL.load(tmp_path / "fresh" / "model.zip")
+    for (name, p1), p2 in zip(second.policy.state_dict().items(), alone.policy.state_dict().values(), strict=True):
+        assert th.equal(p1, p2), name
+
+
 # ----------------------------------------------------------------------------------------- CLI
 def test_cli_two_algos_two_seeds_local_processes(tmp_path):
     hp = tmp_path / "hp"
@@ -224,7 +246,6 @@ def test_cli_two_algos_two_seeds_local_processes(tmp_path):
     out = tmp_path / "results"
     argv = ["--algos", "diskill", "bbrl", "--envs", BANDIT, "--seeds", "2", "--budget", "48", "--eval-freq", "16"]
     argv += ["--n-eval-contexts", "20", "--out", str(out), "--hyperparams-dir", str(hp), "--workers", "2"]
-    argv += ["--runs-per-process", "2"]  # two process starts instead of four (imports dominate tiny runs)
     argv += ["--hyperparams-overrides", "diskill.num_experts=2", "--reps", "500"]
     assert cli.main(argv) == 0
     for algo, checkpoints in (("diskill", [0, 16, 32, 48]), ("bbrl", [0, 16, 32, 48])):

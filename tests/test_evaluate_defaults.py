@@ -4,6 +4,7 @@ resumed or extended run keeps the values it was made with."""
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -82,3 +83,36 @@ def test_resume_and_extend_keep_the_runs_saved_values(tmp_path):
     # an explicit flag wins, so it must be the run's: refused
     assert cli.main(argv(192, "--extend", "--n-eval-contexts", "20")) == 2
     assert "n_eval_contexts: 16 -> 20" in (out / "evaluate.log").read_text()
+
+
+@pytest.mark.parametrize(
+    ("budget", "analysis_freq", "per_iteration", "expected"),
+    [(2000, 100, 250, 0), (282_000, 100, 250, 100), (2000, 8, 250, 8), (2001, 9, 250, 9), (2000, 100, None, 100)]
+    + [(2000, 0, 250, 0)],
+)
+def test_analysis_plots_only_in_runs_that_reach_the_analysis_freq(budget, analysis_freq, per_iteration, expected):
+    from sb3_diskill.evaluate.specs import analysis_plot_freq
+
+    assert analysis_plot_freq(budget, analysis_freq, per_iteration) == expected
+
+
+def test_a_run_shorter_than_the_analysis_freq_draws_no_figures_and_says_so(tmp_path, monkeypatch):
+    from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback
+
+    drawn: list[int] = []
+    monkeypatch.setattr(TensorBoardAnalysisCallback, "log_figures", lambda self: drawn.append(self.num_timesteps))
+    overrides = ["--hyperparams-overrides", *(f"{key}={value}" for key, value in TINY.items())]
+    for analysis_freq, expected in (("100", []), ("2", [48, 72])):  # 3 iterations of 24 episodes
+        lines: list[str] = []
+        argv = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "1", "--out", str(tmp_path / analysis_freq)]
+        argv += ["--budget", "72", "--analysis-freq", analysis_freq, *overrides]
+        (spec,) = cli.build_specs(cli.parse_args(argv), log=lines.append)
+        said = [line for line in lines if "no Figure 2 plots" in line]
+        message = (
+            f"diskill on {BANDIT}: 3 iterations, fewer than --analysis-freq 100: no Figure 2 plots in TensorBoard "
+            "(--analysis-freq 3 draws them at the end)"
+        )
+        assert said == ([] if expected else [message])
+        drawn.clear()
+        assert run_one(asdict(spec))["status"] == "ok"
+        assert drawn == expected

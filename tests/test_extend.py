@@ -81,15 +81,24 @@ def test_extended_run_equals_one_run_of_the_larger_budget(tmp_path, algo, hp, pe
     assert (run / FINAL_STATE_NAME).is_file() and json.loads((run / FINAL_STATE_NAME).read_text())["num_timesteps"]
 
 
-def test_extension_paused_and_resumed_equals_one_run(tmp_path):
-    """An extended run that has not reached its new budget is a paused run with a checkpoint."""
-    n, freq = 24 * 4, 24 * 2
+def _paused_extension(tmp_path: Path, n: int, freq: int) -> tuple[Path, Path]:
+    """A run of 2n episodes in one go, and one of n extended to 2n that pauses one iteration in (after n + 24).
+
+    :return: the folders of the run in one go and of the extended one
+    """
     straight = tmp_path / "straight"
     assert run_one(_spec(straight, "diskill", 2 * n, freq, TINY))["status"] == "ok"
     run = tmp_path / "run"
     assert run_one(_spec(run, "diskill", n, freq, TINY))["status"] == "ok"
     paused = run_one(_spec(run, "diskill", 2 * n, freq, TINY, resume=True, extend=True, pause_at=n + 24))
     assert paused["status"] == "paused", paused
+    return straight, run
+
+
+def test_extension_paused_and_resumed_equals_one_run(tmp_path):
+    """An extended run that has not reached its new budget is a paused run with a checkpoint."""
+    n, freq = 24 * 4, 24 * 2
+    straight, run = _paused_extension(tmp_path, n, freq)
     assert (run / CHECKPOINT_NAME).is_file() and not (run / "summary.json").exists()
     assert (run / f"summary_{n}.json").is_file() and extendable_budget(run) is None
     done = run_one(_spec(run, "diskill", 2 * n, freq, TINY, resume=True, extend=True))
@@ -100,13 +109,7 @@ def test_extension_paused_and_resumed_equals_one_run(tmp_path):
 
 def test_extension_stopped_before_its_first_checkpoint_starts_again_from_the_final_model(tmp_path):
     n, freq = 24 * 4, 24 * 2
-    straight = tmp_path / "straight"
-    assert run_one(_spec(straight, "diskill", 2 * n, freq, TINY))["status"] == "ok"
-    run = tmp_path / "run"
-    assert run_one(_spec(run, "diskill", n, freq, TINY))["status"] == "ok"
-    assert run_one(_spec(run, "diskill", 2 * n, freq, TINY, resume=True, extend=True, pause_at=n + 24))["status"] == (
-        "paused"
-    )
+    straight, run = _paused_extension(tmp_path, n, freq)
     (run / CHECKPOINT_NAME).unlink()  # as if killed before it was written: summary_<n>.json and the old model stay
     assert extendable_budget(run) == n
     assert run_one(_spec(run, "diskill", 2 * n, freq, TINY, resume=True, extend=True))["status"] == "ok"

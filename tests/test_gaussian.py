@@ -16,20 +16,7 @@ from sb3_diskill.moe.gaussian import (
     log_prob,
     sample,
 )
-
-
-def _rand_chol(*batch: int, d: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:
-    a = torch.randn(*batch, d, d, generator=generator, dtype=dtype)
-    return torch.linalg.cholesky(a @ a.mT / d + 0.5 * torch.eye(d, dtype=dtype))
-
-
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """Small-tensor linear algebra: one intra-op thread avoids thread-pool stalls on a loaded CPU (restored after)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+from tests.sizes import random_chol
 
 
 @pytest.fixture
@@ -39,7 +26,7 @@ def gen() -> torch.Generator:
 
 def test_log_prob_and_entropy_match_torch(gen):
     d = 5
-    chol = _rand_chol(3, 4, d=d, generator=gen)
+    chol = random_chol(3, 4, d=d, generator=gen)
     mean = torch.randn(3, 4, d, generator=gen, dtype=torch.float64)
     x = torch.randn(3, 4, d, generator=gen, dtype=torch.float64)
     ref = MultivariateNormal(mean, scale_tril=chol)
@@ -50,7 +37,7 @@ def test_log_prob_and_entropy_match_torch(gen):
 def test_log_prob_context_broadcast(gen):
     """Per-context means (K, n, d) with per-expert factors (K, 1, d, d); also n == K (no silent mix-up)."""
     k, n, d = 3, 3, 4
-    chol = _rand_chol(k, d=d, generator=gen)
+    chol = random_chol(k, d=d, generator=gen)
     mean = torch.randn(k, n, d, generator=gen, dtype=torch.float64)
     x = torch.randn(k, n, d, generator=gen, dtype=torch.float64)
     out = log_prob(x, mean, chol.unsqueeze(-3))
@@ -60,7 +47,7 @@ def test_log_prob_context_broadcast(gen):
 
 def test_tril_solve_vec_broadcast_paths(gen):
     d = 4
-    chol = _rand_chol(2, 1, 3, d=d, generator=gen)
+    chol = random_chol(2, 1, 3, d=d, generator=gen)
     vec = torch.randn(5, 2, 6, 3, d, generator=gen, dtype=torch.float64)
     expected = torch.linalg.solve_triangular(chol.expand(5, 2, 6, 3, d, d), vec.unsqueeze(-1), upper=False).squeeze(-1)
     torch.testing.assert_close(_tril_solve_vec(chol, vec), expected, rtol=1e-12, atol=1e-12)
@@ -68,7 +55,7 @@ def test_tril_solve_vec_broadcast_paths(gen):
 
 def test_kl_matches_torch_and_parts_sum(gen):
     d = 6
-    chol, chol_old = _rand_chol(7, d=d, generator=gen), _rand_chol(7, d=d, generator=gen)
+    chol, chol_old = random_chol(7, d=d, generator=gen), random_chol(7, d=d, generator=gen)
     mean = torch.randn(7, d, generator=gen, dtype=torch.float64)
     mean_old = torch.randn(7, d, generator=gen, dtype=torch.float64)
     ref = kl_divergence(MultivariateNormal(mean, scale_tril=chol), MultivariateNormal(mean_old, scale_tril=chol_old))
@@ -87,7 +74,7 @@ def test_kl_matches_torch_and_parts_sum(gen):
 
 def test_kl_context_broadcast(gen):
     k, n, d = 2, 5, 3
-    chol, chol_old = _rand_chol(k, d=d, generator=gen), _rand_chol(k, d=d, generator=gen)
+    chol, chol_old = random_chol(k, d=d, generator=gen), random_chol(k, d=d, generator=gen)
     mean = torch.randn(k, n, d, generator=gen, dtype=torch.float64)
     mean_old = torch.randn(k, n, d, generator=gen, dtype=torch.float64)
     out = kl(mean, chol.unsqueeze(-3), mean_old, chol_old.unsqueeze(-3))  # (K, n)
@@ -157,7 +144,7 @@ def test_cholesky_parameter_bad_inputs():
 
 def test_sample_statistics_and_shapes(gen):
     d = 3
-    chol = _rand_chol(2, d=d, generator=gen)
+    chol = random_chol(2, d=d, generator=gen)
     mean = torch.randn(2, d, generator=gen, dtype=torch.float64)
     x = sample(mean, chol, n=200_000, generator=torch.Generator().manual_seed(0))
     assert x.shape == (200_000, 2, d)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch as th
 
 from sb3_diskill import BBRL, DiSkilL
@@ -21,6 +22,7 @@ def mode_mass(model, env, contexts: np.ndarray) -> np.ndarray:
     return (gating[:, :, None] * (dist < 0.5)).sum(axis=0)  # (M, 2)
 
 
+@pytest.mark.slow  # ~50 s quiet, ~100-190 s on a loaded 2-core machine: the largest share of the default suite
 def test_diskill_finds_both_modes_bbrl_one():
     # The share of contexts with both optima covered varies between seeds (0.50-0.95 at this budget, before and
     # after the release's defaults of issue 9), so the check is on the mean over two seeds.

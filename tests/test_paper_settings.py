@@ -1,15 +1,17 @@
 """The paper's settings from Python: ``from_paper`` builds a model with a task's YAML entry, and a model built
-directly warns (once per calling line) when its class defaults differ from that entry."""
+directly warns (once per calling line) when its class defaults differ from that entry; models whose settings are
+chosen on purpose (``from_paper``, rl-zoo3's ``ExperimentManager``) do not."""
 
 from __future__ import annotations
 
+import argparse
 import warnings
 
 import gymnasium as gym
 import pytest
 
-from sb3_diskill import BBRL, SVSL, DiSkilL
-from sb3_diskill.zoo import PaperSettingsWarning, load_hyperparams
+from sb3_diskill import BBRL, SVSL, DiSkilL, zoo
+from sb3_diskill.common.paper_settings import PaperSettingsWarning, chosen_settings, load_hyperparams, settings_chosen
 from tests.sizes import TINY
 
 TT = "diskill/TableTennis-v0"
@@ -84,3 +86,40 @@ def test_no_warning_without_a_registered_id():
     env = gym.make(BANDIT).unwrapped  # no spec: nothing to compare with
     env.spec = None
     assert _paper_warnings(lambda: DiSkilL("MPPolicy", env, num_experts=4)) == []
+
+
+def test_chosen_settings_silences_the_warning_inside_its_block_only():
+    with chosen_settings():
+        assert settings_chosen()
+        assert _paper_warnings(lambda: DiSkilL("MPPolicy", BANDIT)) == []
+    assert not settings_chosen()
+    assert len(_paper_warnings(lambda: DiSkilL("MPPolicy", BANDIT))) == 1  # 10 experts, the entry's 4
+
+
+def _built_by_rl_zoo3(tmp_path, **hyperparams) -> DiSkilL:
+    """A model built as ``python -m sb3_diskill.train`` builds it (rl-zoo3's ExperimentManager, our YAML)."""
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    zoo.register_algorithms()
+    manager = ExperimentManager(
+        argparse.Namespace(),
+        "diskill",
+        BANDIT,
+        str(tmp_path),
+        eval_freq=-1,
+        hyperparams=hyperparams,
+        seed=0,
+        verbose=0,
+        device="cpu",
+        config=str(zoo.hyperparams_path("diskill")),
+    )
+    model, _ = manager.setup_experiment()
+    return model
+
+
+def test_models_built_by_rl_zoo3_do_not_warn(tmp_path):
+    chosen = {"num_experts": 10}  # -params num_experts:10: the class default, not the entry's 4, chosen on purpose
+    assert _paper_warnings(lambda: DiSkilL("MPPolicy", BANDIT, **chosen))  # built directly, the same value warns
+    models = []
+    assert _paper_warnings(lambda: models.append(_built_by_rl_zoo3(tmp_path, **chosen))) == []
+    assert models[0].num_experts == 10 and not settings_chosen()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import warnings
 
 import gymnasium as gym
 import matplotlib.image
@@ -10,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch as th
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from matplotlib.textpath import TextToPath
@@ -125,13 +127,16 @@ def test_single_expert_policy_gets_only_trajectories():
         plots.plot_trajectories(model, REACHER, np.array([[0.6, 0.0]]))
 
 
-def test_svsl_policy_without_sampling_gets_means_only():
+def test_svsl_policy_gets_every_panel_with_sampled_paths():
     svsl = pytest.importorskip("sb3_diskill.svsl")
     model = svsl.SVSL("MPPolicy", BANDIT, seed=0)
     model.learn(100)
-    with pytest.warns(UserWarning, match="means only"):
-        fig = plots.plot_analysis(model, BANDIT, contexts=np.zeros((1, 2)), resolution=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # SVSL's policy samples its components: no "means only" warning any more
+        fig = plots.plot_analysis(model, BANDIT, contexts=np.zeros((1, 2)), resolution=20, n_samples=3)
     assert len(fig.axes) == 4  # (a), (b) with its colour bar, (c)
+    marker_sizes = [float(c.get_sizes()[0]) for c in fig.axes[2].collections]  # (c): the bandit's paths are points
+    assert marker_sizes.count(10.0) == 3  # the three sampled episodes (small dots), beside the means (size 40)
 
 
 def _gating_at_the_threshold(num_experts: int) -> np.ndarray:
@@ -473,3 +478,27 @@ def test_successful_skills_leave_torch_rng_untouched_and_check_what(bandit_model
         plots.plot_successful_skills(bandit_model, BANDIT, resolution=6, what="active")
     with pytest.raises(ValueError, match="mode labels"):
         plots.plot_successful_skills(bandit_model, _BanditWithoutModes(), resolution=6, what="modes")
+
+
+def test_trajectory_panels_share_one_legend_below_the_axes(bandit_model):
+    def extractor(env, contexts, params):  # paths across a boundary, as TT's ball paths cross its table
+        paths = np.stack([np.zeros_like(params), params], axis=1)  # (B, 2, 2)
+        square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0]])
+        return plots.TaskPaths(
+            paths=paths,
+            targets=contexts,
+            target_labels=("goal",),
+            boundary=square,
+            path_label="path",
+            boundary_label="table",
+        )
+
+    fig = plots.plot_trajectory_panels(bandit_model, BANDIT, np.array([[0.1, 0.2], [-0.3, 0.4]]), path_fn=extractor)
+    assert all(ax.get_legend() is None for ax in fig.axes)  # inside an axes it covered TT's table and paths
+    assert len(fig.legends) == 1
+    labels = [text.get_text() for text in fig.legends[0].get_texts()]
+    assert len(labels) == len(set(labels)) and any(label.endswith("(colour: expert)") for label in labels)
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    fig.draw(renderer)  # the constrained layout places the legend
+    legend_box = fig.legends[0].get_window_extent(renderer)
+    assert all(legend_box.y1 <= ax.get_tightbbox(renderer).y0 + 1 for ax in fig.axes)  # below, covering no data

@@ -19,6 +19,7 @@ from sb3_diskill.moe.projections import (
     trust_region_loss,
     w2_cov_distance,
 )
+from tests.sizes import random_chol
 
 F64 = torch.float64
 COV_PROJECTIONS = {
@@ -33,11 +34,6 @@ def _chol_from_raw(raw: torch.Tensor) -> torch.Tensor:
     return torch.tril(raw, -1) + torch.diag_embed(F.softplus(torch.diagonal(raw, dim1=-2, dim2=-1)) + 1e-5)
 
 
-def _rand_chol(k: int, d: int, gen: torch.Generator, dtype=F64) -> torch.Tensor:
-    a = torch.randn(k, d, d, generator=gen, dtype=dtype)
-    return torch.linalg.cholesky(a @ a.mT / d + 0.5 * torch.eye(d, dtype=dtype))
-
-
 def _perturb(chol_old: torch.Tensor, scale: torch.Tensor | float, gen: torch.Generator) -> torch.Tensor:
     """New factor ``L_old (I + scale * tril noise)`` with positive diagonal; per-expert ``scale`` of shape (K,)."""
     k, d, _ = chol_old.shape
@@ -49,13 +45,13 @@ def _perturb(chol_old: torch.Tensor, scale: torch.Tensor | float, gen: torch.Gen
     return chol_old @ factor
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """Small-tensor linear algebra: one intra-op thread avoids thread-pool stalls on a loaded CPU (restored after)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _old_and_perturbed(
+    k: int, n: int, d: int, scale: float, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Old factors (K, d, d), old means (K, n, d) and new factors perturbed by ``scale``, drawn in this order."""
+    chol_old = random_chol(k, d=d, generator=gen)
+    mean_old = torch.randn(k, n, d, generator=gen, dtype=F64)
+    return chol_old, mean_old, _perturb(chol_old, scale, gen)
 
 
 @pytest.fixture
@@ -68,7 +64,7 @@ def gen() -> torch.Generator:
 # ------------------------------------------------------------------------------------------------------------------
 def test_project_mean_kl_bound_active_and_inactive(gen):
     k, n, d, eps = 3, 8, 4, 0.05
-    chol_old = _rand_chol(k, d, gen)
+    chol_old = random_chol(k, d=d, generator=gen)
     mean_old = torch.randn(k, n, d, generator=gen, dtype=F64)
     step = torch.randn(k, n, d, generator=gen, dtype=F64)
     step[:, ::2] *= 1e-3  # half of the contexts inside the bound
@@ -99,7 +95,7 @@ def test_project_mean_euclidean(gen):
 def test_cov_projection_bounds(proj_type, gen):
     project, distance = COV_PROJECTIONS[proj_type]
     k, d, eps = 6, 5, 0.005
-    chol_old = _rand_chol(k, d, gen)
+    chol_old = random_chol(k, d=d, generator=gen)
     scale = torch.tensor([1e-4, 0.3, 1e-5, 0.8, 2e-4, 0.1], dtype=F64)  # experts 0, 2, 4 inside the bound
     chol = _perturb(chol_old, scale, gen)
     before = distance(chol, chol_old)
@@ -117,7 +113,7 @@ def test_cov_projection_bounds(proj_type, gen):
 @pytest.mark.parametrize("proj_type", ["kl", "w2", "frob"])
 def test_cov_projection_all_inside_is_identity(proj_type, gen):
     project, _ = COV_PROJECTIONS[proj_type]
-    chol_old = _rand_chol(3, 4, gen)
+    chol_old = random_chol(3, d=4, generator=gen)
     chol = _perturb(chol_old, 1e-5, gen)
     assert torch.equal(project(chol, chol_old, 0.005), chol)
     assert torch.equal(project(chol_old, chol_old, 0.005), chol_old)
@@ -125,7 +121,7 @@ def test_cov_projection_all_inside_is_identity(proj_type, gen):
 
 def test_kl_projection_extreme_shrink(gen):
     """New std 1e-3 of the old one (KL ~ 200 per dim): the bisection bracket still holds."""
-    chol_old = _rand_chol(2, 6, gen)
+    chol_old = random_chol(2, d=6, generator=gen)
     for factor in (1e-3, 1e3):
         chol = chol_old * factor
         proj = project_cov_kl(chol, chol_old, 0.005)
@@ -135,7 +131,7 @@ def test_kl_projection_extreme_shrink(gen):
 @pytest.mark.parametrize("proj_type", ["kl", "w2", "frob"])
 def test_batched_equals_one_by_one(proj_type, gen):
     project, _ = COV_PROJECTIONS[proj_type]
-    chol_old = _rand_chol(5, 4, gen)
+    chol_old = random_chol(5, d=4, generator=gen)
     chol = _perturb(chol_old, torch.tensor([0.5, 1e-5, 0.2, 0.9, 0.05], dtype=F64), gen)
     batched = project(chol, chol_old, 0.01)
     single = torch.cat([project(chol[i : i + 1], chol_old[i : i + 1], 0.01) for i in range(5)])
@@ -146,7 +142,7 @@ def test_batched_equals_one_by_one(proj_type, gen):
 def test_large_dimension(dtype, gen):
     """d = 35, K = 10 (the largest Di-SkilL setting) in float32 and float64."""
     k, n, d = 10, 20, 35
-    chol_old = _rand_chol(k, d, gen)
+    chol_old = random_chol(k, d=d, generator=gen)
     chol = _perturb(chol_old, 0.05, gen)
     mean_old = torch.randn(k, n, d, generator=gen, dtype=F64)
     mean = mean_old + 0.1 * torch.randn(k, n, d, generator=gen, dtype=F64)
@@ -169,9 +165,7 @@ def test_large_dimension(dtype, gen):
 def test_gradcheck_layer_active(proj_type, gen):
     """Finite-difference check of the projected outputs w.r.t. the raw mean and raw Cholesky (bounds active)."""
     k, n, d = 2, 3, 3
-    chol_old = _rand_chol(k, d, gen)
-    mean_old = torch.randn(k, n, d, generator=gen, dtype=F64)
-    chol = _perturb(chol_old, 0.4, gen)
+    chol_old, mean_old, chol = _old_and_perturbed(k, n, d, 0.4, gen)
     raw_chol = torch.tril(chol, -1) + torch.diag_embed(
         torch.log(torch.expm1(torch.diagonal(chol, dim1=-2, dim2=-1) - 1e-5))
     )
@@ -190,7 +184,7 @@ def test_gradcheck_layer_active(proj_type, gen):
 def test_gradcheck_kl_cov_wrt_old_and_scalar(gen):
     """Implicit gradient of the KL covariance projection, also w.r.t. the old factor, through a scalar objective."""
     d = 4
-    chol_old = _rand_chol(3, d, gen)
+    chol_old = random_chol(3, d=d, generator=gen)
     chol = _perturb(chol_old, torch.tensor([0.5, 1e-5, 0.3], dtype=F64), gen)  # middle expert inside the bound
     chol = chol.requires_grad_()
     chol_old = chol_old.requires_grad_()
@@ -207,7 +201,7 @@ def test_implicit_gradient_matters(gen):
     """The gradient through eta is not negligible: detaching eta would give a different gradient."""
     from sb3_diskill.moe import projections as proj_mod
 
-    chol_old = _rand_chol(1, 3, gen)
+    chol_old = random_chol(1, d=3, generator=gen)
     chol = _perturb(chol_old, 0.5, gen).requires_grad_()
     grad_full = torch.autograd.grad(project_cov_kl(chol, chol_old, 0.01).sum(), chol)[0]
     m = torch.linalg.solve_triangular(chol_old, chol, upper=False)
@@ -226,9 +220,7 @@ def test_implicit_gradient_matters(gen):
 @pytest.mark.parametrize("proj_type", ["kl", "w2", "frob"])
 def test_layer_distances_within_bounds(proj_type, gen):
     k, n, d = 4, 6, 5
-    chol_old = _rand_chol(k, d, gen)
-    mean_old = torch.randn(k, n, d, generator=gen, dtype=F64)
-    chol = _perturb(chol_old, 0.3, gen)
+    chol_old, mean_old, chol = _old_and_perturbed(k, n, d, 0.3, gen)
     mean = mean_old + torch.randn(k, n, d, generator=gen, dtype=F64)
     layer = TrustRegionProjection(proj_type, mean_bound=0.03, cov_bound=0.002)
     mean_p, chol_p = layer(mean, chol, mean_old, chol_old)
@@ -241,9 +233,8 @@ def test_layer_distances_within_bounds(proj_type, gen):
 
 def test_trust_region_loss(gen):
     k, n, d = 3, 4, 3
-    chol_old = _rand_chol(k, d, gen)
-    mean_old = torch.randn(k, n, d, generator=gen, dtype=F64)
-    chol = _perturb(chol_old, 0.4, gen).requires_grad_()
+    chol_old, mean_old, chol = _old_and_perturbed(k, n, d, 0.4, gen)
+    chol = chol.requires_grad_()
     mean = (mean_old + torch.randn(k, n, d, generator=gen, dtype=F64)).requires_grad_()
     mean_p, chol_p = TrustRegionProjection("kl", 0.01, 0.01)(mean, chol, mean_old, chol_old)
     loss = trust_region_loss(mean, chol, mean_p, chol_p)

@@ -1,4 +1,5 @@
-"""Reliability (issue 10): transactional updates, interrupted learning, atomic saves, safe loading, contained writes."""
+"""Reliability: transactional updates, interrupted learning, atomic saves, safe loading of crafted files, contained
+writes. (The safe-load round trip of every algorithm is in test_algorithms.py.)"""
 
 from __future__ import annotations
 
@@ -22,14 +23,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_diskill import BBRL, SVSL, DiSkilL
-from sb3_diskill.common.safe_io import (
-    SPEC_KEY,
-    atomic_write_text,
-    eval_policy_kwargs,
-    resolve_inside,
-    safe_custom_objects,
-)
+from sb3_diskill.common.loading import safe_custom_objects
+from sb3_diskill.evaluate.paths import resolve_inside
+from sb3_diskill.evaluate.policy_kwargs import eval_policy_kwargs
 from sb3_diskill.moe.updates import NonFiniteUpdateError, StateSnapshot, transaction
+from sb3_diskill.saving.atomic import atomic_write_text
+from sb3_diskill.saving.codec import SPEC_KEY
 from tests.sizes import TINY
 
 BANDIT = "diskill/MultimodalBandit-v0"
@@ -310,33 +309,6 @@ def test_a_save_killed_by_sigkill_leaves_the_old_file_loadable(tmp_path, delays)
 
 
 # ------------------------------------------------------------------------------------------------ 4. safe loading
-def test_safe_load_rebuilds_our_models(tmp_path):
-    models = [
-        tiny_diskill(learning_rate=lambda progress: 3e-4 * progress).learn(PER_ITERATION),
-        BBRL("MPPolicy", BANDIT, seed=1, samples_per_iteration=8, expert_epochs=2, critic_epochs=2).learn(16),
-        tiny_svsl().learn(32),
-    ]
-    from stable_baselines3.common.utils import LinearSchedule
-
-    models[0].learning_rate = LinearSchedule(3e-4, 0.0, 1.0)  # a schedule with a plain description
-    contexts = np.random.default_rng(0).uniform(-1, 1, size=(5, 2))
-    for model in models:
-        path = tmp_path / f"{type(model).__name__}.zip"
-        model.save(path)
-        loaded = type(model).load(path, safe=True)
-        assert SPEC_KEY not in loaded.__dict__
-        assert loaded.num_timesteps == model.num_timesteps
-        assert loaded.policy_class is model.policy_class
-        assert loaded.observation_space == model.observation_space and loaded.action_space == model.action_space
-        assert loaded._rng.bit_generator.state == model._rng.bit_generator.state
-        assert list(loaded.ep_info_buffer) == list(model.ep_info_buffer)
-        np.testing.assert_array_equal(
-            loaded.predict(contexts, deterministic=True)[0], model.predict(contexts, deterministic=True)[0]
-        )
-        loaded.set_env(model.env)
-        loaded.learn(32, reset_num_timesteps=False)
-
-
 def craft(path: Path, out: Path, key: str, value) -> None:
     """Copy the model file ``path`` to ``out`` with ``data[key] = value``."""
     with zipfile.ZipFile(path) as source, zipfile.ZipFile(out, "w") as target:

@@ -125,7 +125,7 @@ def test_checkpoint_holds_model_and_states_and_is_written_atomically(tmp_path, m
     with zipfile.ZipFile(run_dir / CHECKPOINT_NAME) as zf:
         assert sorted(zf.namelist()) == ["model.zip", "state.json"]
     # a write that dies half-way leaves the previous checkpoint as it was
-    import sb3_diskill.common.safe_io as safe_io
+    import sb3_diskill.saving.atomic as safe_io
 
     before = (run_dir / CHECKPOINT_NAME).read_bytes()
 
@@ -340,7 +340,7 @@ def test_export_trained_only_the_algos_and_envs_asked_for(tmp_path):
     assert "no finished run of --algos ['lindiskill']" in lines[-1]
 
 
-@pytest.mark.parametrize("n_skills", [3, 5])
+@pytest.mark.parametrize("n_skills", [3, pytest.param(5, marks=pytest.mark.slow)])  # rendering: ~20 s each
 def test_skills_gif_tiles_fill_its_width(tmp_path, n_skills):
     """skills.gif: one square tile per skill, side by side within SKILLS_GIF_WIDTH, at every other frame."""
     import gymnasium as gym

@@ -1,4 +1,5 @@
-"""Step-based runs in evaluate (SB3's PPO on a task's step-based twin): episodes, evaluation, exact resume."""
+"""The step-based twins (``...Step-v0``): their ``reset``'s checks, and their runs in evaluate (SB3's PPO):
+episodes, evaluation, exact resume."""
 
 from __future__ import annotations
 
@@ -16,12 +17,12 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-import sb3_diskill_envs  # noqa: F401  (registers the ids)
 from sb3_diskill import evaluate as cli
 from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
 from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME, read_checkpoint
 from sb3_diskill.evaluate.runs import run_one
+from sb3_diskill_envs import STEP_BASED_IDS
 
 REACHER = "diskill/Reacher5L-v0"
 # 2 envs x 100 steps per iteration, 200-step episodes: 2 episodes end every second iteration
@@ -34,6 +35,19 @@ TINY_PPO = {
     "policy_kwargs": "dict(net_arch=dict(pi=[8], vf=[8]))",
 }
 TINY_VEC_ENV = {"n_envs": 2, "normalize": True}
+
+
+@pytest.mark.parametrize("env_id", STEP_BASED_IDS)
+def test_step_based_reset_refuses_numeric_strings_and_complex_contexts(env_id):
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    valid = env.unwrapped.context  # (dc,)
+    for context in (valid.astype(str), valid + 0j, valid.astype(str).tolist()):
+        with pytest.raises(TypeError, match=r"options\['context'\] must hold real numbers"):
+            env.reset(options={"context": context})
+    env.reset(options={"context": valid})  # a real context still resets
+    np.testing.assert_array_equal(env.unwrapped.context, valid)
+    env.close()
 
 
 def test_step_twin_and_horizon():

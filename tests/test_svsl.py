@@ -1,4 +1,7 @@
-"""SVSL: MORE-style closed-form updates, context punishment, gating, schedule, save/load and short learning runs."""
+"""SVSL in particular: MORE-style closed-form updates, context punishment, gating, schedule, short learning runs.
+
+What every algorithm does (learn, predict, save/load, callbacks, bad input, determinism) is in test_algorithms.py.
+"""
 
 from __future__ import annotations
 
@@ -244,19 +247,13 @@ def test_gating_sums_to_one_and_predict():
     # Bayes with a uniform prior: the gating is the normalised Gaussian context densities
     densities = model.policy.context_probabilities(contexts)  # (K, M)
     np.testing.assert_allclose(gating, (densities / densities.sum(axis=0)).T, rtol=1e-10)
-    # contexts[0] is in the Box, others outside it (SVSL's Gaussians reach there): predict extrapolates on request
-    single, state = model.predict(contexts[0], deterministic=True)
-    assert single.shape == (2,) and state is None
+    # contexts outside the Box too (SVSL's Gaussians reach there): predict extrapolates on request
+    # the deterministic parameters are the mean of the most probable component (shapes: test_algorithms.py)
     batch, _ = model.predict(contexts, deterministic=True, extrapolate=True)
-    np.testing.assert_allclose(batch[0], single)
     expert = gating.argmax(axis=1)
     policy = model.policy
     means = (policy.expert_weight[expert] @ th.as_tensor(contexts)[..., None])[..., 0] + policy.expert_bias[expert]
     np.testing.assert_allclose(batch, means.numpy())
-    samples, _ = model.predict(np.tile(contexts[0], (500, 1)), deterministic=False)
-    assert samples.std(axis=0).min() > 0
-    with pytest.raises(ValueError, match="contexts"):
-        model.predict(np.zeros((2, 3)))
 
 
 def test_schedule_adds_components_and_updates_newest_or_all():
@@ -274,33 +271,22 @@ def test_schedule_adds_components_and_updates_newest_or_all():
     assert model.num_timesteps == 10 * sum(updated for _, updated in expected)
 
 
-def test_save_load_round_trip(tmp_path):
+def test_save_load_keeps_the_component_schedule(tmp_path):
+    """The round trip of one component is in test_algorithms.py; here the schedule's state with several."""
     model = SVSL("MPPolicy", BANDIT, seed=1, samples_per_component=20, add_component_every=2, fine_tune_every=3)
     model.learn(20 * 8)
     assert model.policy.num_components >= 3
-    contexts = np.random.default_rng(1).uniform(-1, 1, size=(25, 2))
     path = tmp_path / "svsl.zip"
     model.save(path)
     loaded = SVSL.load(path, env=gym.make(BANDIT))
     assert isinstance(loaded.policy, SVSLPolicy)
     assert loaded.policy.num_components == model.policy.num_components
     assert loaded._svsl_iteration == model._svsl_iteration and loaded._newest_start == model._newest_start
-    np.testing.assert_array_equal(
-        loaded.predict(contexts, deterministic=True)[0], model.predict(contexts, deterministic=True)[0]
-    )
-    np.testing.assert_array_equal(loaded.policy.gating(contexts), model.policy.gating(contexts))
-    for name, value in model.policy.state_dict().items():
-        th.testing.assert_close(loaded.policy.state_dict()[name], value, rtol=0, atol=0)
-    # training goes on identically (rng, schedule and punishment are saved)
+    # training goes on identically (rng, schedule and punishment are saved): a component added, all fine-tuned
     model.learn(40, reset_num_timesteps=False)
     loaded.learn(40, reset_num_timesteps=False)
     for name, value in model.policy.state_dict().items():
         th.testing.assert_close(loaded.policy.state_dict()[name], value, rtol=0, atol=0)
-    # loading without an env works for inference
-    no_env = SVSL.load(path)
-    np.testing.assert_array_equal(
-        no_env.policy.gating(contexts), SVSL.load(path, env=gym.make(BANDIT)).policy.gating(contexts)
-    )
 
 
 def test_constructor_validates_arguments():

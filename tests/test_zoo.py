@@ -195,6 +195,27 @@ def test_register_algorithms() -> None:
         assert algos["svsl"].__name__ == "SVSL"
 
 
+def test_rl_zoo3_builds_our_models_with_chosen_settings_once_wrapped() -> None:
+    """register_algorithms wraps ExperimentManager's constructing methods once, however often it runs."""
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    zoo.register_algorithms()
+    zoo.register_algorithms()
+    for name in ("setup_experiment", "objective"):
+        method = getattr(ExperimentManager, name)
+        assert method._sb3_diskill_chosen_settings and method.__name__ == name
+        assert not hasattr(method.__wrapped__, "_sb3_diskill_chosen_settings")  # rl-zoo3's own, wrapped once
+
+
+def test_paper_settings_names_stay_importable_from_zoo() -> None:
+    from sb3_diskill.common import paper_settings
+
+    for name in ("HYPERPARAMS_DIR", "PaperSettingsWarning", "hyperparams_path", "load_hyperparams", "paper_entry"):
+        assert getattr(zoo, name) is getattr(paper_settings, name)
+    assert zoo.paper_hyperparams is paper_settings.paper_hyperparams and "paper_hyperparams" in zoo.__all__
+    assert zoo.HYPERPARAMS_DIR == Path(zoo.__file__).resolve().parent / "hyperparams"
+
+
 def test_lazy_algorithm_names_what_is_missing() -> None:
     lazy = zoo.LazyAlgorithm("nothing", "sb3_diskill.no_such_module:Nothing")
     with pytest.raises(ImportError, match="--algo nothing needs sb3_diskill.no_such_module.Nothing"):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import inspect
-import os
 import pickle
 from pathlib import Path
 from typing import Any
@@ -276,22 +275,12 @@ def test_plot_commands(bandit_run: Path, monkeypatch: pytest.MonkeyPatch, capsys
 
 
 # ---------------------------------------------------------------------------------------------- videos
-def _offscreen_gl_or_skip() -> None:
-    import mujoco
-
-    try:
-        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
-    except Exception as exc:  # no EGL/OSMesa on this machine
-        pytest.skip(f"offscreen GL unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}")
-
-
-def test_record_video_whole_episodes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_record_video_whole_episodes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, offscreen_gl: None) -> None:
     """``python -m sb3_diskill.record_video`` writes whole episodes (tens of frames each), not a frame per episode."""
     import imageio.v3 as iio
 
     from sb3_diskill import record_video
 
-    _offscreen_gl_or_skip()
     monkeypatch.chdir(tmp_path)
     env_id = "diskill/Reacher5L-v0"
     run = tmp_path / "logs" / "diskill" / "diskill-Reacher5L-v0_1"

@@ -5,9 +5,9 @@ to the same context). Per evaluation context c this module counts:
 
 - **active experts**: those with gating ``pi(o|c) >= 1 / (2K)`` (K experts; the threshold scales with K, so
   that a uniform gating makes every expert active and one expert cannot be active alone below half its share).
-  A gating equal to the threshold up to rounding (64 ulps, relative) counts as active (as
-  :func:`sb3_diskill.plots.active_expert_mask`, which draws Fig. 2b with the same threshold). A policy without a
-  gating (BBRL, one expert) has ``pi(0|c) = 1``, threshold 1/2;
+  A gating equal to the threshold up to rounding (64 ulps, relative) counts as active
+  (:func:`sb3_diskill.moe.mixture.active_mask`, with which the plots draw Fig. 2b). BBRL's one expert has
+  ``pi(0|c) = 1``, threshold 1/2;
 - **successful skills**: active experts whose *mean* parameters ``mu_o(c)`` succeed when executed in c (the
   task's ``success`` flag). BBRL has at most one by construction;
 - **solution modes**: the number of distinct labels ``infos["mode"] >= 0`` among the successful skills (the
@@ -35,8 +35,10 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_diskill.analysis.evaluation import EvalResult, _policy_of, black_box_env, expert_params
+from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.analysis.protocol import EvalResult
 from sb3_diskill.moe.mixture import THRESHOLD_ULPS, active_mask, active_threshold
+from sb3_diskill.moe.policies import mixture_policy
 
 __all__ = ["DiversityResult", "active_mask", "active_threshold", "diversity_from_outcomes", "evaluate_diversity"]
 
@@ -169,15 +171,6 @@ def diversity_from_outcomes(
     )
 
 
-def _gating(policy: BasePolicy, contexts: th.Tensor) -> np.ndarray:
-    """pi(o|c), (n, K): the policy's gating, or one-hot on expert 0 for a policy without one (it always picks 0)."""
-    if callable(getattr(policy, "log_gating", None)):
-        return policy.log_gating(contexts).exp().T.cpu().numpy()  # (n, K)
-    gating = np.zeros((contexts.shape[0], int(getattr(policy, "num_experts", 1))))
-    gating[:, 0] = 1.0
-    return gating
-
-
 def evaluate_diversity(
     model: BaseAlgorithm | BasePolicy,
     env: gym.Env | VecEnv | str,
@@ -197,21 +190,21 @@ def evaluate_diversity(
     :param contexts: (n, dc) valid contexts, n >= 1
     :param executed: episodes already run at the first rows of ``contexts`` (row i: ``executed.contexts[i]`` with
         expert ``executed.experts[i]``'s parameters ``executed.params[i]``), e.g. the evaluation's
-        :func:`~sb3_diskill.analysis.evaluation.evaluate_black_box` on them (None: execute every pair)
+        :func:`~sb3_diskill.analysis.protocol.evaluate_black_box` on them (None: execute every pair)
     :return: the per-context counts and their averages
     """
-    policy, bb_env = _policy_of(model), black_box_env(env)
+    policy, bb_env = mixture_policy(model), black_box_env(env)
     contexts_np = np.asarray(contexts, dtype=np.float64)
     if contexts_np.ndim != 2 or contexts_np.shape[0] < 1:
         raise ValueError(f"contexts must have shape (n, dc) with n >= 1, got {contexts_np.shape}")
     with th.no_grad():
         contexts_t = policy._as_contexts(contexts_np)  # (n, dc); checks dc and finiteness
-        gating = _gating(policy, contexts_t)  # (n, K)
+        gating = policy.log_gating(contexts_t).exp().T.cpu().numpy()  # (n, K) pi(o|c); BBRL's: ones
         n, num_experts = gating.shape
         active = active_mask(gating, expert_axis=1)  # (n, K)
         rows, experts = np.nonzero(active)  # (M,) every active pair, context-major
         index = th.as_tensor(rows, device=contexts_t.device)
-        params = expert_params(policy, contexts_t[index], th.as_tensor(experts, device=contexts_t.device), False)
+        params = policy.expert_params(contexts_t[index], th.as_tensor(experts, device=contexts_t.device), sample=False)
     params_np = params.cpu().numpy()  # (M, dtheta)
     known = _known_episodes(executed, contexts_np, rows, experts, params_np)  # (M,) bool
     run = ~known

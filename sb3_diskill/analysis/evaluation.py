@@ -1,11 +1,8 @@
 """The paper's evaluation protocol as an SB3 callback, and the reading of its ``evaluations.npz``.
 
-Protocol (DESIGN 3, last bullet; paper Sec. 5): sample contexts from the env's context distribution
-p(c) (``env.unwrapped.sample_contexts``), choose the expert by *sampling* from the gating pi(o|c)
-(``policy.select_experts(contexts, deterministic=False)``; a single-expert policy such as BBRL's always
-picks its one expert), execute that expert's *mean* parameters (``policy.expert_params(..., sample=False)``)
-in one batched ``env.unwrapped.execute``, and record the mean return and the success rate (the task's
-success flag at the end of the episode).
+The protocol itself (:func:`~sb3_diskill.analysis.protocol.evaluate_black_box`, :class:`EvalResult`) is in
+:mod:`sb3_diskill.analysis.protocol`, the diversity measures the callback adds in
+:mod:`sb3_diskill.analysis.diversity`; both are importable from here too.
 
 SB3's own :class:`~stable_baselines3.common.callbacks.EvalCallback` also works with these models
 (one black-box ``step`` is one episode), but it measures something else: ``predict(deterministic=True)``
@@ -20,9 +17,8 @@ The aggregation of many seeds' evaluations (IQM, bootstrap CIs) is in :mod:`sb3_
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -32,10 +28,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_diskill.common.safe_io import atomic_path
-
-if TYPE_CHECKING:
-    from sb3_diskill.analysis.diversity import DiversityResult
+from sb3_diskill.analysis.diversity import DiversityResult, evaluate_diversity
+from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.analysis.protocol import EvalResult, evaluate_black_box
+from sb3_diskill.moe.policies import mixture_policy
+from sb3_diskill.saving.atomic import atomic_path
 
 __all__ = [
     "BlackBoxEvalCallback",
@@ -47,157 +44,20 @@ __all__ = [
 ]
 
 
-# ----------------------------------------------------------------------------------- env access
-class _VecEnvBlackBox:
-    """The black-box env behind a VecEnv that keeps its envs in other processes (SubprocVecEnv).
+def expert_params(
+    policy: BaseAlgorithm | BasePolicy, contexts: th.Tensor, experts: th.Tensor, sample: bool
+) -> th.Tensor:
+    """``mixture_policy(policy).expert_params(contexts, experts, sample)``, kept for callers of the function form:
+    parameters of the given experts at the contexts, their means or samples (every
+    :class:`~sb3_diskill.moe.policies.MixturePolicy` has the method).
 
-    The methods in ``METHODS`` are called in the first env's process (``env_method``); any other name
-    is read as an attribute of that env (``get_attr``).
-    """
-
-    METHODS = frozenset(
-        ("sample_contexts", "execute", "contexts_valid", "context_set_description", "desired_trajectories")
-        + ("mode_centers", "task_space_paths")
-    )
-
-    def __init__(self, venv: VecEnv) -> None:
-        self._venv = venv
-
-    def __getattr__(self, name: str) -> Any:
-        if name.startswith("__"):
-            raise AttributeError(name)
-        if name in self.METHODS:
-            return lambda *args, **kwargs: self._venv.env_method(name, *args, indices=[0], **kwargs)[0]
-        return self._venv.get_attr(name, indices=[0])[0]
-
-
-def black_box_env(env: gym.Env | VecEnv | str) -> Any:
-    """The unwrapped black-box env (with ``sample_contexts``/``execute``) behind an env id, a wrapped env or a VecEnv.
-
-    :param env: an env id, a (wrapped) Gymnasium env or a VecEnv (its first env is used)
-    :return: an object with the black-box env's methods and attributes
-    """
-    if isinstance(env, str):
-        env = gym.make(env)
-    if isinstance(env, VecEnv):
-        envs = getattr(env, "envs", None)  # DummyVecEnv: the envs live here
-        env = envs[0] if envs is not None else _VecEnvBlackBox(env)
-    unwrapped = getattr(env, "unwrapped", env)
-    for method in ("sample_contexts", "execute"):
-        if not callable(getattr(unwrapped, method, None)):
-            raise ValueError(f"env must be a black-box env with `{method}` (a diskill/ black-box id), got {env}")
-    return unwrapped
-
-
-def _policy_of(model: BaseAlgorithm | BasePolicy) -> BasePolicy:
-    policy = model.policy if isinstance(model, BaseAlgorithm) else model
-    for method in ("select_experts", "_as_contexts"):
-        if not callable(getattr(policy, method, None)):
-            raise ValueError(f"model must be a black-box algorithm or policy with `{method}`, got {type(policy)}")
-    if not (callable(getattr(policy, "expert_params", None)) or callable(getattr(policy, "expert_means", None))):
-        raise ValueError(f"model must be a policy with `expert_params` (or `expert_means`), got {type(policy)}")
-    return policy
-
-
-def expert_params(policy: BasePolicy, contexts: th.Tensor, experts: th.Tensor, sample: bool) -> th.Tensor:
-    """Parameters of the given experts at the contexts, their means or samples: (M, dtheta).
-
-    ``policy.expert_params(contexts, experts, sample)`` (DiSkilL's and BBRL's policies); for the means,
-    a policy with only ``expert_means(contexts) -> (K, M, dtheta)`` (SVSL's) works too.
-
-    :param policy: the policy
+    :param policy: a model or its policy
     :param contexts: (M, dc)
     :param experts: (M,) expert index per context
     :param sample: samples instead of means
     :return: (M, dtheta)
     """
-    if callable(getattr(policy, "expert_params", None)):
-        return policy.expert_params(contexts, experts, sample=sample)
-    if not sample and callable(getattr(policy, "expert_means", None)):
-        return policy.expert_means(contexts)[experts, th.arange(contexts.shape[0], device=contexts.device)]
-    raise ValueError(f"{type(policy).__name__} has no `expert_params(contexts, experts, sample)` to sample experts")
-
-
-def _as_generator(rng: np.random.Generator | int | None) -> np.random.Generator:
-    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
-
-# ------------------------------------------------------------------------------------ protocol
-@dataclass
-class EvalResult:
-    """One evaluation: per-context results of the protocol.
-
-    :param contexts: (n, dc) evaluated contexts
-    :param experts: (n,) chosen expert per context
-    :param returns: (n,) episode returns
-    :param successes: (n,) success flags
-    :param lengths: (n,) simulator steps per episode (``trajectory_length``; 0 where the task has none)
-    :param params: (n, dtheta) the executed parameters (None: not kept)
-    :param modes: (n,) the task's mode label of each episode (``infos["mode"]``; None: the task has no labels)
-    """
-
-    contexts: np.ndarray
-    experts: np.ndarray
-    returns: np.ndarray
-    successes: np.ndarray
-    lengths: np.ndarray
-    params: np.ndarray | None = None
-    modes: np.ndarray | None = None
-
-    @property
-    def mean_reward(self) -> float:
-        return float(np.mean(self.returns))
-
-    @property
-    def std_reward(self) -> float:
-        return float(np.std(self.returns))
-
-    @property
-    def success_rate(self) -> float:
-        return float(np.mean(self.successes))
-
-
-def evaluate_black_box(
-    model: BaseAlgorithm | BasePolicy,
-    env: gym.Env | VecEnv | str,
-    n_contexts: int = 500,
-    rng: np.random.Generator | int | None = None,
-    deterministic: bool = False,
-) -> EvalResult:
-    """Evaluate a black-box policy with the paper's protocol, in one batched ``execute``.
-
-    Torch's global random state is left untouched (the expert sampling runs under a forked generator
-    seeded from ``rng``), so evaluating during training does not change the training run.
-
-    :param model: a DiSkilL/BBRL model or its policy
-    :param env: the evaluation env (id, Gymnasium env or VecEnv)
-    :param n_contexts: number of contexts drawn from p(c)
-    :param rng: random generator (or seed) for the contexts and the expert choice
-    :param deterministic: take the argmax expert of the gating instead of sampling it (what
-        ``predict(deterministic=True)`` and SB3's EvalCallback do); the paper samples
-    :return: the per-context results
-    """
-    if int(n_contexts) != n_contexts or n_contexts < 1:
-        raise ValueError(f"n_contexts must be a positive integer, got {n_contexts}")
-    policy, bb_env, rng = _policy_of(model), black_box_env(env), _as_generator(rng)
-    contexts_np = np.asarray(bb_env.sample_contexts(int(n_contexts), rng), dtype=np.float64)  # (n, dc)
-    with th.random.fork_rng(devices=[]), th.no_grad():
-        th.manual_seed(int(rng.integers(2**63)))
-        contexts = policy._as_contexts(contexts_np)  # (n, dc)
-        experts = policy.select_experts(contexts, deterministic=deterministic)  # (n,) o ~ pi(o|c)
-        params = expert_params(policy, contexts, experts, sample=False)  # (n, dtheta) the expert's mean
-    params_np = params.cpu().numpy()  # (n, dtheta)
-    returns, infos = bb_env.execute(contexts_np, params_np)
-    n = contexts_np.shape[0]
-    return EvalResult(
-        contexts=contexts_np,
-        experts=experts.cpu().numpy(),
-        returns=np.asarray(returns, dtype=np.float64),
-        successes=np.asarray(infos.get("success", np.zeros(n)), dtype=bool),
-        lengths=np.asarray(infos.get("trajectory_length", np.zeros(n)), dtype=np.int64),
-        params=params_np,
-        modes=np.asarray(infos["mode"], dtype=np.int64) if "mode" in infos else None,
-    )
+    return mixture_policy(policy).expert_params(contexts, experts, sample=sample)
 
 
 class BlackBoxEvalCallback(BaseCallback):
@@ -322,8 +182,6 @@ class BlackBoxEvalCallback(BaseCallback):
         result = self._run_protocol()
         diversity = None
         if self.n_diversity_contexts > 0:
-            from sb3_diskill.analysis.diversity import evaluate_diversity
-
             # the protocol's episodes of active experts are the same episodes: not executed twice
             contexts = result.contexts[: self.n_diversity_contexts]
             diversity = evaluate_diversity(self.model, self.eval_env, contexts, executed=result)

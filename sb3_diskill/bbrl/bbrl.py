@@ -6,6 +6,7 @@ import time
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
@@ -15,9 +16,9 @@ from torch import nn
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.bbrl.policies import BBRLPolicy
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
+from sb3_diskill.common.iteration_batch import IterationBatch
 from sb3_diskill.moe import gaussian
-from sb3_diskill.moe.projections import TrustRegionProjection
-from sb3_diskill.moe.updates import check_expert_update_backend, critic_update, expert_update, normalize_per_expert
+from sb3_diskill.moe.updates import normalize_per_expert
 
 
 class BBRL(BlackBoxAlgorithm):
@@ -101,46 +102,17 @@ class BBRL(BlackBoxAlgorithm):
         tensorboard_analysis_freq: int = DEFAULT_ANALYSIS_FREQ,
         _init_setup_model: bool = True,
     ) -> None:
-        super().__init__(
-            policy,
-            env,
-            learning_rate,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            torch_threads=torch_threads,
-            tensorboard_analysis_freq=tensorboard_analysis_freq,
-        )
+        super().__init__(policy, env, learning_rate, **self._base_arguments(locals()))
         self._check_integers(2, samples_per_iteration=samples_per_iteration)
-        self._check_integers(0, expert_epochs=expert_epochs, critic_epochs=critic_epochs)
+        self._init_trust_region_experts(**self._trust_region_arguments(locals()))
         self.samples_per_iteration = int(samples_per_iteration)
-        self.expert_hidden_sizes = list(expert_hidden_sizes)
-        self.expert_activation = expert_activation
-        self.critic_hidden_sizes = list(critic_hidden_sizes)
-        self.critic_activation = critic_activation
-        self.critic_learning_rate = critic_learning_rate
-        self.expert_epochs, self.critic_epochs = expert_epochs, critic_epochs
-        self.mean_bound, self.cov_bound = mean_bound, cov_bound
-        self.projection_type = projection_type
-        self.trust_region_coeff = trust_region_coeff
-        self.full_kl_regression = bool(full_kl_regression)
-        check_expert_update_backend(expert_update_backend, self.projection_type)
-        self.expert_update_backend = expert_update_backend
-        self.normalize_advantages = normalize_advantages
-        self.init_std = init_std
         self._init_black_box_state(seed)
         if _init_setup_model:
             self._setup_model()
             self._warn_unlike_paper()
 
-    def _setup_model(self) -> None:
-        self._setup_lr_schedule()
-        self.set_random_seed(self.seed)
-        self.projection = TrustRegionProjection(self.projection_type, self.mean_bound, self.cov_bound)
-        kwargs = dict(
+    def _policy_kwargs(self) -> dict[str, Any]:
+        kwargs: dict[str, Any] = dict(
             expert_hidden_sizes=self.expert_hidden_sizes,
             expert_activation=self.expert_activation,
             critic_hidden_sizes=self.critic_hidden_sizes,
@@ -149,8 +121,10 @@ class BBRL(BlackBoxAlgorithm):
             critic_learning_rate=self.critic_learning_rate,
         )
         kwargs.update(self.policy_kwargs)
-        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)
-        self.policy = self.policy.to(self.device)
+        return kwargs
+
+    def _setup_model(self) -> None:
+        self._setup_trust_region_policy(self._policy_kwargs())
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.expert_optimizer", "policy.critic_optimizer"], []
@@ -159,40 +133,37 @@ class BBRL(BlackBoxAlgorithm):
         policy = self.policy
         self._update_learning_rate(policy.expert_optimizer)
         start = time.perf_counter()
-        contexts_np = self._sample_contexts(self.samples_per_iteration)
-        contexts = self._as_tensor(contexts_np, policy.experts.cholesky.raw)[None]  # (1, n, dc)
-        with th.no_grad():
-            mean, chol = policy.experts(contexts)  # (1, n, dtheta), (1, dtheta, dtheta)
-            params = gaussian.sample(mean, chol[:, None])  # (1, n, dtheta)
+        contexts_np, batch = self._sample_batch()  # c from the env, theta ~ pi_old(theta|c)
         start = self._time("sample_contexts", start)
-        returns_np, infos = self._execute(contexts_np, params[0].cpu().numpy())
+        returns_np, infos = self._execute(contexts_np, batch.flat_params().cpu().numpy())  # the env's own contexts
         start = self._time("execute", start)
         continue_training = self._on_episodes(callback, returns_np, infos)
-        returns = self._as_tensor(returns_np, params)[None]  # (1, n)
+        batch = batch.with_returns(self._as_tensor(returns_np, batch.params))  # (1, n)
         with th.no_grad():
-            advantages = returns - policy.critics(contexts)  # (1, n)
+            advantages = batch.executed_returns() - policy.critics(batch.contexts)  # (1, n) R - V(c)
             if self.normalize_advantages:
                 advantages = normalize_per_expert(advantages)
         # transactions (BlackBoxAlgorithm._update): an update with non-finite values is undone and skipped
         with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
-            update.stats = expert_update(
-                policy.experts,
-                policy.expert_optimizer,
-                self.projection,
-                contexts,
-                params,
-                advantages,
-                0.0,
-                self.trust_region_coeff,
-                self.expert_epochs,
-                self.full_kl_regression,
-                getattr(self, "expert_update_backend", "auto"),  # files saved before the option: auto
-            )
+            update.stats = self._trust_region_expert_update(batch, advantages, 0.0)  # no entropy terms
         stats = update.stats
         start = self._time("expert_update", start)
         with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
-            update.stats = critic_update(policy.critics, policy.critic_optimizer, contexts, returns, self.critic_epochs)
+            update.stats = self._critic_update(batch)
         stats.update(update.stats)
         self._time("critic_update", start)
         self._train_stats = stats
         return continue_training
+
+    def _sample_batch(self) -> tuple[np.ndarray, IterationBatch]:
+        """The sampling phase: ``samples_per_iteration`` contexts from the env and one parameter vector each.
+
+        :return: the env's contexts (n, dc) as it gave them, and the iteration's batch as one expert's, (1, n, ...),
+            without returns
+        """
+        contexts_np = self._sample_contexts(self.samples_per_iteration)
+        contexts = self._as_tensor(contexts_np, self.policy.experts.cholesky.raw)[None]  # (1, n, dc)
+        with th.no_grad():
+            mean, chol = self.policy.experts(contexts)  # (1, n, dtheta), (1, dtheta, dtheta)
+            params = gaussian.sample(mean, chol[:, None])  # (1, n, dtheta)
+        return contexts_np, IterationBatch(contexts=contexts, params=params)

@@ -1,9 +1,13 @@
-"""BBRL's policy: one neural Gaussian expert over motion-primitive parameters, with a critic."""
+"""BBRL's policy: one neural Gaussian expert over motion-primitive parameters, with a critic.
+
+As a :class:`~sb3_diskill.moe.policies.MixturePolicy` it is the mixture of one expert (K = 1): the expert takes
+every context, so pi(c|o) is the env's p(c) and the gating pi(o|c) is one.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
@@ -27,6 +31,8 @@ class BBRLPolicy(ExpertsPolicy):
     :param critic_learning_rate: Adam learning rate of the critic
     :param dtype: floating-point type of the networks
     """
+
+    learns_context_distributions: ClassVar[bool] = False  # its one expert takes every context of p(c)
 
     def __init__(
         self,
@@ -57,3 +63,16 @@ class BBRLPolicy(ExpertsPolicy):
             dtype,
         )
         self._constructor_kwargs.pop("num_experts")
+
+    def log_context_probs(self, contexts: th.Tensor) -> th.Tensor:
+        """log pi(c|o) = log p(c) of the one expert, up to a constant: zeros. (M, dc) -> (1, M); the gating is one.
+
+        :param contexts: (M, dc)
+        :return: (1, M)
+        """
+        return th.zeros(1, contexts.shape[0], dtype=self.dtype, device=contexts.device)
+
+    def select_experts(self, contexts: th.Tensor, deterministic: bool) -> th.Tensor:
+        """Expert 0 for every context, (M,) long: with one expert there is nothing to draw (no random number is
+        consumed, so a sample of the policy draws only the expert's parameters)."""
+        return th.zeros(contexts.shape[0], dtype=th.long, device=contexts.device)

@@ -17,8 +17,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Figure, HParam, TensorBoardOutputFormat
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_diskill.analysis.evaluation import black_box_env
-from sb3_diskill.common.safe_io import atomic_path
+from sb3_diskill import plots
+from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.moe.policies import mixture_policy
+from sb3_diskill.plots.task_paths import find_path_extractor
+from sb3_diskill.saving.atomic import atomic_path
 
 __all__ = ["ANALYSIS_PLOTS", "DEFAULT_PLOTS", "TensorBoardAnalysisCallback", "model_hparams"]
 
@@ -73,8 +76,8 @@ class TensorBoardAnalysisCallback(BaseCallback):
     plots of :mod:`sb3_diskill.plots` are logged with SB3's ``Figure`` type at step ``num_timesteps`` (episodes):
 
     - ``eval/context_regions`` (Fig. 2a) and ``eval/active_experts`` (Fig. 2b: experts with gating
-      pi(o|c) >= ``threshold``, default 1/(2K), per context); they need a Mixture-of-Experts policy with
-      context distributions (DiSkilL) and are skipped for other policies (BBRL);
+      pi(o|c) >= ``threshold``, default 1/(2K), per context); they need a policy whose experts learn context
+      distributions (``policy.learns_context_distributions``: DiSkilL, SVSL) and are skipped for BBRL;
     - ``eval/trajectories_solved`` and ``eval/trajectories_unsolved`` (Fig. 2c): the trajectories at up to
       ``n_contexts`` contexts the model solves (the mean of an active expert succeeds) and at up to
       ``n_contexts`` it does not, chosen among ``n_candidates`` contexts drawn with ``seed`` (the same
@@ -192,8 +195,6 @@ class TensorBoardAnalysisCallback(BaseCallback):
 
     def _paths_available(self) -> bool:
         """Whether the env has a path extractor; the first time it has none, one info line says so."""
-        from sb3_diskill.plots.task_paths import find_path_extractor
-
         if self._has_paths is None:
             try:
                 find_path_extractor(self.env, None)
@@ -224,18 +225,18 @@ class TensorBoardAnalysisCallback(BaseCallback):
 
     def make_figures(self) -> dict[str, Any]:
         """The selected analysis figures of the current policy: name -> matplotlib Figure."""
-        from sb3_diskill import plots
-        from sb3_diskill.plots._common import has_gating
-
-        policy = self.model.policy
+        policy = mixture_policy(self.model)
         figures = {}
         candidates = None  # classified once, on the first solved / unsolved plot, for both
         seed = self.seed
         panel_kwargs = {"n_samples": self.n_samples, "threshold": self.threshold, "seed": seed}
         for name in self.plots:
-            if name in _MOE_PLOTS and not has_gating(policy):
+            if name in _MOE_PLOTS and not policy.learns_context_distributions:
                 if self.verbose >= 1:
-                    print(f"TensorBoardAnalysisCallback: {name} skipped ({type(policy).__name__} has no gating)")
+                    print(
+                        f"TensorBoardAnalysisCallback: {name} skipped ({type(policy).__name__}'s experts learn no "
+                        "context distributions)"
+                    )
                 continue
             try:
                 if name == "context_regions":

@@ -8,12 +8,10 @@ One black-box ``step`` is one episode, so ``num_timesteps`` counts episodes; cal
 from __future__ import annotations
 
 import functools
-import importlib
 import inspect
 import io
 import json
 import os
-import sys
 import time
 import warnings
 import zipfile
@@ -35,18 +33,29 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
+from sb3_diskill.common.iteration_batch import IterationBatch
+from sb3_diskill.common.loading import read_model_data, safe_custom_objects, saved_class
 from sb3_diskill.common.monitor_rows import episode_monitor, record_monitor_rows
-from sb3_diskill.common.safe_io import (
-    SPEC_KEY,
-    atomic_path,
-    describe_attributes,
-    read_model_data,
-    safe_custom_objects,
-    zip_target,
+from sb3_diskill.common.paper_settings import (
+    PaperSettingsWarning,
+    chosen_settings,
+    hyperparams_path,
+    paper_entry,
+    paper_hyperparams,
+    settings_chosen,
 )
 from sb3_diskill.moe.policies import predict_contexts
-from sb3_diskill.moe.updates import StateSnapshot, UpdateResult, transaction
-from sb3_diskill.zoo import PaperSettingsWarning, hyperparams_path, paper_entry, paper_hyperparams
+from sb3_diskill.moe.projections import TrustRegionProjection
+from sb3_diskill.moe.updates import (
+    StateSnapshot,
+    UpdateResult,
+    check_expert_update_backend,
+    critic_update,
+    expert_update,
+    transaction,
+)
+from sb3_diskill.saving.atomic import atomic_path, zip_target
+from sb3_diskill.saving.codec import SPEC_KEY, describe_attributes
 from sb3_diskill_envs.mp.black_box import check_count, in_box
 
 SelfBlackBoxAlgorithm = TypeVar("SelfBlackBoxAlgorithm", bound="BlackBoxAlgorithm")
@@ -61,25 +70,12 @@ def _contains(callback: MaybeCallback, kind: type[BaseCallback]) -> bool:
     return isinstance(callback, list) and any(_contains(c, kind) for c in callback)
 
 
-#: torch threads of :meth:`BlackBoxAlgorithm.learn` unless ``torch_threads`` says otherwise (README, "Threads")
+#: torch threads of :meth:`BlackBoxAlgorithm.learn` unless ``torch_threads`` says otherwise (docs/COSTS.md)
 DEFAULT_TORCH_THREADS = 1
+#: set while :meth:`BlackBoxAlgorithm.load` runs SB3's ``_setup_model``: what it would draw comes from the file
+_LOADING: ContextVar[bool] = ContextVar("sb3_diskill_loading", default=False)
 #: iterations between the Figure 2 plots in TensorBoard unless ``tensorboard_analysis_freq`` says otherwise
 DEFAULT_ANALYSIS_FREQ = 100
-#: set while :meth:`BlackBoxAlgorithm.from_paper` constructs: its model runs the entry's settings by design
-_FROM_PAPER: ContextVar[bool] = ContextVar("sb3_diskill_from_paper", default=False)
-
-
-def _built_by_rl_zoo3(depth: int = 12) -> bool:
-    """Whether rl-zoo3 (its ``ExperimentManager``: ``train``, ``-optimize``) is constructing the model: its YAML,
-    ``-params`` and samplers choose the settings on purpose. Looks at the innermost ``depth`` frames (cheap)."""
-    frame = sys._getframe(1)
-    for _ in range(depth):
-        if frame is None:
-            return False
-        if frame.f_globals.get("__name__", "").startswith("rl_zoo3."):
-            return True
-        frame = frame.f_back
-    return False
 
 
 def _plain(value: Any) -> Any:
@@ -130,7 +126,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
     :param torch_threads: torch intra-op threads while :meth:`learn` runs (restored afterwards); ``None`` leaves
         the process's setting alone. Default :data:`DEFAULT_TORCH_THREADS` (1): the networks are small, and
         torch's threads wait for each other at every operation, so a second one gains little on an idle machine
-        and collapses when another process takes a core (README, "Threads"; ``benchmarks/threads.py``)
+        and collapses when another process takes a core (docs/COSTS.md, "Torch threads"; ``benchmarks/threads.py``)
     :param tensorboard_analysis_freq: when the run logs to TensorBoard, :meth:`learn` adds a
         :class:`~sb3_diskill.callbacks.tensorboard.TensorBoardAnalysisCallback`: the hyperparameters at the start and
         the paper's Figure 2 plots every ``tensorboard_analysis_freq`` iterations (``eval/context_regions``,
@@ -213,7 +209,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         **overrides: Any,
     ) -> SelfBlackBoxAlgorithm:
         """The model with the paper's settings for a task: the arguments of its entry in our rl-zoo3 YAML
-        (``sb3_diskill/hyperparams/<algo>.yml``, :func:`sb3_diskill.zoo.paper_hyperparams`), the ones
+        (``sb3_diskill/hyperparams/<algo>.yml``, :func:`sb3_diskill.common.paper_settings.paper_hyperparams`), the ones
         ``python -m sb3_diskill.train`` uses.
 
         The entry's ``n_timesteps`` (episodes) becomes :attr:`paper_n_timesteps`, so that
@@ -240,23 +236,22 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         if policy is not None:
             kwargs["policy"] = policy
         kwargs.update(overrides)
-        token = _FROM_PAPER.set(True)
-        try:
+        with chosen_settings():  # the entry's settings by design: no PaperSettingsWarning
             model = cls(env=env, **kwargs)
-        finally:
-            _FROM_PAPER.reset(token)
         model.paper_n_timesteps = n_timesteps
         return model
 
     def _warn_unlike_paper(self) -> None:
-        """Warn (:class:`~sb3_diskill.zoo.PaperSettingsWarning`) when the model runs on a task of our YAML and some
-        of its settings are the class defaults where the task's entry says otherwise.
+        """Warn (:class:`~sb3_diskill.common.paper_settings.PaperSettingsWarning`) when the model runs on a task of
+        our YAML and some of its settings are the class defaults where the task's entry says otherwise.
 
         Call at the end of a subclass's ``__init__`` (when it sets up the model: ``load`` builds with defaults and
         then sets the saved values). Only defaults count: arguments that differ from both are the caller's
-        choice. Python's default warning filter shows it once per calling line.
+        choice; settings chosen on purpose (``from_paper``, rl-zoo3's ``ExperimentManager``:
+        :func:`~sb3_diskill.common.paper_settings.chosen_settings`) do not warn. Python's default warning filter
+        shows it once per calling line.
         """
-        if _FROM_PAPER.get() or self.env is None or _built_by_rl_zoo3():
+        if settings_chosen() or self.env is None:
             return
         env_id = self._env_name(self.env)  # an env without a registered id gives its class name: no entry
         algo = self._paper_algo(self.policy_class)
@@ -348,6 +343,11 @@ class BlackBoxAlgorithm(BaseAlgorithm):
     def _black_box(self, method: str, *args: Any) -> Any:
         assert self.env is not None, "the algorithm needs an env to learn"
         return self.env.env_method(method, *args, indices=[0])[0]
+
+    @staticmethod
+    def _loading() -> bool:
+        """Whether SB3's ``load`` is setting up this model: state it would draw now (from ``_rng``) is in the file."""
+        return _LOADING.get()
 
     def _sample_contexts(self, n: int) -> np.ndarray:
         # A fresh generator seeded from ours: the env may live in another process (SubprocVecEnv).
@@ -451,6 +451,121 @@ class BlackBoxAlgorithm(BaseAlgorithm):
 
     def _iteration(self, callback: BaseCallback) -> bool:
         raise NotImplementedError
+
+    # ------------------------------------------------------------------ shared by the algorithms' constructors
+    @staticmethod
+    def _keyword_arguments(function: Callable[..., Any], arguments: Mapping[str, Any]) -> dict[str, Any]:
+        """The keyword-only parameters of ``function``, taken by name from a constructor's ``locals()``.
+
+        :param function: :meth:`BlackBoxAlgorithm.__init__` or :meth:`_init_trust_region_experts`
+        :param arguments: the algorithm's constructor's ``locals()``
+        :return: name -> value
+        """
+        parameters = inspect.signature(function).parameters.values()
+        return {p.name: arguments[p.name] for p in parameters if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+    @classmethod
+    def _base_arguments(cls, arguments: Mapping[str, Any]) -> dict[str, Any]:
+        """The keyword arguments of :class:`BlackBoxAlgorithm` (``policy_kwargs`` ... ``tensorboard_analysis_freq``)
+        among an algorithm's constructor's ``locals()``, which it passes on as it got them: ``super().__init__(policy,
+        env, learning_rate, **self._base_arguments(locals()))``."""
+        return cls._keyword_arguments(BlackBoxAlgorithm.__init__, arguments)
+
+    @classmethod
+    def _trust_region_arguments(cls, arguments: Mapping[str, Any]) -> dict[str, Any]:
+        """The keyword arguments of :meth:`_init_trust_region_experts` among a constructor's ``locals()``."""
+        return cls._keyword_arguments(BlackBoxAlgorithm._init_trust_region_experts, arguments)
+
+    @staticmethod
+    def _check_entropy_scales(alpha: float, beta: float) -> None:
+        """alpha and beta (the entropy scales of the experts and the context distributions) must be >= 0."""
+        if alpha < 0 or beta < 0:
+            raise ValueError(f"alpha and beta must be >= 0, got alpha={alpha}, beta={beta}")
+
+    def _init_trust_region_experts(
+        self,
+        *,
+        expert_hidden_sizes: Sequence[int],
+        expert_activation: str | type[th.nn.Module],
+        critic_hidden_sizes: Sequence[int],
+        critic_activation: str | type[th.nn.Module],
+        critic_learning_rate: float,
+        expert_epochs: int,
+        critic_epochs: int,
+        mean_bound: float,
+        cov_bound: float,
+        projection_type: str,
+        trust_region_coeff: float,
+        full_kl_regression: bool,
+        expert_update_backend: str,
+        normalize_advantages: bool,
+        init_std: float,
+    ) -> None:
+        """Check and store the settings of neural Gaussian experts with a critic, updated through trust-region
+        projections (Di-SkilL and BBRL; each parameter is documented there)."""
+        self._check_integers(0, expert_epochs=expert_epochs, critic_epochs=critic_epochs)
+        self.expert_hidden_sizes = list(expert_hidden_sizes)
+        self.expert_activation = expert_activation
+        self.critic_hidden_sizes = list(critic_hidden_sizes)
+        self.critic_activation = critic_activation
+        self.critic_learning_rate = critic_learning_rate
+        self.expert_epochs, self.critic_epochs = expert_epochs, critic_epochs
+        self.mean_bound, self.cov_bound = mean_bound, cov_bound
+        self.projection_type = projection_type
+        self.trust_region_coeff = trust_region_coeff
+        self.full_kl_regression = bool(full_kl_regression)
+        check_expert_update_backend(expert_update_backend, self.projection_type)
+        self.expert_update_backend = expert_update_backend
+        self.normalize_advantages = normalize_advantages
+        self.init_std = init_std
+
+    def _setup_trust_region_policy(self, policy_kwargs: dict[str, Any]) -> None:
+        """Seed, then build the trust-region projection and the policy on the device.
+
+        :param policy_kwargs: the policy's keyword arguments, the user's ``policy_kwargs`` included
+        """
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self.projection = TrustRegionProjection(self.projection_type, self.mean_bound, self.cov_bound)
+        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
+        self.policy = self.policy.to(self.device)
+
+    # ------------------------------------------------------------------ shared by the algorithms' iterations
+    def _trust_region_expert_update(
+        self, batch: IterationBatch, advantages: th.Tensor, alpha: float
+    ) -> dict[str, float]:
+        """The experts' trust-region update (Di-SkilL Eq. 7; BBRL with ``alpha`` = 0) on the batch's samples.
+
+        :param batch: the executed batch
+        :param advantages: (K, n) the experts' rewards
+        :param alpha: entropy scale of the experts' objective
+        :return: the update's statistics
+        """
+        policy = self.policy
+        return expert_update(
+            policy.experts,
+            policy.expert_optimizer,
+            self.projection,
+            batch.contexts,
+            batch.params,
+            advantages,
+            alpha,
+            self.trust_region_coeff,
+            self.expert_epochs,
+            self.full_kl_regression,
+            getattr(self, "expert_update_backend", "auto"),  # files saved before the option: auto
+        )
+
+    def _critic_update(self, batch: IterationBatch) -> dict[str, float]:
+        """The critics' regression of the batch's returns on its contexts.
+
+        :param batch: the executed batch
+        :return: the update's statistics
+        """
+        policy = self.policy
+        return critic_update(
+            policy.critics, policy.critic_optimizer, batch.contexts, batch.executed_returns(), self.critic_epochs
+        )
 
     def _on_episodes(self, callback: BaseCallback, returns: np.ndarray, infos: dict[str, np.ndarray]) -> bool:
         """Count the episodes, remember their statistics and fire one ``on_step`` per episode."""
@@ -609,7 +724,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
 
         The networks and optimisers (what :meth:`_get_torch_save_params` names), the saved torch variables
         and :attr:`rollback_attributes`: the episodes of an interrupted iteration are not counted (no update used
-        them) and no update of it stays. A few milliseconds for the 5LR model (README, "Reliability").
+        them) and no update of it stays. A few milliseconds for the 5LR model (docs/RELIABILITY.md).
         """
         state_dicts, torch_variables = self._get_torch_save_params()
         objects = [recursive_getattr(self, name) for name in state_dicts]
@@ -708,11 +823,14 @@ class BlackBoxAlgorithm(BaseAlgorithm):
     ) -> SelfBlackBoxAlgorithm:
         """SB3's ``load``, after checking that the file was saved by this class (or a subclass).
 
+        An abstract class (``BlackBoxAlgorithm`` itself) loads a file with the ``load`` of the subclass that saved
+        it (SB3 constructs the class whose ``load`` runs).
+
         Loading a model file runs code: SB3 unpickles (cloudpickle) every ``":serialized:"`` entry of its
         ``data``, and a crafted file can name any code there, whatever ``custom_objects`` holds for other keys.
         ``safe=True`` unpickles nothing: every such entry comes from ``custom_objects`` or is rebuilt from the
         plain description that our ``save`` writes next to it (spaces, schedules, the policy alias, generator
-        states, deques, ...; :func:`~sb3_diskill.common.safe_io.safe_custom_objects`); an entry that has none is
+        states, deques, ...; :func:`~sb3_diskill.common.loading.safe_custom_objects`); an entry that has none is
         refused with a ValueError naming it (e.g. a lambda learning rate, or any file written by another
         program). The networks' tensors are read with ``torch.load(weights_only=True)`` either way.
 
@@ -728,6 +846,11 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :raises TypeError: when another algorithm class saved the file
         :raises ValueError: ``safe=True`` and the file holds a pickled entry without a plain description
         """
+        if inspect.isabstract(cls):
+            saver = saved_class(read_model_data(path).get("_algorithm_class"))
+            if saver is not None and saver is not cls and issubclass(saver, cls) and not inspect.isabstract(saver):
+                arguments = {"device": device, "custom_objects": custom_objects, "print_system_info": print_system_info}
+                return saver.load(path, env=env, force_reset=force_reset, safe=safe, **arguments, **kwargs)
         if safe:
             saved = read_model_data(path).get("_algorithm_class")
             if saved is not None and not (isinstance(saved, str) and saved.startswith("sb3_diskill.")):
@@ -736,15 +859,19 @@ class BlackBoxAlgorithm(BaseAlgorithm):
                 )
             custom_objects = safe_custom_objects(path, cls.policy_aliases, custom_objects)
         cls._check_saved_class(path)
-        model = super().load(
-            path,
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
-            **kwargs,
-        )
+        token = _LOADING.set(True)
+        try:
+            model = super().load(
+                path,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        finally:
+            _LOADING.reset(token)
         model.__dict__.pop(SPEC_KEY, None)  # written by save for the next safe load; no attribute of the model
         return model
 
@@ -795,13 +922,8 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         saved = data.get("_algorithm_class")
         if isinstance(saved, str):
             module_name, _, qualname = saved.partition(":")
-            saved_class = None
-            if module_name.startswith("sb3_diskill."):  # import nothing else a file names
-                try:
-                    saved_class = getattr(importlib.import_module(module_name), qualname)
-                except (ImportError, AttributeError):
-                    saved_class = None
-            if saved_class is None or not issubclass(saved_class, cls):
+            saver = saved_class(saved)  # imports nothing but sb3_diskill's modules
+            if saver is None or not issubclass(saver, cls):
                 raise TypeError(
                     f"{path} was saved by {qualname} ({module_name}), not by {cls.__name__}: load it with "
                     f"{qualname}.load(...)"

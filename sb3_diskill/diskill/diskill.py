@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
@@ -14,19 +15,13 @@ from torch import nn
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
+from sb3_diskill.common.iteration_batch import IterationBatch
 from sb3_diskill.diskill.context_objective import ContextObjective
 from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
 from sb3_diskill.moe import gaussian
 from sb3_diskill.moe.energy_backprop import EnergyBackprop, supports_energy_backprop
 from sb3_diskill.moe.mixture import active_experts, log_gating, log_responsibilities
-from sb3_diskill.moe.projections import TrustRegionProjection
-from sb3_diskill.moe.updates import (
-    check_expert_update_backend,
-    clip_grad_norm_per_member,
-    critic_update,
-    expert_update,
-    normalize_per_expert,
-)
+from sb3_diskill.moe.updates import clip_grad_norm_per_member, normalize_per_expert
 
 SelfDiSkilL = TypeVar("SelfDiSkilL", bound="DiSkilL")
 
@@ -47,6 +42,25 @@ def sampled_log_context_probs(log_ctx: th.Tensor, idx: th.Tensor, normalization:
     """
     log_p = log_ctx.gather(1, idx)  # (K, n)
     return log_p.log_softmax(dim=1) if normalization == "expert_samples" else log_p
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)  # eq: tensors have no single truth value
+class DiSkilLBatch(IterationBatch):
+    """A Di-SkilL iteration's samples with the env batch they were drawn from and their old log-probabilities.
+
+    :param env_contexts: (N, dc) the env's context batch, over which every pi(c|o) is normalised (Eq. 6)
+    :param idx: (K, n) env-batch indices of each expert's sampled contexts
+    :param log_ctx_old: (K, N) log pi_old(c|o) over the env batch, before the updates (Eq. 6)
+    :param log_gating_old: (K, N) log pi_old(o|c) over the env batch (Eq. 2)
+    :param log_gating_samples: (K, K*n) log pi_old(o'|c) of every sample under every expert o', normalised as
+        ``gating_normalization`` says (:meth:`DiSkilL._sample_log_gating`); column o*n + i is sample i of expert o
+    """
+
+    env_contexts: th.Tensor  # (N, dc)
+    idx: th.Tensor  # (K, n)
+    log_ctx_old: th.Tensor  # (K, N)
+    log_gating_old: th.Tensor  # (K, N)
+    log_gating_samples: th.Tensor  # (K, K*n)
 
 
 class DiSkilL(BlackBoxAlgorithm):
@@ -185,19 +199,7 @@ class DiSkilL(BlackBoxAlgorithm):
         tensorboard_analysis_freq: int = DEFAULT_ANALYSIS_FREQ,
         _init_setup_model: bool = True,
     ) -> None:
-        super().__init__(
-            policy,
-            env,
-            learning_rate,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            torch_threads=torch_threads,
-            tensorboard_analysis_freq=tensorboard_analysis_freq,
-        )
+        super().__init__(policy, env, learning_rate, **self._base_arguments(locals()))
         self._check_integers(
             1,
             num_experts=num_experts,
@@ -206,32 +208,19 @@ class DiSkilL(BlackBoxAlgorithm):
             num_reference_contexts=num_reference_contexts,
             baseline_window=baseline_window,
         )
-        self._check_integers(0, expert_epochs=expert_epochs, critic_epochs=critic_epochs, context_epochs=context_epochs)
-        if alpha < 0 or beta < 0:
-            raise ValueError(f"alpha and beta must be >= 0, got alpha={alpha}, beta={beta}")
+        self._check_integers(0, context_epochs=context_epochs)
+        self._check_entropy_scales(alpha, beta)
+        self._init_trust_region_experts(**self._trust_region_arguments(locals()))
         self.num_experts = int(num_experts)
         self.samples_per_expert = int(samples_per_expert)
         self.context_batch_size = int(context_batch_size)
         self.alpha, self.beta = float(alpha), float(beta)
-        self.expert_hidden_sizes = list(expert_hidden_sizes)
-        self.expert_activation = expert_activation
-        self.critic_hidden_sizes = list(critic_hidden_sizes)
-        self.critic_activation = critic_activation
         self.context_hidden_sizes = list(context_hidden_sizes)
         self.context_activation = context_activation
-        self.critic_learning_rate = critic_learning_rate
         self.context_learning_rate = context_learning_rate
-        self.expert_epochs, self.critic_epochs, self.context_epochs = expert_epochs, critic_epochs, context_epochs
-        self.mean_bound, self.cov_bound = mean_bound, cov_bound
-        self.projection_type = projection_type
-        self.trust_region_coeff = trust_region_coeff
-        self.full_kl_regression = bool(full_kl_regression)
-        check_expert_update_backend(expert_update_backend, self.projection_type)
-        self.expert_update_backend = expert_update_backend
-        self.normalize_advantages = normalize_advantages
+        self.context_epochs = context_epochs
         self.context_clip_range = context_clip_range
         self.context_max_grad_norm = context_max_grad_norm
-        self.init_std = init_std
         for name, value in (
             ("context_ratio_normalization", context_ratio_normalization),
             ("gating_normalization", gating_normalization),
@@ -273,13 +262,7 @@ class DiSkilL(BlackBoxAlgorithm):
         return kwargs
 
     def _setup_model(self) -> None:
-        self._setup_lr_schedule()
-        self.set_random_seed(self.seed)
-        self.projection = TrustRegionProjection(self.projection_type, self.mean_bound, self.cov_bound)
-        self.policy = self.policy_class(
-            self.observation_space, self.action_space, self.lr_schedule, **self._policy_kwargs()
-        )
-        self.policy = self.policy.to(self.device)
+        self._setup_trust_region_policy(self._policy_kwargs())
         # Files saved before the per-expert baseline carry an all-time running mean of all returns (the old,
         # wrong baseline); it is dropped on load and the window starts empty.
         self.__dict__.pop("return_rms", None)
@@ -287,7 +270,7 @@ class DiSkilL(BlackBoxAlgorithm):
         self.return_history = th.full(
             (self.baseline_window, self.num_experts, self.samples_per_expert), float("nan"), dtype=th.float64
         )
-        if self.env is not None:
+        if self.env is not None and not self._loading():  # a loaded policy's reference batch is in its state dict
             self.policy.set_reference_contexts(self._sample_contexts(self.num_reference_contexts))
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -296,9 +279,47 @@ class DiSkilL(BlackBoxAlgorithm):
 
     # ------------------------------------------------------------------------------ one iteration
     def _iteration(self, callback: BaseCallback) -> bool:
-        policy, num_experts, n = self.policy, self.num_experts, self.samples_per_expert
+        policy = self.policy
         self._update_learning_rate(policy.expert_optimizer)
         start = time.perf_counter()
+        batch = self._sample_batch()  # c ~ pi_old(c|o) (Eq. 6) from an env batch, theta ~ pi_old(theta|c,o)
+        start = self._time("sample_contexts", start)
+
+        returns_np, infos = self._execute(batch.flat_contexts().cpu().numpy(), batch.flat_params().cpu().numpy())
+        start = self._time("execute", start)
+        continue_training = self._on_episodes(callback, returns_np, infos)
+        batch = batch.with_returns(self._as_tensor(returns_np, batch.params))  # (K, n)
+
+        # Expert update, Eq. 7: r = (R - V_old(c)) + alpha log pi_old(o|c,theta).
+        advantages = self._expert_advantages(batch)  # (K, n)
+        # Every update is a transaction (BlackBoxAlgorithm._update): one with a non-finite loss, gradient or new
+        # parameter (e.g. a return of 1e39 overflows the float32 context update) is undone and skipped.
+        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
+            update.stats = self._trust_region_expert_update(batch, advantages, self.alpha)
+        stats = update.stats
+        start = self._time("expert_update", start)
+        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
+            update.stats = self._critic_update(batch)  # V(c) regresses R
+        stats.update(update.stats)
+        start = self._time("critic_update", start)
+        # Context update, Eq. 8, with the experts already updated.
+        with self._update(
+            "context_update", [policy.context_dist], [policy.context_optimizer], attributes=["return_history"]
+        ) as update:  # the return window too: a skipped update leaves no return in the baseline
+            update.stats = self._context_update(batch)
+        stats.update(update.stats)
+        self._time("context_update", start)
+
+        stats["active_experts"] = self._record_mixture_stats(batch)
+        self._train_stats = stats
+        return continue_training
+
+    def _sample_batch(self) -> DiSkilLBatch:
+        """The sampling phase: an env context batch, pi_old(c|o) over it, each expert's n contexts and parameters.
+
+        :return: the iteration's batch, without returns
+        """
+        policy, n = self.policy, self.samples_per_expert
         env_contexts_np = self._sample_contexts(self.context_batch_size)
         env_contexts = self._as_tensor(env_contexts_np, policy.reference_contexts)  # (N, dc)
         with th.no_grad():
@@ -308,65 +329,48 @@ class DiSkilL(BlackBoxAlgorithm):
             contexts = env_contexts[idx]  # (K, n, dc)
             mean, chol = policy.experts(contexts)  # (K, n, dtheta), (K, dtheta, dtheta)
             params = gaussian.sample(mean, chol[:, None])  # (K, n, dtheta)
-        start = self._time("sample_contexts", start)
-
-        returns_np, infos = self._execute(
-            contexts.reshape(-1, policy.context_dim).cpu().numpy(), params.reshape(-1, policy.param_dim).cpu().numpy()
-        )
-        start = self._time("execute", start)
-        continue_training = self._on_episodes(callback, returns_np, infos)
-        returns = self._as_tensor(returns_np, params).reshape(num_experts, n)  # (K, n)
-
-        # Expert update, Eq. 7: r = (R - V_old(c)) + alpha log pi_old(o|c,theta).
-        with th.no_grad():
             log_gating_samples = self._sample_log_gating(log_ctx_old, log_gating_old, idx)  # (K, K*n)
-            log_resp_old = self._own_log_responsibilities(contexts, params, log_gating_samples)
-            advantages = returns - policy.critics(contexts) + self.alpha * log_resp_old  # (K, n)
+        return DiSkilLBatch(
+            contexts=contexts,
+            params=params,
+            env_contexts=env_contexts,
+            idx=idx,
+            log_ctx_old=log_ctx_old,
+            log_gating_old=log_gating_old,
+            log_gating_samples=log_gating_samples,
+        )
+
+    def _expert_advantages(self, batch: DiSkilLBatch) -> th.Tensor:
+        """The experts' reward of Eq. 7, (R - V_old(c)) + alpha log pi_old(o|c,theta), standardised per expert.
+
+        :param batch: the executed batch
+        :return: (K, n)
+        """
+        policy = self.policy
+        with th.no_grad():
+            log_resp_old = self._own_log_responsibilities(batch.contexts, batch.params, batch.log_gating_samples)
+            advantages = batch.executed_returns() - policy.critics(batch.contexts) + self.alpha * log_resp_old
             if self.normalize_advantages:
                 advantages = normalize_per_expert(advantages)
-        # Every update is a transaction (BlackBoxAlgorithm._update): one with a non-finite loss, gradient or new
-        # parameter (e.g. a return of 1e39 overflows the float32 context update) is undone and skipped.
-        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
-            update.stats = expert_update(
-                policy.experts,
-                policy.expert_optimizer,
-                self.projection,
-                contexts,
-                params,
-                advantages,
-                self.alpha,
-                self.trust_region_coeff,
-                self.expert_epochs,
-                self.full_kl_regression,
-                getattr(self, "expert_update_backend", "auto"),  # files saved before the option: auto
-            )
-        stats = update.stats
-        start = self._time("expert_update", start)
-        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
-            update.stats = critic_update(policy.critics, policy.critic_optimizer, contexts, returns, self.critic_epochs)
-        stats.update(update.stats)
-        start = self._time("critic_update", start)
-        with self._update(
-            "context_update", [policy.context_dist], [policy.context_optimizer], attributes=["return_history"]
-        ) as update:  # the return window too: a skipped update leaves no return in the baseline
-            update.stats = self._context_update(
-                env_contexts, idx, contexts, params, returns, log_ctx_old, log_gating_old, log_gating_samples
-            )
-        stats.update(update.stats)
-        self._time("context_update", start)
+        return advantages
 
+    def _record_mixture_stats(self, batch: DiSkilLBatch) -> float:
+        """Record the per-expert statistics after the updates; returns the mean share of active experts.
+
+        :param batch: the executed batch
+        """
+        policy = self.policy
         with th.no_grad():
-            log_ctx_new = policy.batch_log_context_probs(env_contexts)  # (K, N) pi(c|o) after the update
+            log_ctx_new = policy.batch_log_context_probs(batch.env_contexts)  # (K, N) pi(c|o) after the update
             log_gating_new = log_gating(log_ctx_new)  # (K, N) pi(o|c)
-            stats["active_experts"] = active_experts(log_gating_new).float().mean().item()
+            active = active_experts(log_gating_new).float().mean().item()
             self._record_expert_stats(
                 gating_mass=log_gating_new.exp().mean(dim=1),  # (K,) share of the env's contexts
                 context_entropy=-(log_ctx_new.exp() * log_ctx_new).sum(dim=1),  # (K,) H(pi(.|o)) over the batch
                 expert_entropy=gaussian.entropy(policy.experts.cholesky()),  # (K,) H(pi(theta|c,o))
-                mean_return=returns.mean(dim=1),  # (K,) of the iteration's samples
+                mean_return=batch.executed_returns().mean(dim=1),  # (K,) of the iteration's samples
             )
-        self._train_stats = stats
-        return continue_training
+        return active
 
     def _sample_log_gating(self, log_ctx_old: th.Tensor, log_gating_old: th.Tensor, idx: th.Tensor) -> th.Tensor:
         """log pi_old(o'|c) of every sample under every expert o', for the responsibilities.
@@ -421,17 +425,7 @@ class DiSkilL(BlackBoxAlgorithm):
         own = th.arange(num_experts, device=contexts.device)
         return log_resp.reshape(num_experts, num_experts, n)[own, own]  # (K, n)
 
-    def _context_update(
-        self,
-        env_contexts: th.Tensor,
-        idx: th.Tensor,
-        contexts: th.Tensor,
-        params: th.Tensor,
-        returns: th.Tensor,
-        log_ctx_old: th.Tensor,
-        log_gating_old: th.Tensor,
-        log_gating_samples: th.Tensor,
-    ) -> dict[str, float]:
+    def _context_update(self, batch: DiSkilLBatch) -> dict[str, float]:
         """PPO update of the energy-based pi(c|o) (paper Eq. 8).
 
         Reward of a sampled context: L_c = (R - b_o) + alpha log pi(o|c,theta) + alpha H[pi(theta|c,o)], with
@@ -440,29 +434,31 @@ class DiSkilL(BlackBoxAlgorithm):
         log pi_old(o|c), the last two in closed form over the env batch. The ratio's pi(c|o) is normalised over
         the env batch or the expert's own samples (``context_ratio_normalization``).
 
-        :param log_gating_samples: (K, K*n) log pi_old(o'|c) of every sample (:meth:`_sample_log_gating`)
+        :param batch: the executed batch; its old log-probabilities are those of the sampling phase
+        :return: the update's statistics
         """
-        policy = self.policy
+        policy, returns, log_ctx_old = self.policy, batch.executed_returns(), batch.log_ctx_old
         with th.no_grad():
-            log_resp = self._own_log_responsibilities(contexts, params, log_gating_samples)  # (K, n)
+            log_resp = self._own_log_responsibilities(batch.contexts, batch.params, batch.log_gating_samples)  # (K, n)
             expert_entropy = gaussian.entropy(policy.experts.cholesky())  # (K,)
             baseline = self._context_baseline(returns)  # (K, 1)
             reward = returns - baseline + self.alpha * (log_resp + expert_entropy[:, None])  # (K, n)
             # the loop runs in the energy networks' dtype (float32 by default: half the memory traffic on (K, N))
             ctx_dtype = next(policy.context_dist.parameters()).dtype
-            inputs = env_contexts.to(ctx_dtype)  # (N, dc)
+            inputs = batch.env_contexts.to(ctx_dtype)  # (N, dc)
             reward = reward.to(ctx_dtype)
             ratio_norm = self.context_ratio_normalization
-            log_p_old = sampled_log_context_probs(log_ctx_old.to(ctx_dtype), idx, ratio_norm)  # (K, n)
+            log_p_old = sampled_log_context_probs(log_ctx_old.to(ctx_dtype), batch.idx, ratio_norm)  # (K, n)
+            log_gating_old = batch.log_gating_old  # (K, N) log pi_old(o|c); log pi~(o|c) = 0 without curriculum
             gating_term = (log_gating_old if self.curriculum else th.zeros_like(log_gating_old)).to(ctx_dtype)
         objective = ContextObjective(
-            idx, reward, log_p_old, gating_term, self.alpha, self.beta, self.context_clip_range, ratio_norm
+            batch.idx, reward, log_p_old, gating_term, self.alpha, self.beta, self.context_clip_range, ratio_norm
         )
         loss, entropy = th.zeros(()), th.zeros(())
         if self.context_epochs:
             loss, entropy = self._context_epochs(inputs, objective)
         with th.no_grad():
-            log_ctx = policy.batch_log_context_probs(env_contexts)
+            log_ctx = policy.batch_log_context_probs(batch.env_contexts)
             kl = (log_ctx_old.exp() * (log_ctx_old - log_ctx)).sum(dim=1).mean().item()
         return {
             "context_loss": loss.item(),

@@ -16,7 +16,6 @@ from gymnasium import spaces
 from torch import nn
 
 from sb3_diskill.moe.context_dist import EnergyContextDistribution
-from sb3_diskill.moe.mixture import log_gating
 from sb3_diskill.moe.policies import ExpertsPolicy
 
 
@@ -130,7 +129,7 @@ class MPPolicy(ExpertsPolicy):
         """
         return self.context_dist.log_probs(contexts).to(self.dtype)
 
-    # ------------------------------------------------------------------------------- analysis API
+    # ----------------------------------------------------------------- the mixture contract (MixturePolicy)
     def log_context_probs(self, contexts: th.Tensor) -> th.Tensor:
         """log pi(c|o) of each expert, normalised over the reference batch (paper Eq. 6).
 
@@ -138,37 +137,6 @@ class MPPolicy(ExpertsPolicy):
         :return: (K, M)
         """
         return self.context_dist.log_probs(contexts, reference_contexts=self.reference_contexts).to(self.dtype)
-
-    def log_gating(self, contexts: th.Tensor) -> th.Tensor:
-        """log pi(o|c) by Bayes with the uniform prior (paper Eq. 2).
-
-        :param contexts: (M, dc)
-        :return: (K, M); exp sums to one over the experts
-        """
-        return log_gating(self.log_context_probs(contexts))
-
-    def gating(self, contexts: np.ndarray | th.Tensor) -> np.ndarray:
-        """pi(o|c) for a batch of contexts (M, dc): (M, K), rows summing to one."""
-        with th.no_grad():
-            return self.log_gating(self._as_contexts(contexts)).exp().T.cpu().numpy()
-
-    def context_probabilities(self, contexts: np.ndarray | th.Tensor) -> np.ndarray:
-        """pi(c|o) of every expert for a batch of contexts (M, dc), normalised over the reference batch: (K, M)."""
-        with th.no_grad():
-            return self.log_context_probs(self._as_contexts(contexts)).exp().cpu().numpy()
-
-    def select_experts(self, contexts: th.Tensor, deterministic: bool) -> th.Tensor:
-        """Expert per context: argmax of the gating (deterministic) or a sample from it. (M,) long."""
-        log_g = self.log_gating(contexts)  # (K, M)
-        nan = th.isnan(log_g).any(dim=0)  # (M,)
-        if bool(nan.any()):  # else argmax picks an arbitrary expert and multinomial fails without naming why
-            raise ValueError(
-                f"the gating pi(o|c) is NaN for the context {contexts[nan][0].tolist()}: the context networks "
-                f"overflow this far outside the context set"
-            )
-        if deterministic:
-            return log_g.argmax(dim=0)
-        return th.multinomial(log_g.T.exp(), 1).squeeze(-1)
 
 
 class LinearMPPolicy(MPPolicy):

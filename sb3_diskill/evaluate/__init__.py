@@ -5,7 +5,8 @@ every ``--eval-freq`` episodes with :class:`~sb3_diskill.analysis.evaluation.Bla
 (contexts from p(c), expert sampled from the gating, the expert's mean executed). A run writes to
 ``<out>/<algo>/<env id>/seed_<k>/``: ``evaluations.npz`` (SB3's EvalCallback layout plus ``successes``),
 ``tb/`` (TensorBoard events and ``progress.csv``; hyperparameters in the HPARAMS tab, per-expert scalars
-``experts/*``, the Figure 2 plots every ``--analysis-freq`` iterations), ``model.zip``, ``config.json``
+``experts/*``, the Figure 2 plots every ``--analysis-freq`` iterations and at the end; none in a run of fewer
+iterations than that, which the log says), ``model.zip``, ``config.json``
 (what was run) and ``summary.json`` (when it finished; a run with one is skipped unless ``--overwrite``).
 Each run prints a line when it starts (budget, evaluation frequency and contexts), a progress line every 10% of
 its budget with the training batch's return and success (``train batch``: the last training episodes, with
@@ -24,8 +25,10 @@ values from its ``config.json`` where the flags are not given (the log says so w
 ``ppo`` (SB3's PPO, the paper's step-based baseline) runs on the task's step-based twin, counted and evaluated in
 episodes (:mod:`sb3_diskill.evaluate.step_based`; no diversity metrics, no Figure 2 plots).
 
-Runs are executed in parallel local processes (spawned, one run per process, one torch thread and one
-simulation thread each), or on a Ray cluster with ``--ray-address`` (``auto``, ``ray://host:port`` or
+Runs are executed in parallel local processes (spawned, one torch thread and one simulation thread each; a
+process runs runs one after another, so its start, the imports of torch and the envs, is paid once; every run
+seeds itself, so the numbers are those of a fresh process; ``--runs-per-process 1``: a fresh process per run), or on
+a Ray cluster with ``--ray-address`` (``auto``, ``ray://host:port`` or
 ``local`` to start one here; Ray is the optional extra ``sb3-diskill[ray]``; the package must be
 importable on the cluster's nodes, and the run folders come back to this machine, so no shared file
 system is needed; ``auto`` needs a running cluster, ``ray start --head``). ``--workers 0`` runs everything in

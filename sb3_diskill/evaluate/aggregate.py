@@ -166,6 +166,116 @@ def few_seeds_sentence(seed_counts: Sequence[int], confidence: float = 0.95) -> 
     )
 
 
+def _seed_scores(
+    runs: dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]], log: Callable[[str], None] = print
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """The runs' values stacked over seeds: env id -> algo -> ``timesteps``, ``seeds``, ``contexts`` and per metric
+    (return, success, :data:`DIVERSITY_METRICS`) an array (n_seeds, T), the seeds cut to their common number of
+    checkpoints (a warning says so).
+
+    :param runs: :func:`collect_runs`'s
+    :param log: where warnings go
+    """
+    scores: dict[str, dict[str, dict[str, Any]]] = {}  # env -> algo -> arrays
+    for (algo, env_id), seeds in runs.items():
+        lengths = [len(data["timesteps"]) for _, data in seeds]
+        n = min(lengths)
+        if len(set(lengths)) > 1:
+            log(f"warning: {algo} on {env_id}: seeds have {lengths} checkpoints; using the first {n}")
+        timesteps = np.asarray(seeds[0][1]["timesteps"][:n])
+        if any(not np.array_equal(data["timesteps"][:n], timesteps) for _, data in seeds):
+            log(f"warning: {algo} on {env_id}: checkpoint episodes differ between seeds; x = seed {seeds[0][0]}'s")
+        scores.setdefault(env_id, {})[algo] = {
+            "timesteps": timesteps,
+            "seeds": [s for s, _ in seeds],
+            "contexts": sorted({int(np.shape(data["results"])[1]) for _, data in seeds}),  # per evaluation
+            "return": np.stack([data["mean_reward"][:n] for _, data in seeds]),  # (n_seeds, T)
+            "success": np.stack([data["success_rate"][:n] for _, data in seeds]),
+            **{
+                metric: np.stack([data.get(metric, np.full(n, np.nan))[:n] for _, data in seeds])
+                for metric in DIVERSITY_METRICS
+            },
+        }
+    return scores
+
+
+def _task_estimates(
+    by_algo: dict[str, dict[str, Any]], reps: int, confidence: float, seed: int, backend: str
+) -> dict[str, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]:
+    """IQM and bootstrap CI per checkpoint of one task's algorithms: metric -> (algo -> (T,), algo -> (2, T)); the
+    diversity metrics only at checkpoints where every seed has a value (NaN elsewhere).
+
+    :param by_algo: algo -> :func:`_seed_scores`'s arrays of one task
+    :param reps: bootstrap replications
+    :param confidence: size of the confidence intervals
+    :param seed: seed of the bootstrap
+    :param backend: ``"rliable"`` or ``"numpy"``
+    """
+    from sb3_diskill.evaluate.aggregation import iqm_interval_estimates
+
+    estimates = {
+        metric: iqm_interval_estimates(
+            {a: v[metric] for a, v in by_algo.items()}, reps, confidence, seed, backend=backend
+        )
+        for metric in ("return", "success")
+    }
+    for metric in DIVERSITY_METRICS:  # per checkpoint, where every seed has a value (NaN elsewhere)
+        point, interval = {}, {}
+        for algo, v in by_algo.items():
+            columns = np.all(np.isfinite(v[metric]), axis=0)  # (T,)
+            t = v[metric].shape[1]
+            point[algo], interval[algo] = np.full(t, np.nan), np.full((2, t), np.nan)
+            if columns.any():
+                subset = {algo: v[metric][:, columns]}
+                p, i = iqm_interval_estimates(subset, reps, confidence, seed, backend=backend)
+                point[algo][columns], interval[algo][:, columns] = p[algo], i[algo]
+        estimates[metric] = (point, interval)
+    return estimates
+
+
+def _curve_rows(env_id: str, algo: str, v: dict[str, Any], curve: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    """The rows of results.csv of one (task, algorithm): one per checkpoint, each metric's IQM, CI, mean and std.
+
+    :param env_id: the task
+    :param algo: the algorithm
+    :param v: its :func:`_seed_scores` arrays
+    :param curve: metric -> (3, T) IQM, CI low, CI high; ``timesteps``
+    """
+    rows = []
+    for t, episodes in enumerate(v["timesteps"]):
+        row = {
+            "env": env_id,
+            "algo": algo,
+            "checkpoint": t,
+            "episodes": int(episodes),
+            "seeds": len(v["seeds"]),
+            "eval_contexts": "/".join(str(n) for n in v["contexts"]),
+        }
+        for metric in ("return", "success", *DIVERSITY_METRICS):
+            row[f"{metric}_iqm"] = float(curve[metric][0, t])
+            row[f"{metric}_ci_low"] = float(curve[metric][1, t])
+            row[f"{metric}_ci_high"] = float(curve[metric][2, t])
+            row[f"{metric}_mean"] = float(v[metric][:, t].mean())
+            row[f"{metric}_std"] = float(v[metric][:, t].std())
+        rows.append(row)
+    return rows
+
+
+def _pair_tests(scores: dict[str, dict[str, dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Per task, per ordered pair of algorithms: p of "A > B" (:func:`permutation_test`) on the seeds' values at
+    their final checkpoint, for return and success."""
+    tests = []
+    for env_id in sorted(scores):
+        names = sorted(scores[env_id], key=_algo_order)
+        for a in names:
+            for b in names:
+                if a != b:
+                    va, vb = scores[env_id][a], scores[env_id][b]
+                    p = {m: permutation_test(va[m][:, -1], vb[m][:, -1]) for m in ("return", "success")}
+                    tests.append({"env": env_id, "a": a, "b": b, "seeds": (len(va["seeds"]), len(vb["seeds"])), **p})
+    return tests
+
+
 def aggregate(
     out: Path,
     reps: int = 2000,
@@ -196,7 +306,7 @@ def aggregate(
     :param finished_only: aggregate only finished runs (with a ``summary.json``)
     :return: one row per (task, algorithm, checkpoint)
     """
-    from sb3_diskill.evaluate.aggregation import iqm_interval_estimates, rliable_available
+    from sb3_diskill.evaluate.aggregation import rliable_available
     from sb3_diskill.plots import plot_learning_curves
 
     runs = {
@@ -208,78 +318,19 @@ def aggregate(
         raise SystemExit(f"no evaluations.npz under {out}")
     if backend == "auto":
         backend = "rliable" if rliable_available() else "numpy"
-    scores: dict[str, dict[str, dict[str, Any]]] = {}  # env -> algo -> arrays
-    for (algo, env_id), seeds in runs.items():
-        lengths = [len(data["timesteps"]) for _, data in seeds]
-        n = min(lengths)
-        if len(set(lengths)) > 1:
-            log(f"warning: {algo} on {env_id}: seeds have {lengths} checkpoints; using the first {n}")
-        timesteps = np.asarray(seeds[0][1]["timesteps"][:n])
-        if any(not np.array_equal(data["timesteps"][:n], timesteps) for _, data in seeds):
-            log(f"warning: {algo} on {env_id}: checkpoint episodes differ between seeds; x = seed {seeds[0][0]}'s")
-        scores.setdefault(env_id, {})[algo] = {
-            "timesteps": timesteps,
-            "seeds": [s for s, _ in seeds],
-            "contexts": sorted({int(np.shape(data["results"])[1]) for _, data in seeds}),  # per evaluation
-            "return": np.stack([data["mean_reward"][:n] for _, data in seeds]),  # (n_seeds, T)
-            "success": np.stack([data["success_rate"][:n] for _, data in seeds]),
-            **{
-                metric: np.stack([data.get(metric, np.full(n, np.nan))[:n] for _, data in seeds])
-                for metric in DIVERSITY_METRICS
-            },
-        }
+    scores = _seed_scores(runs, log)
     rows: list[dict[str, Any]] = []
     curves: dict[str, dict[str, dict[str, np.ndarray]]] = {}
     for env_id in sorted(scores):
         by_algo = scores[env_id]
-        estimates = {
-            metric: iqm_interval_estimates(
-                {a: v[metric] for a, v in by_algo.items()}, reps, confidence, seed, backend=backend
-            )
-            for metric in ("return", "success")
-        }
-        for metric in DIVERSITY_METRICS:  # per checkpoint, where every seed has a value (NaN elsewhere)
-            point, interval = {}, {}
-            for algo, v in by_algo.items():
-                columns = np.all(np.isfinite(v[metric]), axis=0)  # (T,)
-                t = v[metric].shape[1]
-                point[algo], interval[algo] = np.full(t, np.nan), np.full((2, t), np.nan)
-                if columns.any():
-                    subset = {algo: v[metric][:, columns]}
-                    p, i = iqm_interval_estimates(subset, reps, confidence, seed, backend=backend)
-                    point[algo][columns], interval[algo][:, columns] = p[algo], i[algo]
-            estimates[metric] = (point, interval)
+        estimates = _task_estimates(by_algo, reps, confidence, seed, backend)
         for algo in sorted(by_algo, key=_algo_order):
-            v = by_algo[algo]
-            curve: dict[str, np.ndarray] = {"timesteps": v["timesteps"]}
+            curve: dict[str, np.ndarray] = {"timesteps": by_algo[algo]["timesteps"]}
             for metric, (point, interval) in estimates.items():
                 curve[metric] = np.stack([point[algo], interval[algo][0], interval[algo][1]])  # (3, T)
             curves.setdefault(env_id, {})[algo] = curve
-            for t, episodes in enumerate(v["timesteps"]):
-                row = {
-                    "env": env_id,
-                    "algo": algo,
-                    "checkpoint": t,
-                    "episodes": int(episodes),
-                    "seeds": len(v["seeds"]),
-                    "eval_contexts": "/".join(str(n) for n in v["contexts"]),
-                }
-                for metric in ("return", "success", *DIVERSITY_METRICS):
-                    row[f"{metric}_iqm"] = float(curve[metric][0, t])
-                    row[f"{metric}_ci_low"] = float(curve[metric][1, t])
-                    row[f"{metric}_ci_high"] = float(curve[metric][2, t])
-                    row[f"{metric}_mean"] = float(v[metric][:, t].mean())
-                    row[f"{metric}_std"] = float(v[metric][:, t].std())
-                rows.append(row)
-    tests = []  # per task, per ordered pair of algorithms: p of "A > B" on the seeds' values at their final checkpoint
-    for env_id in sorted(scores):
-        names = sorted(scores[env_id], key=_algo_order)
-        for a in names:
-            for b in names:
-                if a != b:
-                    va, vb = scores[env_id][a], scores[env_id][b]
-                    p = {m: permutation_test(va[m][:, -1], vb[m][:, -1]) for m in ("return", "success")}
-                    tests.append({"env": env_id, "a": a, "b": b, "seeds": (len(va["seeds"]), len(vb["seeds"])), **p})
+            rows += _curve_rows(env_id, algo, by_algo[algo], curve)
+    tests = _pair_tests(scores)
     finals = {
         env_id: {a: int(by_algo[a]["timesteps"][-1]) for a in sorted(by_algo, key=_algo_order)}
         for env_id, by_algo in scores.items()
@@ -298,6 +349,18 @@ def aggregate(
     )
     files = ", ".join(str(out / name) for name in ("results.md", "results.csv", "learning_curves.png"))
     log(f"aggregated {len(runs)} (algo, task) pairs ({backend} bootstrap, {reps} reps): {files}")
+    _log_finals(rows, notes, seeds_sentence, confidence, log)
+    return rows
+
+
+def _log_finals(
+    rows: list[dict[str, Any]],
+    notes: Sequence[str],
+    seeds_sentence: str,
+    confidence: float,
+    log: Callable[[str], None],
+) -> None:
+    """Log each (task, algorithm)'s final evaluation IQM, then the notes."""
     final: dict[tuple[str, str], dict[str, Any]] = {(row["env"], row["algo"]): row for row in rows}  # the last ones
     for (env_id, algo), row in final.items():
         log(
@@ -309,7 +372,6 @@ def aggregate(
         log(f"note: {note}")
     if seeds_sentence:
         log(f"note: {seeds_sentence}")
-    return rows
 
 
 def _algo_order(algo: str) -> tuple[int, str]:

@@ -51,7 +51,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback
-from sb3_diskill.common.safe_io import atomic_write_bytes
+from sb3_diskill.saving.atomic import atomic_write_bytes, atomic_write_text
 
 #: name of the checkpoint in a run folder
 CHECKPOINT_NAME = "checkpoint.zip"
@@ -229,8 +229,6 @@ def write_final_state(path: Path, state: dict[str, Any]) -> None:
     :param path: the file
     :param state: :meth:`RunCheckpoint.state` at the end of ``learn`` (plain data)
     """
-    from sb3_diskill.common.safe_io import atomic_write_text
-
     atomic_write_text(path, json.dumps({"version": CHECKPOINT_VERSION, **state}))
 
 

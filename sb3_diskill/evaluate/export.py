@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_diskill.common.safe_io import atomic_write_text
 from sb3_diskill.evaluate.specs import load_algo_class
+from sb3_diskill.saving.atomic import atomic_write_text
 
 #: Width (px) of the tiled frames of ``skills.gif``: GitHub shows a README image about 880 px wide, and a GIF's size
 #: grows with its pixels (the first 5LR ``skills.gif``, three 480 px tiles, was 2.6 MB).

@@ -18,8 +18,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from sb3_diskill.common.safe_io import atomic_write_bytes, atomic_write_text, resolve_inside
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
+from sb3_diskill.evaluate.paths import resolve_inside
 from sb3_diskill.evaluate.runs import (
     RUN_OUTPUTS,
     clear_outputs,
@@ -30,6 +30,7 @@ from sb3_diskill.evaluate.runs import (
     run_one,
 )
 from sb3_diskill.evaluate.specs import RunSpec
+from sb3_diskill.saving.atomic import atomic_write_bytes, atomic_write_text
 
 
 def run_one_collect(spec: dict[str, Any]) -> dict[str, Any]:
@@ -114,7 +115,7 @@ def run_experiments(
     workers: int | None = None,
     ray_address: str | None = None,
     log: Callable[[str], None] = print,
-    runs_per_process: int = 1,
+    runs_per_process: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run every spec: in local spawned processes, in this process (``workers=0``) or on Ray.
 
@@ -125,8 +126,10 @@ def run_experiments(
         If Ray is already initialised, that Ray is used as it is.
     :param log: where progress goes
     :param runs_per_process: runs a local worker process executes (one after another) before it is
-        replaced by a fresh one; 1 (default): every run in a fresh process, nothing carried over. Larger
-        values save the process start (imports: seconds) for short runs. Python 3.10 always reuses.
+        replaced by a fresh one; None (default): no limit, each worker's start (spawn, imports of torch and the
+        envs: seconds) is paid once. Every run seeds its model, envs and generators itself, so a reused
+        process gives the numbers of a fresh one (``workers=0`` runs all runs in this one process). 1: every
+        run in a fresh process. Python 3.10 always reuses.
     :return: one summary per run, in completion order
     """
     reset_stop()  # a SIGTERM of an earlier campaign in this process does not stop this one
@@ -147,10 +150,13 @@ def run_experiments(
     context = mp.get_context("spawn")
     stop_event = context.Event()
     kwargs: dict[str, Any] = dict(max_workers=workers, mp_context=context)
-    if sys.version_info >= (3, 11):
+    if sys.version_info >= (3, 11) and runs_per_process is not None:
+        # (a replaced worker's successor starts at once, even when no run is left for it: with N, the pool's
+        # shutdown waits for those imports)
         kwargs["max_tasks_per_child"] = int(runs_per_process)
     # each process imports torch and the envs before its run's first line: seconds on a busy machine
-    log(f"running {len(specs)} runs in {workers} local processes (each starts by importing torch and the envs)")
+    fresh = "" if runs_per_process is None else f", a fresh one after every {runs_per_process} run(s)"
+    log(f"running {len(specs)} runs in {workers} local processes (each starts by importing torch and the envs{fresh})")
     with ProcessPoolExecutor(initializer=_init_worker, initargs=(threads, stop_event), **kwargs) as pool:
         futures = {pool.submit(run_one, spec): spec for spec in specs}
 

@@ -5,6 +5,7 @@ Many runs at once (local processes, Ray, SIGTERM): :mod:`sb3_diskill.evaluate.la
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import inspect
 import io
@@ -20,7 +21,6 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_diskill.common.safe_io import atomic_write_text
 from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.checkpoints import (
     CHECKPOINT_NAME,
@@ -36,7 +36,14 @@ from sb3_diskill.evaluate.checkpoints import (
     trim_progress_csv,
     write_final_state,
 )
-from sb3_diskill.evaluate.specs import RunSpec, constructor_keys, load_algo_class
+from sb3_diskill.evaluate.specs import (
+    RunSpec,
+    analysis_plot_freq,
+    constructor_keys,
+    episodes_per_iteration,
+    load_algo_class,
+)
+from sb3_diskill.saving.atomic import atomic_write_text
 
 
 def limit_threads(threads: int) -> None:
@@ -52,7 +59,7 @@ def _materialize(hyperparams: dict[str, Any]) -> dict[str, Any]:
     ``LinearSchedule``, which a saved model describes in plain data for ``load(safe=True)``)."""
     from stable_baselines3.common.utils import LinearSchedule
 
-    from sb3_diskill.common.safe_io import eval_policy_kwargs
+    from sb3_diskill.evaluate.policy_kwargs import eval_policy_kwargs
 
     kwargs = dict(hyperparams)
     if isinstance(kwargs.get("policy_kwargs"), str):
@@ -274,8 +281,6 @@ def extendable_budget(run_dir: Path) -> int | None:
 
 def _spec_defaults() -> dict[str, Any]:
     """The defaults of :class:`~sb3_diskill.evaluate.specs.RunSpec`'s fields, as ``config.json`` would hold them."""
-    import dataclasses
-
     defaults = {}
     for spec_field in dataclasses.fields(RunSpec):
         if spec_field.default is not dataclasses.MISSING:
@@ -425,6 +430,280 @@ def _stopped() -> bool:
     return _stop_requested or (_stop_event is not None and _stop_event.is_set())
 
 
+@dataclasses.dataclass
+class _RunStart:
+    """Where a run starts: afresh, from its ``checkpoint.zip`` (resume) or from its final model (extend).
+
+    :param resuming: continuing from the run folder's checkpoint
+    :param model_bytes: the model zip to load (None: a fresh model)
+    :param state: the checkpoint's state (:class:`~sb3_diskill.evaluate.checkpoints.RunCheckpoint`; None: afresh)
+    :param progress: the rows of ``progress.csv`` up to the checkpoint ("" afresh)
+    """
+
+    resuming: bool = False
+    model_bytes: bytes | None = None
+    state: dict[str, Any] | None = None
+    progress: str = ""
+
+    @property
+    def fresh(self) -> bool:
+        """Whether the run starts from episode 0."""
+        return self.state is None
+
+
+@dataclasses.dataclass
+class _RunModel:
+    """A run's model and envs (:func:`_build_model`).
+
+    :param model: the algorithm's model, fresh or loaded
+    :param env: its training env (a step-based run's: the vectorised twin)
+    :param eval_env: the black-box env the evaluations draw contexts from (p(c))
+    :param step_based: whether the algorithm is step-based (:data:`~sb3_diskill.evaluate.step_based.STEP_BASED_ALGOS`)
+    :param twin: a step-based run's env id (the task's step-based twin; None: black-box)
+    :param horizon: a step-based run's steps per episode (None: black-box)
+    """
+
+    model: Any
+    env: Any
+    eval_env: Any
+    step_based: bool = False
+    twin: str | None = None
+    horizon: int | None = None
+
+    @property
+    def steps_per_episode(self) -> int:
+        """The model's ``num_timesteps`` per episode (one black-box step is one episode)."""
+        return self.horizon if self.step_based else 1
+
+
+def _not_started(spec: dict[str, Any]) -> dict[str, Any] | None:
+    """The summary entries of a run that does not start (queued past the time limit, or after SIGTERM); else None."""
+    deadline = spec.get("deadline")
+    if deadline is not None and time.time() >= deadline:  # queued past the time limit: leave it as it is
+        return {"status": "paused", "reason": "time limit before start", "wall_s": 0.0}
+    if _stopped():
+        return {"status": "paused", "reason": "SIGTERM before start", "wall_s": 0.0}
+    return None
+
+
+def _starting_point(
+    spec: dict[str, Any], run_dir: Path, resuming: bool, old_budget: int | None, summary: dict[str, Any]
+) -> _RunStart:
+    """Check that the run folder may be continued as asked and read where the run starts from; a fresh start clears
+    the folder (:func:`clear_outputs`), an extension renames its ``summary.json`` and records an ``"extend"`` attempt.
+
+    :param spec: the run
+    :param run_dir: its folder
+    :param resuming: the folder has a checkpoint and ``spec["resume"]`` is set
+    :param old_budget: with ``spec["extend"]``, the budget the folder's run finished at (:func:`extendable_budget`)
+    :param summary: the run's summary (gets ``extended_from``)
+    :raises ValueError: a finished run that the budget does not extend, or settings other than the run's
+    """
+    extending = old_budget is not None and old_budget < int(spec["budget"])
+    if old_budget is not None and not extending:  # never start afresh over a finished run's results
+        raise ValueError(f"cannot extend {run_dir} to {spec['budget']} episodes: it finished at {old_budget}")
+    if not (resuming or extending):
+        clear_outputs(run_dir)
+        return _RunStart()
+    mismatch = resume_mismatch(spec, run_dir, extend=extending)
+    if mismatch:
+        raise ValueError(f"cannot resume {run_dir}: the run was made with other settings ({'; '.join(mismatch)})")
+    if resuming:
+        model_bytes, state = read_checkpoint(run_dir / CHECKPOINT_NAME)
+    else:
+        model_bytes, state = _extension_state(spec, run_dir, old_budget)
+        done = run_dir / "summary.json"
+        if done.is_file():  # the earlier budget's verdict stays beside the new one; the run is unfinished now
+            done.replace(run_dir / f"summary_{old_budget}.json")
+        _record_attempt(
+            run_dir,
+            event="extend",
+            from_budget=old_budget,
+            to_budget=int(spec["budget"]),
+            num_timesteps=int(state["num_timesteps"]),
+            random_states="kept" if state.get("random") is not None else "reseeded",
+        )
+        summary["extended_from"] = old_budget
+    progress = trim_progress_csv(run_dir / "tb" / "progress.csv", state["num_timesteps"])
+    return _RunStart(resuming, model_bytes, state, progress)
+
+
+def _build_model(spec: dict[str, Any], run_dir: Path, start: _RunStart) -> _RunModel:
+    """The run's envs and model: a fresh one, or the one ``start`` continues (with a step-based run's env state).
+
+    :param spec: the run
+    :param run_dir: its folder
+    :param start: where it starts (:func:`_starting_point`)
+    """
+    cls = load_algo_class(spec["algo"])
+    kwargs = _materialize(spec["hyperparams"])
+    step = spec["algo"] in step_based.STEP_BASED_ALGOS
+    twin = horizon = None
+    if step:  # PPO on the task's step-based twin, counted in episodes (sb3_diskill.evaluate.step_based)
+        twin = step_based.step_twin(spec["env_id"])
+        horizon = step_based.horizon_of(twin)
+        kwargs.setdefault("device", "cpu")
+        env = step_based.make_training_env(
+            twin, spec["vec_env"], spec["seed"], kwargs.get("gamma", 0.99), spec["env_kwargs"]
+        )
+    else:
+        env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
+        if "torch_threads" in constructor_keys(cls):
+            kwargs.setdefault("torch_threads", spec["threads"])  # --threads, unless the YAML or an override says
+    eval_env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])  # the black-box env: p(c)
+    if start.fresh:
+        model = cls(spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **kwargs)
+        return _RunModel(model, env, eval_env, step, twin, horizon)
+    load_kwargs = {"force_reset": False} if step else {}  # PPO continues from its saved _last_obs
+    model = cls.load(
+        io.BytesIO(start.model_bytes),
+        env=env,
+        device=start.state.get("device", "cpu"),
+        verbose=spec["verbose"],
+        **load_kwargs,
+    )
+    if step:
+        if start.resuming:
+            files = checkpoint_files(run_dir / CHECKPOINT_NAME)
+        else:  # a finished run's VecNormalize statistics are its vecnormalize.pkl
+            names = (step_based.VEC_NORMALIZE_FILE,)
+            files = {name: (run_dir / name).read_bytes() for name in names if (run_dir / name).is_file()}
+        step_based.restore_env_state(env, start.state["extra"], files)
+    return _RunModel(model, env, eval_env, step, twin, horizon)
+
+
+def _attach_logger(spec: dict[str, Any], run_dir: Path, model: Any, start: _RunStart) -> None:
+    """Give the model the run's logger (``<run_dir>/tb``: ``progress.csv``, TensorBoard where asked, stdout with
+    ``verbose``); a continued run's kept ``progress.csv`` rows go back in and its later TensorBoard events are hidden.
+    """
+    from stable_baselines3.common.logger import configure
+
+    formats = ["csv"] + (["tensorboard"] if spec["tensorboard"] else []) + (["stdout"] if spec["verbose"] else [])
+    logger = configure(str(run_dir / "tb"), formats)  # opens progress.csv anew: the kept rows go back in
+    restore_progress_csv(logger, start.progress)
+    if not start.fresh:
+        _purge_tensorboard_after(logger, int(start.state["num_timesteps"]))
+    model.set_logger(logger)
+
+
+def _make_eval_checkpoint(
+    spec: dict[str, Any], run_dir: Path, run: _RunModel, start: _RunStart
+) -> tuple[Any, RunCheckpoint, Callable[[], bool] | None]:
+    """The run's evaluation callback (the paper's protocol; a step-based run's on its twin) and its checkpointing.
+
+    :param spec: the run
+    :param run_dir: its folder
+    :param run: its model and envs (:func:`_build_model`)
+    :param start: where it starts (a continued run's evaluation history and random states come from there)
+    :return: the evaluation callback, the :class:`~sb3_diskill.evaluate.checkpoints.RunCheckpoint`, and the test of
+        whether the run may checkpoint now (a step-based run: at an episode start; None: always)
+    """
+    from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback
+
+    eval_kwargs = {
+        "n_eval_contexts": spec["n_eval_contexts"],
+        "eval_freq": spec["eval_freq"],
+        "log_path": run_dir,
+        "seed": spec["seed"] + 1_000_003,
+        "eval_at_start": start.fresh,  # a resumed run was evaluated where the first attempt was
+        "verbose": spec["verbose"],
+    }
+    if run.step_based:
+        eval_callback: BlackBoxEvalCallback = step_based.StepBasedEvalCallback(
+            run.eval_env, run.twin, env_kwargs=spec["env_kwargs"], **eval_kwargs
+        )
+        random_envs = {**step_based.training_envs(run.env), "eval_env": run.eval_env}
+        ready = functools.partial(step_based.at_episode_start, run.model, run.horizon)
+        extra_state = functools.partial(step_based.capture_env_state, run.env)
+    else:
+        eval_callback = BlackBoxEvalCallback(
+            run.eval_env, n_diversity_contexts=spec.get("n_diversity_contexts", 100), **eval_kwargs
+        )
+        random_envs, ready, extra_state = {"env": run.env, "eval_env": run.eval_env}, None, None
+    if not start.fresh:
+        eval_callback.load_state_dict(start.state["eval_callback"])
+    checkpoint = RunCheckpoint(
+        run_dir / CHECKPOINT_NAME,
+        eval_callback,
+        random_envs,
+        interval_s=spec.get("checkpoint_interval", 600.0),
+        resume_state=start.state,
+        deadline=spec.get("deadline"),
+        pause_at=spec.get("pause_at"),
+        stop_requested=_stopped,
+        ready=ready,
+        extra_state=extra_state,
+    )
+    return eval_callback, checkpoint, ready
+
+
+def _run_callbacks(
+    spec: dict[str, Any], label: str, run: _RunModel, eval_callback: Any, checkpoint: RunCheckpoint, start: _RunStart
+) -> list[BaseCallback]:
+    """The callbacks of ``learn``: evaluation, checkpoint, progress lines and, with TensorBoard, the hyperparameters
+    and the analysis plots (none in a run of fewer iterations than ``analysis_freq``: :func:`analysis_plot_freq`)."""
+    from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback
+
+    callbacks = [eval_callback, checkpoint, RunProgress(label, spec["budget"], episodes=eval_callback.episodes_done)]
+    if spec["tensorboard"] and not run.step_based:  # the Fig. 2 plots are of mixtures of experts
+        hparams = {"seed": spec["seed"], "budget": spec["budget"], "hyperparams_source": spec["hyperparams_source"]}
+        per_iteration = episodes_per_iteration(type(run.model), spec["hyperparams"])
+        plot_freq = analysis_plot_freq(spec["budget"], spec["analysis_freq"], per_iteration)
+        callbacks.append(  # a resumed run's hyperparameters are in its first attempt's events already
+            TensorBoardAnalysisCallback(plot_freq=plot_freq, log_hparams=start.fresh, hparams=hparams, env=run.eval_env)
+        )
+    return callbacks
+
+
+def _save_final(run_dir: Path, run: _RunModel, checkpoint: RunCheckpoint, ready: Callable[[], bool] | None) -> None:
+    """Write a finished run's ``model.zip`` (a step-based run's ``vecnormalize.pkl``) and ``final_state.json``
+    (what a continuation starts from; a step-based run only where it ended at an episode start)."""
+    final_state, _ = checkpoint.state()  # before anything else draws: the state a continuation starts from
+    model = run.model
+    model.save(run_dir / "model")
+    if run.step_based and model.get_vec_normalize_env() is not None:  # rl-zoo3's file name, for enjoy
+        model.get_vec_normalize_env().save(str(run_dir / step_based.VEC_NORMALIZE_FILE))
+    if not run.step_based or ready():  # a step-based run continues exactly only from an episode start
+        # lean: the evaluation history is evaluations.npz's (a second copy in JSON would be larger than it)
+        history = final_state["eval_callback"]
+        final_state["eval_callback"] = {
+            "history": "evaluations.npz",
+            **{k: v for k, v in history.items() if not k.startswith("evaluations_")},
+        }
+        write_final_state(run_dir / FINAL_STATE_NAME, final_state)
+    else:
+        (run_dir / FINAL_STATE_NAME).unlink(missing_ok=True)
+
+
+def _finished_entries(model: Any, eval_callback: Any, watch: EvaluationWatch) -> dict[str, Any]:
+    """The summary entries of a finished run: its episodes, checkpoints and final evaluation."""
+    return dict(
+        status="ok",
+        num_timesteps=int(model.num_timesteps),
+        episodes=eval_callback.episodes_done(),
+        checkpoints=len(eval_callback.evaluations_timesteps),
+        # the last checkpoint's evaluation (the protocol on n_eval_contexts contexts), not the training batch
+        final_mean_reward=float(np.mean(eval_callback.evaluations_results[-1])),
+        final_success_rate=float(np.mean(eval_callback.evaluations_successes[-1])),
+        final_eval_episodes=int(eval_callback.evaluations_timesteps[-1]),
+        n_eval_contexts=int(len(eval_callback.evaluations_results[-1])),
+        eval_s=round(watch.seconds, 2),  # this attempt's evaluations (a resumed run's earlier ones not)
+    )
+
+
+def _close_attempt(run_dir: Path, summary: dict[str, Any]) -> None:
+    """Record the attempt's end in ``attempts.jsonl``; a finished run writes ``summary.json`` (with the commits of
+    its attempts) and removes its checkpoint."""
+    if (run_dir / "attempts.jsonl").is_file():
+        _record_attempt(run_dir, event="end", **{k: summary.get(k) for k in ("status", "num_timesteps", "wall_s")})
+    if summary["status"] != "ok":
+        return
+    attempts = (run_dir / "attempts.jsonl").read_text().splitlines()
+    summary["commits"] = list(dict.fromkeys(json.loads(line)["commit"] for line in attempts if line))
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))  # the "done" mark: whole or none
+    (run_dir / CHECKPOINT_NAME).unlink(missing_ok=True)  # finished: the final model and the evaluations stay
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     """Train and evaluate one (algorithm, task, seed); returns the summary (also written to summary.json).
 
@@ -443,193 +722,51 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     the new budget is reached it is an unfinished run (a checkpoint, no ``summary.json``). A run finished before
     ``final_state.json`` was kept continues with reseeded random states and its evaluation history rebuilt from
     ``evaluations.npz`` (see :func:`_extension_state`): deterministic, but not what one run in one go would draw.
+
+    The steps: :func:`_starting_point`, :func:`_build_model`, :func:`_attach_logger`, :func:`_make_eval_checkpoint`,
+    :func:`_run_callbacks`, ``learn``, :func:`_save_final`, :func:`_close_attempt`.
     """
     limit_threads(spec["threads"])
     import torch as th
 
     th.set_num_threads(spec["threads"])
     from stable_baselines3.common.callbacks import CallbackList
-    from stable_baselines3.common.logger import configure
-
-    from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback
-    from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback
 
     run_dir = Path(spec["run_dir"])
     summary: dict[str, Any] = {k: spec[k] for k in ("algo", "env_id", "seed", "budget", "policy")}
-    deadline = spec.get("deadline")
-    if deadline is not None and time.time() >= deadline:  # queued past the time limit: leave it as it is
-        return {**summary, "status": "paused", "reason": "time limit before start", "wall_s": 0.0}
-    if _stopped():
-        return {**summary, "status": "paused", "reason": "SIGTERM before start", "wall_s": 0.0}
+    not_started = _not_started(spec)
+    if not_started is not None:
+        return {**summary, **not_started}
     run_dir.mkdir(parents=True, exist_ok=True)
-    checkpoint_path = run_dir / CHECKPOINT_NAME
-    resuming = bool(spec.get("resume")) and checkpoint_path.is_file()
+    resuming = bool(spec.get("resume")) and (run_dir / CHECKPOINT_NAME).is_file()
     old_budget = extendable_budget(run_dir) if spec.get("extend") and not resuming else None
-    extending = old_budget is not None and old_budget < int(spec["budget"])
-    start = time.perf_counter()
+    begin = time.perf_counter()
     checkpoint: RunCheckpoint | None = None
     try:
-        if old_budget is not None and not extending:  # never start afresh over a finished run's results
-            raise ValueError(f"cannot extend {run_dir} to {spec['budget']} episodes: it finished at {old_budget}")
-        if resuming or extending:
-            mismatch = resume_mismatch(spec, run_dir, extend=extending)
-            if mismatch:
-                raise ValueError(
-                    f"cannot resume {run_dir}: the run was made with other settings ({'; '.join(mismatch)})"
-                )
-            if resuming:
-                model_bytes, resume_state = read_checkpoint(checkpoint_path)
-            else:
-                model_bytes, resume_state = _extension_state(spec, run_dir, old_budget)
-                done = run_dir / "summary.json"
-                if done.is_file():  # the earlier budget's verdict stays beside the new one; the run is unfinished now
-                    done.replace(run_dir / f"summary_{old_budget}.json")
-                _record_attempt(
-                    run_dir,
-                    event="extend",
-                    from_budget=old_budget,
-                    to_budget=int(spec["budget"]),
-                    num_timesteps=int(resume_state["num_timesteps"]),
-                    random_states="kept" if resume_state.get("random") is not None else "reseeded",
-                )
-                summary["extended_from"] = old_budget
-            progress = trim_progress_csv(run_dir / "tb" / "progress.csv", resume_state["num_timesteps"])
-        else:
-            clear_outputs(run_dir)
-            resume_state, progress = None, ""
+        start = _starting_point(spec, run_dir, resuming, old_budget, summary)
         atomic_write_text(run_dir / "config.json", json.dumps(spec, indent=2, default=str))
         (run_dir / "error.txt").unlink(missing_ok=True)
-        cls = load_algo_class(spec["algo"])
-        kwargs = _materialize(spec["hyperparams"])
-        is_step_based = spec["algo"] in step_based.STEP_BASED_ALGOS
-        if is_step_based:  # PPO on the task's step-based twin, counted in episodes (sb3_diskill.evaluate.step_based)
-            twin = step_based.step_twin(spec["env_id"])
-            horizon = step_based.horizon_of(twin)
-            kwargs.setdefault("device", "cpu")
-            env = step_based.make_training_env(
-                twin, spec["vec_env"], spec["seed"], kwargs.get("gamma", 0.99), spec["env_kwargs"]
-            )
-            steps_per_episode = horizon
-        else:
-            env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])
-            steps_per_episode = 1  # one black-box step is one episode
-            if "torch_threads" in constructor_keys(cls):
-                kwargs.setdefault("torch_threads", spec["threads"])  # --threads, unless the YAML or an override says
-        eval_env = make_env(spec["env_id"], spec["env_kwargs"], spec["threads"])  # the black-box env: p(c)
-        if resume_state is not None:
-            load_kwargs = {"force_reset": False} if is_step_based else {}  # PPO continues from its saved _last_obs
-            model = cls.load(
-                io.BytesIO(model_bytes),
-                env=env,
-                device=resume_state.get("device", "cpu"),
-                verbose=spec["verbose"],
-                **load_kwargs,
-            )
-            if is_step_based:
-                files = (
-                    checkpoint_files(checkpoint_path)
-                    if resuming
-                    else {  # a finished run's VecNormalize statistics are its vecnormalize.pkl
-                        name: (run_dir / name).read_bytes()
-                        for name in (step_based.VEC_NORMALIZE_FILE,)
-                        if (run_dir / name).is_file()
-                    }
-                )
-                step_based.restore_env_state(env, resume_state["extra"], files)
-        else:
-            model = cls(spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **kwargs)
-        formats = ["csv"] + (["tensorboard"] if spec["tensorboard"] else []) + (["stdout"] if spec["verbose"] else [])
-        logger = configure(str(run_dir / "tb"), formats)  # opens progress.csv anew: the kept rows go back in
-        restore_progress_csv(logger, progress)
-        if resume_state is not None:
-            _purge_tensorboard_after(logger, int(resume_state["num_timesteps"]))
-        model.set_logger(logger)
-        eval_kwargs = {
-            "n_eval_contexts": spec["n_eval_contexts"],
-            "eval_freq": spec["eval_freq"],
-            "log_path": run_dir,
-            "seed": spec["seed"] + 1_000_003,
-            "eval_at_start": resume_state is None,  # a resumed run was evaluated where the first attempt was
-            "verbose": spec["verbose"],
-        }
-        if is_step_based:
-            eval_callback: BlackBoxEvalCallback = step_based.StepBasedEvalCallback(
-                eval_env, twin, env_kwargs=spec["env_kwargs"], **eval_kwargs
-            )
-            random_envs = {**step_based.training_envs(env), "eval_env": eval_env}
-            ready = functools.partial(step_based.at_episode_start, model, horizon)
-            extra_state = functools.partial(step_based.capture_env_state, env)
-        else:
-            eval_callback = BlackBoxEvalCallback(
-                eval_env, n_diversity_contexts=spec.get("n_diversity_contexts", 100), **eval_kwargs
-            )
-            random_envs, ready, extra_state = {"env": env, "eval_env": eval_env}, None, None
-        if resume_state is not None:
-            eval_callback.load_state_dict(resume_state["eval_callback"])
-        checkpoint = RunCheckpoint(
-            checkpoint_path,
-            eval_callback,
-            random_envs,
-            interval_s=spec.get("checkpoint_interval", 600.0),
-            resume_state=resume_state,
-            deadline=deadline,
-            pause_at=spec.get("pause_at"),
-            stop_requested=_stopped,
-            ready=ready,
-            extra_state=extra_state,
-        )
+        run = _build_model(spec, run_dir, start)
+        model = run.model
+        _attach_logger(spec, run_dir, model, start)
+        eval_callback, checkpoint, ready = _make_eval_checkpoint(spec, run_dir, run, start)
         label = f"{spec['algo']} on {spec['env_id']} seed {spec['seed']}"
         watch = EvaluationWatch(eval_callback, label)
-        first = "" if resume_state is None else f" from {int(model.num_timesteps)} episodes"
+        first = "" if start.fresh else f" from {int(model.num_timesteps)} episodes"
         print(  # the run's first line: a long first iteration or evaluation is then no silence
             f"[{time.strftime('%H:%M:%S')}] {label}: training{first} to {spec['budget']} episodes, evaluating every "
             f"{spec['eval_freq']} episodes ({watch.describe()})",
             flush=True,
         )
-        callbacks = [
-            eval_callback,
-            checkpoint,
-            RunProgress(label, spec["budget"], episodes=eval_callback.episodes_done),
-        ]
-        if spec["tensorboard"] and not is_step_based:  # the Fig. 2 plots are of mixtures of experts
-            hparams = {"seed": spec["seed"], "budget": spec["budget"], "hyperparams_source": spec["hyperparams_source"]}
-            callbacks.append(  # a resumed run's hyperparameters are in its first attempt's events already
-                TensorBoardAnalysisCallback(
-                    plot_freq=spec["analysis_freq"], log_hparams=resume_state is None, hparams=hparams, env=eval_env
-                )
-            )
-        if resume_state is not None:
+        callbacks = _run_callbacks(spec, label, run, eval_callback, checkpoint, start)
+        if not start.fresh:
             summary["resumed_at"] = int(model.num_timesteps)
         _record_attempt(run_dir, event="start", num_timesteps=int(model.num_timesteps))
         # <= 0 when a checkpoint of the last iteration resumes (whole iterations overshoot): learn runs none
-        remaining = max(spec["budget"] * steps_per_episode - model.num_timesteps, 0)
-        model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=resume_state is None)
-        final_state, _ = checkpoint.state()  # before anything else draws: the state a continuation starts from
-        model.save(run_dir / "model")
-        if is_step_based and model.get_vec_normalize_env() is not None:  # rl-zoo3's file name, for enjoy
-            model.get_vec_normalize_env().save(str(run_dir / step_based.VEC_NORMALIZE_FILE))
-        if not is_step_based or ready():  # a step-based run continues exactly only from an episode start
-            # lean: the evaluation history is evaluations.npz's (a second copy in JSON would be larger than it)
-            history = final_state["eval_callback"]
-            final_state["eval_callback"] = {
-                "history": "evaluations.npz",
-                **{k: v for k, v in history.items() if not k.startswith("evaluations_")},
-            }
-            write_final_state(run_dir / FINAL_STATE_NAME, final_state)
-        else:
-            (run_dir / FINAL_STATE_NAME).unlink(missing_ok=True)
-        summary.update(
-            status="ok",
-            num_timesteps=int(model.num_timesteps),
-            episodes=eval_callback.episodes_done(),
-            checkpoints=len(eval_callback.evaluations_timesteps),
-            # the last checkpoint's evaluation (the protocol on n_eval_contexts contexts), not the training batch
-            final_mean_reward=float(np.mean(eval_callback.evaluations_results[-1])),
-            final_success_rate=float(np.mean(eval_callback.evaluations_successes[-1])),
-            final_eval_episodes=int(eval_callback.evaluations_timesteps[-1]),
-            n_eval_contexts=int(len(eval_callback.evaluations_results[-1])),
-            eval_s=round(watch.seconds, 2),  # this attempt's evaluations (a resumed run's earlier ones not)
-        )
+        remaining = max(spec["budget"] * run.steps_per_episode - model.num_timesteps, 0)
+        model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=start.fresh)
+        _save_final(run_dir, run, checkpoint, ready)
+        summary.update(_finished_entries(model, eval_callback, watch))
     except RunPaused as paused:
         summary.update(
             status="paused",
@@ -643,15 +780,6 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     finally:
         if checkpoint is not None:
             checkpoint.close()
-    summary["wall_s"] = round(time.perf_counter() - start, 2)
-    if (run_dir / "attempts.jsonl").is_file():
-        _record_attempt(run_dir, event="end", **{k: summary.get(k) for k in ("status", "num_timesteps", "wall_s")})
-    if summary["status"] == "ok":
-        summary["commits"] = list(
-            dict.fromkeys(
-                json.loads(line)["commit"] for line in (run_dir / "attempts.jsonl").read_text().splitlines() if line
-            )
-        )
-        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))  # the "done" mark: whole or none
-        checkpoint_path.unlink(missing_ok=True)  # finished: the final model and the evaluations are what stays
+    summary["wall_s"] = round(time.perf_counter() - begin, 2)
+    _close_attempt(run_dir, summary)
     return summary

@@ -13,7 +13,7 @@ from typing import Any
 
 import yaml
 
-from sb3_diskill.common.safe_io import resolve_inside
+from sb3_diskill.evaluate.paths import resolve_inside
 from sb3_diskill.evaluate.step_based import STEP_BASED_ALGOS, VEC_ENV_KEYS, horizon_of, step_twin
 from sb3_diskill.zoo import ABLATIONS
 
@@ -223,6 +223,71 @@ def default_eval_contexts(budget: int) -> tuple[int, int]:
     return contexts, contexts * DIVERSITY_CONTEXTS // EVAL_CONTEXTS
 
 
+def analysis_plot_freq(budget: int, analysis_freq: int, per_iteration: int | None) -> int:
+    """The ``plot_freq`` of a run's :class:`~sb3_diskill.callbacks.tensorboard.TensorBoardAnalysisCallback`:
+    ``analysis_freq``, or 0 (no Figure 2 plots) where the run has fewer iterations than that.
+
+    Such a run would draw its plots only once, when ``learn`` ends, and they cost a short run much of its time
+    (Di-SkilL on Reacher5L-v0: about 5 s CPU for the four plots, a quarter of the training of 2000 episodes); a
+    campaign's runs (hundreds of iterations) keep every plot. Where the episodes per iteration vary (None: SVSL),
+    ``analysis_freq`` stays.
+
+    :param budget: the run's episodes
+    :param analysis_freq: ``--analysis-freq`` (iterations between two plots; <= 0: none)
+    :param per_iteration: the algorithm's episodes per iteration (:func:`episodes_per_iteration`)
+    :return: iterations between two plots (0: none)
+    """
+    if per_iteration and analysis_freq > 0 and -(-int(budget) // int(per_iteration)) < analysis_freq:
+        return 0
+    return int(analysis_freq)
+
+
+def _evaluation_settings(
+    algo: str,
+    env_id: str,
+    cls: type,
+    hyperparams: dict[str, Any],
+    budget: int,
+    args: argparse.Namespace,
+    log: Callable[[str], None],
+) -> tuple[int, int, int]:
+    """A run's evaluation frequency (a multiple of its iteration) and contexts (the budget's defaults where not given);
+    logs what follows the budget, and where a run is too short for the ``--analysis-freq`` plots
+    (:func:`analysis_plot_freq`).
+
+    :return: ``eval_freq``, ``n_eval_contexts``, ``n_diversity_contexts``
+    """
+    step_based = algo in STEP_BASED_ALGOS
+    eval_freq = args.eval_freq if args.eval_freq is not None else max(int(budget) // 10, 1)
+    per_iteration = episodes_per_iteration(cls, hyperparams)
+    if per_iteration is not None and eval_freq > per_iteration and eval_freq % per_iteration:
+        # evaluations run at iteration ends: a multiple of the iteration keeps the checkpoints evenly spaced
+        # (at most one iteration apart, every iteration is evaluated anyway)
+        aligned = round(eval_freq / per_iteration) * per_iteration
+        log(f"{algo} on {env_id}: eval_freq {eval_freq} -> {aligned} (a multiple of {per_iteration} episodes)")
+        eval_freq = aligned
+    # None: not given; the budget's default (a resumed or extended run keeps its own: cli.main)
+    n_eval, n_diversity = default_eval_contexts(int(budget))
+    given_eval = getattr(args, "n_eval_contexts", None)
+    given_diversity = getattr(args, "n_diversity_contexts", None)
+    if given_eval is None or given_diversity is None:
+        log(
+            f"{algo} on {env_id}: {n_eval if given_eval is None else given_eval} contexts per evaluation, "
+            f"diversity on {n_diversity if given_diversity is None else given_diversity} "
+            f"(the defaults of a budget of {int(budget)} episodes where not given)"
+        )
+    if not args.no_tensorboard and not step_based and args.analysis_freq > 0 and per_iteration:
+        iterations = -(-int(budget) // per_iteration)
+        if not analysis_plot_freq(int(budget), args.analysis_freq, per_iteration):
+            log(
+                f"{algo} on {env_id}: {iterations} iterations, fewer than --analysis-freq {args.analysis_freq}"
+                f": no Figure 2 plots in TensorBoard (--analysis-freq {iterations} draws them at the end)"
+            )
+    n_eval = n_eval if given_eval is None else int(given_eval)
+    n_diversity = n_diversity if given_diversity is None else int(given_diversity)
+    return int(eval_freq), n_eval, n_diversity
+
+
 def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[RunSpec]:
     """Resolve hyperparameters and check them against the constructors, before anything starts."""
     overrides = parse_overrides(args.hyperparams_overrides or [])
@@ -272,26 +337,9 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                     f"{algo} on {env_id}: unknown hyperparameters {unknown} ({source}); "
                     f"{cls.__name__} accepts {sorted(valid)}"
                 )
-            eval_freq = args.eval_freq if args.eval_freq is not None else max(int(budget) // 10, 1)
-            per_iteration = episodes_per_iteration(cls, hyperparams)
-            if per_iteration is not None and eval_freq > per_iteration and eval_freq % per_iteration:
-                # evaluations run at iteration ends: a multiple of the iteration keeps the checkpoints evenly spaced
-                # (at most one iteration apart, every iteration is evaluated anyway)
-                aligned = round(eval_freq / per_iteration) * per_iteration
-                log(f"{algo} on {env_id}: eval_freq {eval_freq} -> {aligned} (a multiple of {per_iteration} episodes)")
-                eval_freq = aligned
-            # None: not given; the budget's default (a resumed or extended run keeps its own: cli.main)
-            n_eval, n_diversity = default_eval_contexts(int(budget))
-            given_eval = getattr(args, "n_eval_contexts", None)
-            given_diversity = getattr(args, "n_diversity_contexts", None)
-            if given_eval is None or given_diversity is None:
-                log(
-                    f"{algo} on {env_id}: {n_eval if given_eval is None else given_eval} contexts per evaluation, "
-                    f"diversity on {n_diversity if given_diversity is None else given_diversity} "
-                    f"(the defaults of a budget of {int(budget)} episodes where not given)"
-                )
-            n_eval = n_eval if given_eval is None else int(given_eval)
-            n_diversity = n_diversity if given_diversity is None else int(given_diversity)
+            eval_freq, n_eval, n_diversity = _evaluation_settings(
+                algo, env_id, cls, hyperparams, int(budget), args, log
+            )
             for seed in range(args.seed_offset, args.seed_offset + args.seeds):
                 specs.append(
                     RunSpec(

@@ -1,7 +1,7 @@
 """Per-expert value functions ``V_o(c)`` used as the experts' baselines.
 
-In the expert update (paper Eq. 7) the return enters as the advantage ``R - V_o(c)`` (DESIGN 3: one critic per
-expert, input = context only, target = the raw return ``R``, MSE).
+In the expert update (paper Eq. 7) the return enters as the advantage ``R - V_o(c)`` (as in the authors' release,
+ALRhub/di-skill: one critic per expert, input = context only, target = the raw return ``R``, MSE).
 """
 
 from __future__ import annotations

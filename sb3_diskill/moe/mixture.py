@@ -5,7 +5,8 @@ Di-SkilL never parameterises the gating: it follows from the per-expert context 
 responsibilities of the lower bounds follow from the experts (appendix identities,
 ``pi(o|c, theta) = pi(theta|c, o) pi(o|c) / pi(theta|c)``). Both are posteriors over the expert index and are
 computed here as a log-softmax over the expert axis (axis 0), which is exact and stable for very negative
-log-probabilities. The prior is uniform ``1/K`` by default and fixed (DESIGN 3, paper appendix).
+log-probabilities. The prior is uniform ``1/K`` by default and fixed (paper appendix; the
+authors' release, ALRhub/di-skill, keeps it fixed too).
 
 Convention: tensors are laid out expert-first, ``(K, ...)``; column ``m`` of a ``(K, M)`` tensor holds one
 sample (a context, or a context/parameter pair) evaluated under every expert.
@@ -22,6 +23,7 @@ import torch as th
 ArrayOrTensor = TypeVar("ArrayOrTensor", np.ndarray, th.Tensor)
 
 __all__ = [
+    "active_expert_mask",
     "active_experts",
     "active_mask",
     "active_threshold",
@@ -105,7 +107,7 @@ def active_threshold(num_experts: int, threshold: float | None = None) -> float:
 
     Half the uniform gating 1/K, so that it means the same for every K: the most probable expert (pi(o|c) >= 1/K)
     is always active, and an expert with half a uniform share of the context still is. The one definition of the
-    diversity metrics (:mod:`sb3_diskill.analysis.diversity`), the Fig. 2 plots and ``train/active_experts``.
+    diversity metrics, the Fig. 2 plots and ``train/active_experts``.
 
     :param num_experts: K >= 1
     :param threshold: an explicit threshold in (0, 1] (None: ``1 / (2K)``)
@@ -137,6 +139,19 @@ def active_mask(gating: ArrayOrTensor, threshold: float | None = None, expert_ax
         eps = float(np.finfo(dtype).eps)
     limit = active_threshold(gating.shape[expert_axis], threshold) * (1.0 - THRESHOLD_ULPS * eps)
     return gating >= limit
+
+
+def active_expert_mask(log_gating: np.ndarray | th.Tensor, threshold: float | None = None) -> np.ndarray:
+    """:func:`active_mask` of a log-gating, as a numpy array (what the Fig. 2 plots draw).
+
+    :param log_gating: (K, N) log pi(o|c)
+    :param threshold: gating threshold (None: ``1 / (2K)``)
+    :return: (K, N) bool
+    """
+    log_g = log_gating.detach().cpu().numpy() if th.is_tensor(log_gating) else np.asarray(log_gating)
+    if log_g.ndim != 2:
+        raise ValueError(f"log_gating must have shape (K, N), got {log_g.shape}")
+    return active_mask(np.exp(log_g), threshold, expert_axis=0)
 
 
 def active_experts(log_gating: th.Tensor, threshold: float | None = None) -> th.Tensor:

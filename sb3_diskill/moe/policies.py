@@ -1,13 +1,16 @@
-"""The policy base shared by DiSkilL (K experts) and BBRL (one expert): Gaussian experts and critics."""
+"""The mixture-policy contract (:class:`MixturePolicy`) and the policy base of DiSkilL (K experts) and BBRL (one
+expert): Gaussian experts and critics (:class:`ExpertsPolicy`)."""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
@@ -15,6 +18,7 @@ from torch import nn
 from sb3_diskill.moe import gaussian
 from sb3_diskill.moe.critics import ExpertCritics
 from sb3_diskill.moe.experts import GaussianExperts
+from sb3_diskill.moe.mixture import log_gating
 from sb3_diskill_envs.mp.black_box import as_real_array, check_contexts
 
 
@@ -44,12 +48,164 @@ def predict_contexts(
     return contexts, obs.ndim == 2
 
 
-class ExpertsPolicy(BasePolicy):
+class MixturePolicy(BasePolicy, ABC):
+    """The contract of every black-box policy here: a mixture pi(theta|c) = sum_o pi(o|c) pi(theta|c,o) of K experts
+    (paper Eq. 2), which evaluation, diversity, the plots and the TensorBoard callback use and nothing else.
+
+    A subclass gives the number of experts, ``log pi(c|o)`` (:meth:`log_context_probs`) and the experts' parameters
+    (:meth:`expert_params`); the gating follows by Bayes with the uniform prior (:meth:`log_gating`), and so do the
+    expert choice (:meth:`select_experts`) and ``predict``. DiSkilL's :class:`~sb3_diskill.diskill.MPPolicy` (learned
+    energy-based pi(c|o)), SVSL's :class:`~sb3_diskill.svsl.policies.SVSLPolicy` (Gaussian pi(c|o)) and BBRL's
+    :class:`~sb3_diskill.bbrl.policies.BBRLPolicy` (K = 1, gating one) implement it.
+
+    Tensors are laid out expert-first, ``(K, M)`` (:mod:`sb3_diskill.moe.mixture`); the numpy methods
+    (:meth:`gating`, :meth:`context_probabilities`) take any array of contexts and check it.
+    """
+
+    #: whether the experts learn their own context distributions pi(c|o) (a curriculum: Di-SkilL, SVSL), so that the
+    #: context maps (Fig. 2a, b) say something; False where pi(c|o) is the env's p(c) (BBRL's one expert)
+    learns_context_distributions: ClassVar[bool] = True
+
+    context_dim: int
+    param_dim: int
+
+    @property
+    @abstractmethod
+    def dtype(self) -> th.dtype:
+        """Floating-point type of the experts (and of every tensor the contract returns)."""
+
+    @property
+    @abstractmethod
+    def num_experts(self) -> int:
+        """K, the number of experts (components) the gating is over."""
+
+    @abstractmethod
+    def log_context_probs(self, contexts: th.Tensor) -> th.Tensor:
+        """log pi(c|o) of every expert, up to a constant shared by the experts (it cancels in the gating).
+
+        :param contexts: (M, dc), from :meth:`_as_contexts`
+        :return: (K, M)
+        """
+
+    @abstractmethod
+    def expert_params(self, contexts: th.Tensor, experts: th.Tensor, sample: bool) -> th.Tensor:
+        """Parameters of the given experts at the contexts: their means, or one sample of each.
+
+        :param contexts: (M, dc), from :meth:`_as_contexts`
+        :param experts: (M,) long, the expert of each context
+        :param sample: draw theta ~ pi(theta|c,o) (torch's global generator) instead of taking the mean
+        :return: (M, dtheta)
+        """
+
+    # ----------------------------------------------------------------------------- shared by every policy
+    def _as_contexts(self, contexts: np.ndarray | th.Tensor, name: str = "contexts") -> th.Tensor:
+        """Validated contexts as a (M, dc) tensor of the policy's dtype.
+
+        :param contexts: (M, dc) real, finite numbers
+        :param name: the argument's name in the error messages
+        :return: (M, dc)
+        :raises TypeError: not real numbers
+        :raises ValueError: another shape, NaN or inf
+        """
+        contexts = contexts if th.is_tensor(contexts) else th.as_tensor(as_real_array(contexts, name))
+        contexts = contexts.to(dtype=self.dtype, device=self.device)
+        if contexts.ndim != 2 or contexts.shape[1] != self.context_dim:
+            raise ValueError(f"{name} must have shape (M, {self.context_dim}), got {tuple(contexts.shape)}")
+        if not th.all(th.isfinite(contexts)):
+            raise ValueError(f"{name} must be finite, got NaN or inf")
+        return contexts
+
+    def log_gating(self, contexts: th.Tensor) -> th.Tensor:
+        """log pi(o|c) by Bayes with the uniform prior pi(o) = 1/K (paper Eq. 2).
+
+        :param contexts: (M, dc)
+        :return: (K, M); exp sums to one over the experts
+        """
+        return log_gating(self.log_context_probs(contexts))
+
+    def gating(self, contexts: np.ndarray | th.Tensor) -> np.ndarray:
+        """pi(o|c) for a batch of contexts (M, dc): (M, K), rows summing to one."""
+        with th.no_grad():
+            return self.log_gating(self._as_contexts(contexts)).exp().T.cpu().numpy()
+
+    def context_probabilities(self, contexts: np.ndarray | th.Tensor) -> np.ndarray:
+        """pi(c|o) of every expert for a batch of contexts (M, dc) (:meth:`log_context_probs`): (K, M)."""
+        with th.no_grad():
+            return self.log_context_probs(self._as_contexts(contexts)).exp().cpu().numpy()
+
+    def select_experts(self, contexts: th.Tensor, deterministic: bool) -> th.Tensor:
+        """Expert per context: argmax of the gating (deterministic) or a sample from it (one draw of
+        ``th.multinomial``). (M,) long.
+
+        :param contexts: (M, dc)
+        :param deterministic: the most probable expert instead of a sample
+        :return: (M,)
+        :raises ValueError: the gating is NaN (its networks overflow far outside the context set)
+        """
+        log_g = self.log_gating(contexts)  # (K, M)
+        nan = th.isnan(log_g).any(dim=0)  # (M,)
+        if bool(nan.any()):  # else argmax picks an arbitrary expert and multinomial fails without naming why
+            raise ValueError(
+                f"the gating pi(o|c) is NaN for the context {contexts[nan][0].tolist()}: the context networks "
+                f"overflow this far outside the context set"
+            )
+        if deterministic:
+            return log_g.argmax(dim=0)
+        return th.multinomial(log_g.T.exp(), 1).squeeze(-1)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        contexts = self._as_contexts(observation, "observation")
+        return self.expert_params(contexts, self.select_experts(contexts, deterministic), sample=not deterministic)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Motion-primitive parameters for a context (dc,) or a batch of contexts (M, dc).
+
+        Unlike SB3's default, the parameters are not clipped to the action space: the black-box
+        envs execute them as they are (as in training). The contexts must be real, finite and of the right
+        shape (:func:`predict_contexts`); whether they lie in the env's context set is checked by the
+        algorithm's ``predict`` (``model.predict``), not here.
+
+        :param observation: context(s)
+        :param state: unused (no recurrent state)
+        :param episode_start: unused
+        :param deterministic: the most probable expert's mean if True, else a sample of the mixture (expert from
+            the gating, parameters from that expert)
+        :return: parameters (dtheta,) or (M, dtheta), and None
+        """
+        contexts, vectorized = predict_contexts(observation, self.context_dim)
+        with th.no_grad():
+            actions = self._predict(contexts, deterministic=deterministic).cpu().numpy()
+        return (actions if vectorized else actions[0]), None
+
+
+def mixture_policy(model: BaseAlgorithm | BasePolicy) -> MixturePolicy:
+    """The :class:`MixturePolicy` of a model (``model.policy``) or the policy itself.
+
+    :param model: a DiSkilL/LinDi-SkilL/BBRL/SVSL model or its policy
+    :return: the policy
+    :raises TypeError: it is not a :class:`MixturePolicy`
+    """
+    policy = model.policy if isinstance(model, BaseAlgorithm) else model
+    if not isinstance(policy, MixturePolicy):
+        raise TypeError(
+            "model must be a black-box algorithm (DiSkilL, BBRL, SVSL) or its policy, a "
+            f"sb3_diskill.moe.policies.MixturePolicy; got {type(policy).__name__}"
+        )
+    return policy
+
+
+class ExpertsPolicy(MixturePolicy):
     """K Gaussian experts over motion-primitive parameters, each with a critic V_o(c).
 
-    With one expert this is BBRL's policy. ``predict(c, deterministic=True)`` returns the chosen
-    expert's mean, ``deterministic=False`` a sample; :meth:`select_experts` picks the expert (expert 0
-    here; the Mixture-of-Experts policy overrides it with its gating).
+    The experts of a :class:`MixturePolicy`; a subclass gives their context distributions pi(c|o)
+    (:meth:`~MixturePolicy.log_context_probs`): DiSkilL's learned ones, or BBRL's single expert that takes every
+    context.
 
     :param observation_space: the context space
     :param action_space: the motion-primitive parameter space
@@ -83,11 +239,10 @@ class ExpertsPolicy(BasePolicy):
         super().__init__(observation_space, action_space, squash_output=False)
         if not isinstance(observation_space, spaces.Box) or not isinstance(action_space, spaces.Box):
             raise ValueError("the policy needs Box context and parameter spaces")
-        self.num_experts = int(num_experts)
         self.context_dim = int(observation_space.shape[0])
         self.param_dim = int(action_space.shape[0])
         self._constructor_kwargs: dict[str, Any] = dict(
-            num_experts=self.num_experts,
+            num_experts=int(num_experts),
             expert_hidden_sizes=list(expert_hidden_sizes),
             expert_activation=expert_activation,
             critic_hidden_sizes=list(critic_hidden_sizes),
@@ -121,56 +276,17 @@ class ExpertsPolicy(BasePolicy):
     def dtype(self) -> th.dtype:
         return self.experts.cholesky.raw.dtype
 
+    @property
+    def num_experts(self) -> int:
+        return int(self.experts.num_experts)
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(self._constructor_kwargs)
         return data
-
-    def _as_contexts(self, contexts: np.ndarray | th.Tensor) -> th.Tensor:
-        """Validated contexts as a (M, dc) tensor of the policy's dtype."""
-        contexts = contexts if th.is_tensor(contexts) else th.as_tensor(as_real_array(contexts, "contexts"))
-        contexts = contexts.to(dtype=self.dtype, device=self.device)
-        if contexts.ndim != 2 or contexts.shape[1] != self.context_dim:
-            raise ValueError(f"contexts must have shape (M, {self.context_dim}), got {tuple(contexts.shape)}")
-        if not th.all(th.isfinite(contexts)):
-            raise ValueError("contexts must be finite, got NaN or inf")
-        return contexts
-
-    def select_experts(self, contexts: th.Tensor, deterministic: bool) -> th.Tensor:
-        """Expert index per context, (M,) long (a single-expert policy always picks expert 0)."""
-        return th.zeros(contexts.shape[0], dtype=th.long, device=contexts.device)
 
     def expert_params(self, contexts: th.Tensor, experts: th.Tensor, sample: bool) -> th.Tensor:
         """Parameters from the given experts: their means, or samples. (M, dtheta)."""
         mean, chol = self.experts(contexts)  # (K, M, dtheta), (K, dtheta, dtheta)
         mean = mean[experts, th.arange(contexts.shape[0], device=contexts.device)]  # (M, dtheta)
         return gaussian.sample(mean, chol[experts]) if sample else mean
-
-    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        contexts = self._as_contexts(observation)
-        return self.expert_params(contexts, self.select_experts(contexts, deterministic), sample=not deterministic)
-
-    def predict(
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Motion-primitive parameters for a context (dc,) or a batch of contexts (M, dc).
-
-        Unlike SB3's default, the parameters are not clipped to the action space: the black-box
-        envs execute them as they are (as in training). The contexts must be real, finite and of the right
-        shape (:func:`predict_contexts`); whether they lie in the env's context set is checked by the
-        algorithm's ``predict`` (``model.predict``), not here.
-
-        :param observation: context(s)
-        :param state: unused (no recurrent state)
-        :param episode_start: unused
-        :param deterministic: the chosen expert's mean if True, else a sample
-        :return: parameters (dtheta,) or (M, dtheta), and None
-        """
-        contexts, vectorized = predict_contexts(observation, self.context_dim)
-        with th.no_grad():
-            actions = self._predict(contexts, deterministic=deterministic).cpu().numpy()
-        return (actions if vectorized else actions[0]), None

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from sb3_diskill.moe.gaussian import _has_upper_part, _log_diag, kl_cov_part, kl_mean_part
+from sb3_diskill.saving.codec import register_kind
 
 __all__ = [
     "PROJECTION_TYPES",
@@ -659,3 +660,18 @@ def trust_region_loss(
         return mean_part.mean()
     cov_part = kl_cov_part(chol_a, chol_proj_a)  # (K, 1)
     return (mean_part + cov_part).mean()
+
+
+# saved with the models (their ``projection``): described in plain JSON for a safe load; never rename the kind
+register_kind(
+    "TrustRegionProjection",
+    TrustRegionProjection,
+    describe=lambda projection, _: {
+        "proj_type": projection.proj_type,
+        "mean_bound": float(projection.mean_bound),
+        "cov_bound": float(projection.cov_bound),
+    },
+    rebuild=lambda spec: TrustRegionProjection(
+        spec.string("proj_type"), spec.number("mean_bound"), spec.number("cov_bound")
+    ),
+)

@@ -43,7 +43,8 @@ All figures are :class:`matplotlib.figure.Figure` objects made without pyplot (n
 any backend); save them with ``fig.savefig(path)`` or log them with SB3's ``Figure`` logger type.
 """
 
-from sb3_diskill.plots._common import CONTEXT_NAMES, active_expert_mask, expert_colors
+from sb3_diskill.moe.mixture import active_expert_mask
+from sb3_diskill.plots._common import CONTEXT_NAMES, expert_colors
 from sb3_diskill.plots.analysis import plot_analysis
 from sb3_diskill.plots.context_maps import (
     SKILL_COUNTS,

@@ -1,4 +1,7 @@
-"""Helpers shared by the analysis plots: expert colours, the gating of a policy, axis labels and new axes."""
+"""Helpers shared by the analysis plots: expert colours, the gating of a policy, axis labels and new axes.
+
+The policies are used through the :class:`~sb3_diskill.moe.policies.MixturePolicy` contract only.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +15,20 @@ from matplotlib.axes import Axes
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 
-from sb3_diskill.moe.mixture import active_mask, active_threshold
+from sb3_diskill.moe.mixture import active_expert_mask, active_threshold
+from sb3_diskill.moe.policies import MixturePolicy
+
+__all__ = [
+    "CONTEXT_NAMES",
+    "active_expert_mask",
+    "context_label",
+    "context_labels",
+    "expert_colors",
+    "log_gating_of",
+    "new_axes",
+    "require_context_distributions",
+    "threshold_text",
+]
 
 
 def expert_colors(num_experts: int) -> np.ndarray:
@@ -28,38 +44,24 @@ def expert_colors(num_experts: int) -> np.ndarray:
     return np.asarray(matplotlib.colormaps["hsv"](np.linspace(0, 1, num_experts, endpoint=False))[:, :3])
 
 
-def has_gating(policy: Any) -> bool:
-    return callable(getattr(policy, "log_gating", None)) and callable(getattr(policy, "log_context_probs", None))
+def require_context_distributions(policy: MixturePolicy, what: str) -> None:
+    """Refuse a context map (Fig. 2a, b) of a policy whose experts learn no context distributions pi(c|o).
 
-
-def require_gating(policy: Any, what: str) -> None:
-    if not has_gating(policy):
+    :param policy: the policy
+    :param what: the plot, for the message
+    :raises ValueError: ``policy.learns_context_distributions`` is False (BBRL's one expert takes every context)
+    """
+    if not policy.learns_context_distributions:
         raise ValueError(
-            f"{what} needs a Mixture-of-Experts policy with per-expert context distributions "
-            f"(DiSkilL's MPPolicy / LinearMPPolicy), got {type(policy).__name__}"
+            f"{what} needs a Mixture-of-Experts policy whose experts learn context distributions pi(c|o) "
+            f"(DiSkilL's MPPolicy / LinearMPPolicy, SVSL's SVSLPolicy), got {type(policy).__name__}"
         )
 
 
-def log_gating_of(policy: Any, contexts: np.ndarray) -> np.ndarray:
-    """log pi(o|c), (K, M); a single-expert policy has gating 1 for its expert."""
-    if not has_gating(policy):
-        return np.zeros((1, contexts.shape[0]))
+def log_gating_of(policy: MixturePolicy, contexts: np.ndarray) -> np.ndarray:
+    """log pi(o|c), (K, M), of (M, dc) contexts (BBRL's one expert: zeros, a gating of one)."""
     with th.no_grad():
         return policy.log_gating(policy._as_contexts(contexts)).cpu().numpy()
-
-
-def active_expert_mask(log_gating: np.ndarray | th.Tensor, threshold: float | None = None) -> np.ndarray:
-    """Which experts are active in which context: pi(o|c) >= ``threshold`` (default ``1 / (2K)``), up to rounding
-    (:func:`sb3_diskill.moe.mixture.active_mask`, the definition of the diversity metrics).
-
-    :param log_gating: (K, N) log pi(o|c)
-    :param threshold: gating threshold (None: ``1 / (2K)``)
-    :return: (K, N) bool
-    """
-    log_g = log_gating.detach().cpu().numpy() if th.is_tensor(log_gating) else np.asarray(log_gating)
-    if log_g.ndim != 2:
-        raise ValueError(f"log_gating must have shape (K, N), got {log_g.shape}")
-    return active_mask(np.exp(log_g), threshold, expert_axis=0)
 
 
 def threshold_text(num_experts: int, threshold: float | None) -> str:

@@ -12,8 +12,8 @@ from matplotlib.font_manager import FontProperties
 from matplotlib.textpath import TextToPath
 from matplotlib.ticker import MaxNLocator
 
-from sb3_diskill.analysis.evaluation import _policy_of, black_box_env
-from sb3_diskill.plots._common import has_gating
+from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.moe.policies import mixture_policy
 from sb3_diskill.plots.context_maps import plot_active_experts, plot_context_regions
 from sb3_diskill.plots.task_paths import PathExtractor
 from sb3_diskill.plots.trajectories import classify_contexts, plot_trajectories
@@ -43,11 +43,12 @@ def plot_analysis(
     seed: int = 0,
     n_candidates: int = 64,
 ) -> Figure:
-    """The three analysis panels of Figure 2 side by side (for a single-expert policy only (c)). The map of
+    """The three analysis panels of Figure 2 side by side (only (c) for a policy whose experts learn no context
+    distributions, BBRL's). The map of
     successful skills per context (:func:`plot_successful_skills`) is not among them: it executes up to K episodes
     per grid context; draw it on its own axes.
 
-    :param model: DiSkilL or BBRL model (or policy)
+    :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy)
     :param env: black-box env (id, env or VecEnv)
     :param contexts: the trajectory panels: kinds of :data:`CONTEXT_KINDS` (one panel of ``n_contexts``
         contexts each, all chosen from the same :func:`classify_contexts` candidates), (B, dc) contexts (one
@@ -61,7 +62,7 @@ def plot_analysis(
     :param n_candidates: number of candidates of the kinds
     :return: the figure
     """
-    policy, env = _policy_of(model), black_box_env(env)
+    policy, env = mixture_policy(model), black_box_env(env)
     if contexts is None:
         contexts = env.sample_contexts(n_contexts, np.random.default_rng(seed))
     kinds = [contexts] if isinstance(contexts, str) else None
@@ -69,7 +70,7 @@ def plot_analysis(
         kinds = list(contexts)
     panels = kinds if kinds is not None else list(np.atleast_2d(np.asarray(contexts, dtype=np.float64))[:, None])
     candidates = classify_contexts(policy, env, n_candidates, threshold, seed) if kinds is not None else None
-    moe = has_gating(policy)
+    moe = policy.learns_context_distributions  # (a) and (b) show the experts' pi(c|o)
     ncols = (2 if moe else 0) + len(panels)
     fig = Figure(figsize=(MAX_WIDTH * ncols, PANEL_HEIGHT), layout="constrained")
     axes = fig.subplots(1, ncols, squeeze=False)[0]

@@ -15,16 +15,16 @@ from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgba
 from matplotlib.figure import Figure
 
 from sb3_diskill.analysis.diversity import evaluate_diversity
-from sb3_diskill.analysis.evaluation import _policy_of, black_box_env
-from sb3_diskill.moe.mixture import active_threshold
+from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.moe.mixture import active_expert_mask, active_threshold
+from sb3_diskill.moe.policies import MixturePolicy, mixture_policy
 from sb3_diskill.plots._common import (
-    active_expert_mask,
     context_label,
     context_labels,
     expert_colors,
     log_gating_of,
     new_axes,
-    require_gating,
+    require_context_distributions,
     threshold_text,
 )
 
@@ -120,7 +120,7 @@ def _context_dim(env: Any) -> int:
     return int(env.observation_space.shape[0])
 
 
-def _context_regions_1d(policy: Any, env: Any, ax: Axes | None, resolution: int) -> Figure:
+def _context_regions_1d(policy: MixturePolicy, env: Any, ax: Axes | None, resolution: int) -> Figure:
     """Figure 2a over a 1-D context: per expert, pi(c|o) scaled by its maximum over the valid grid, as curves."""
     xs, valid = _context_line(env, resolution)
     with th.no_grad():
@@ -136,7 +136,9 @@ def _context_regions_1d(policy: Any, env: Any, ax: Axes | None, resolution: int)
     return fig
 
 
-def _active_experts_1d(policy: Any, env: Any, ax: Axes | None, threshold: float | None, resolution: int) -> Figure:
+def _active_experts_1d(
+    policy: MixturePolicy, env: Any, ax: Axes | None, threshold: float | None, resolution: int
+) -> Figure:
     """Figure 2b over a 1-D context: the gating pi(o|c) of every expert against the threshold, and the count."""
     xs, valid = _context_line(env, resolution)
     log_g = log_gating_of(policy, xs[valid, None])  # (K, Mv)
@@ -200,7 +202,7 @@ def plot_context_regions(
     (``dims`` and ``base_context`` unused). The title says which slice a context space of more than 2 dimensions
     shows.
 
-    :param model: DiSkilL model or MPPolicy
+    :param model: DiSkilL, LinDi-SkilL or SVSL model (or policy): one whose experts learn context distributions
     :param env: black-box env (id, env or VecEnv)
     :param ax: axes to draw into (None: a new figure)
     :param resolution: grid points per axis
@@ -209,8 +211,8 @@ def plot_context_regions(
     :param sharpness: exponent of the colour weights (larger: the most probable expert's colour dominates)
     :return: the figure
     """
-    policy, env = _policy_of(model), black_box_env(env)
-    require_gating(policy, "plot_context_regions")
+    policy, env = mixture_policy(model), black_box_env(env)
+    require_context_distributions(policy, "plot_context_regions")
     if _context_dim(env) == 1:
         return _context_regions_1d(policy, env, ax, resolution)
     grid = context_grid(env, resolution, dims, base_context)
@@ -248,7 +250,7 @@ def plot_active_experts(
     A 1-D context space gets the gating curves pi(o|c) of the experts, the threshold and the count (black, right
     axis) over the context line instead (``dims`` and ``base_context`` unused).
 
-    :param model: DiSkilL model or MPPolicy
+    :param model: DiSkilL, LinDi-SkilL or SVSL model (or policy): one whose experts learn context distributions
     :param env: black-box env (id, env or VecEnv)
     :param ax: axes to draw into (None: a new figure)
     :param threshold: gating probability from which an expert counts as active (None: 1/(2K), see
@@ -258,8 +260,8 @@ def plot_active_experts(
     :param base_context: (dc,) values of the other dimensions (see :func:`context_grid`)
     :return: the figure
     """
-    policy, env = _policy_of(model), black_box_env(env)
-    require_gating(policy, "plot_active_experts")
+    policy, env = mixture_policy(model), black_box_env(env)
+    require_context_distributions(policy, "plot_active_experts")
     if _context_dim(env) == 1:
         return _active_experts_1d(policy, env, ax, threshold, resolution)
     grid = context_grid(env, resolution, dims, base_context)
@@ -351,12 +353,12 @@ def plot_successful_skills(
     """
     if what not in SKILL_COUNTS:
         raise ValueError(f"what must be one of {SKILL_COUNTS}, got {what!r}")
-    policy, env = _policy_of(model), black_box_env(env)
+    policy, env = mixture_policy(model), black_box_env(env)
     mode_names = tuple(getattr(env, "mode_names", ()) or ())
     if what == "modes" and not mode_names:  # checked before the executes, which can be expensive
         raise ValueError(f"what='modes' needs a task with mode labels (mode_names), {type(env).__name__} has none")
     grid = context_grid(env, resolution, dims, base_context)
-    num_experts = int(getattr(policy, "num_experts", 1))
+    num_experts = policy.num_experts
     counts = np.full(grid.valid.size, np.nan)  # (M,)
     if grid.valid.any():
         result = evaluate_diversity(policy, env, grid.contexts[grid.valid])

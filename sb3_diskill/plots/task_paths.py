@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_diskill.analysis.evaluation import black_box_env
+from sb3_diskill.analysis.envs import black_box_env
 
 
 @dataclass

@@ -3,7 +3,6 @@ contexts classified by whether the model solves them."""
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,13 +10,18 @@ import numpy as np
 import torch as th
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
-from sb3_diskill.analysis.evaluation import _policy_of, black_box_env, expert_params
-from sb3_diskill.plots._common import active_expert_mask, expert_colors, log_gating_of, new_axes, threshold_text
+from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.moe.mixture import active_expert_mask
+from sb3_diskill.moe.policies import MixturePolicy, mixture_policy
+from sb3_diskill.plots._common import expert_colors, log_gating_of, new_axes, threshold_text
 from sb3_diskill.plots.task_paths import TARGET_MARKERS, PathExtractor, find_path_extractor
 
 #: How :func:`plot_trajectories` chooses its contexts among the candidates of :func:`classify_contexts`.
 CONTEXT_KINDS = ("solved", "unsolved", "random")
+#: what the legend adds to the paths' label
+PATH_COLOUR_NOTE = " (colour: expert)"
 
 
 def _active_rows(log_gating: np.ndarray, threshold: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -34,7 +38,7 @@ def _active_rows(log_gating: np.ndarray, threshold: float | None) -> tuple[np.nd
 
 
 def _expert_params(
-    policy: Any, contexts: np.ndarray, experts: np.ndarray, is_mean: np.ndarray, rng: np.random.Generator
+    policy: MixturePolicy, contexts: np.ndarray, experts: np.ndarray, is_mean: np.ndarray, rng: np.random.Generator
 ) -> np.ndarray:
     """Means (``is_mean``) or samples of the given experts, under a forked torch RNG seeded from ``rng``.
 
@@ -49,9 +53,9 @@ def _expert_params(
         th.manual_seed(int(rng.integers(2**63)))
         c = policy._as_contexts(contexts)  # (R, dc)
         e = th.as_tensor(experts, device=c.device)
-        params = expert_params(policy, c, e, sample=False)  # (R, dtheta)
+        params = policy.expert_params(c, e, sample=False)  # (R, dtheta)
         if not is_mean.all():
-            sample = expert_params(policy, c, e, sample=True)
+            sample = policy.expert_params(c, e, sample=True)
             params = th.where(th.as_tensor(is_mean, device=c.device)[:, None], params, sample)
         return params.cpu().numpy()
 
@@ -110,14 +114,14 @@ def classify_contexts(
     all active experts at all candidates run in one batched ``execute``; success is the env's ``success``
     info. Torch's global random state is left untouched, the candidates come from a generator of ``seed``.
 
-    :param model: DiSkilL or BBRL model (or policy)
+    :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy)
     :param env: black-box env (id, env or VecEnv)
     :param n_candidates: N
     :param threshold: gating threshold (None: 1/(2K), see :func:`~sb3_diskill.moe.mixture.active_threshold`)
     :param seed: seed of the candidates
     :return: the classified candidates
     """
-    policy, env = _policy_of(model), black_box_env(env)
+    policy, env = mixture_policy(model), black_box_env(env)
     if int(n_candidates) != n_candidates or n_candidates < 1:
         raise ValueError(f"n_candidates must be a positive integer, got {n_candidates}")
     rng = np.random.default_rng(seed)
@@ -133,7 +137,12 @@ def classify_contexts(
 
 
 def _candidates(
-    policy: Any, env: Any, candidates: CandidateContexts | None, n_candidates: int, threshold: float | None, seed: int
+    policy: MixturePolicy,
+    env: Any,
+    candidates: CandidateContexts | None,
+    n_candidates: int,
+    threshold: float | None,
+    seed: int,
 ) -> CandidateContexts:
     if candidates is None:
         return classify_contexts(policy, env, n_candidates, threshold, seed)
@@ -173,7 +182,7 @@ def plot_trajectories(
     kind and how many candidates were solved, and a panel with no context of its kind says so. Torch's global
     random state is left untouched.
 
-    :param model: DiSkilL or BBRL model (or policy)
+    :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy)
     :param env: black-box env (id, env or VecEnv)
     :param contexts: (B, dc) fixed contexts, all drawn into the same axes, or a kind of :data:`CONTEXT_KINDS`
     :param ax: axes to draw into (None: a new figure)
@@ -186,7 +195,7 @@ def plot_trajectories(
     :param candidates: classified candidates to choose from (classified with the same ``threshold``)
     :return: the figure
     """
-    policy, env = _policy_of(model), black_box_env(env)
+    policy, env = mixture_policy(model), black_box_env(env)
     title = None
     if isinstance(contexts, str):
         kind, candidates = contexts, _candidates(policy, env, candidates, n_candidates, threshold, seed)
@@ -206,7 +215,7 @@ def _context_text(contexts: np.ndarray) -> str:
 
 
 def _draw_trajectories(
-    policy: Any,
+    policy: MixturePolicy,
     env: Any,
     contexts: np.ndarray,
     ax: Axes,
@@ -215,14 +224,15 @@ def _draw_trajectories(
     path_fn: PathExtractor | None,
     seed: int,
     title: str | None,
+    legend: bool = True,
 ) -> None:
-    """Draw :func:`plot_trajectories` at (B, dc) contexts; the title (default: the contexts) gets the threshold."""
+    """Draw :func:`plot_trajectories` at (B, dc) contexts; the title (default: the contexts) gets the threshold.
+
+    ``legend=False`` leaves the entries labelled but draws no legend (the panels share one outside their axes).
+    """
     if not np.all(env.contexts_valid(contexts)):
         raise ValueError(f"contexts must lie in {env.context_set_description()}, got {contexts}")
     rng = np.random.default_rng(seed)
-    if n_samples and not callable(getattr(policy, "expert_params", None)):
-        warnings.warn(f"{type(policy).__name__} cannot sample experts (no expert_params): means only", stacklevel=3)
-        n_samples = 0
     log_g = log_gating_of(policy, contexts)  # (K, B)
     num_experts = log_g.shape[0]
     colors = expert_colors(num_experts)
@@ -247,7 +257,7 @@ def _draw_trajectories(
         else:
             label = "_path"
             if is_mean[r] and not labelled:
-                label, labelled = f"{tp.path_label} (colour: expert)", True
+                label, labelled = f"{tp.path_label}{PATH_COLOUR_NOTE}", True
             ax.plot(
                 path[:, 0],
                 path[:, 1],
@@ -260,7 +270,7 @@ def _draw_trajectories(
             ax.plot(tp.poses[r, :, 0], tp.poses[r, :, 1], color=color, lw=1.5, marker="o", ms=2.5)
     if tp.targets is not None:
         _draw_targets(ax, np.asarray(tp.targets), tp.target_labels)
-    if ax.get_legend_handles_labels()[0]:
+    if legend and ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best", fontsize=7, framealpha=0.7)
     if tp.limits is not None:
         ax.set_xlim(*tp.limits[0])
@@ -306,7 +316,7 @@ def plot_trajectory_panels(
 ) -> Figure:
     """Figure 2c with one panel per context (:func:`plot_trajectories` each), what TensorBoard shows.
 
-    :param model: DiSkilL or BBRL model (or policy)
+    :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy)
     :param env: black-box env (id, env or VecEnv)
     :param contexts: (B, dc) fixed contexts, or a kind of :data:`CONTEXT_KINDS`: ``n_contexts`` of the
         candidates of :func:`classify_contexts`, the kind and the number of solved candidates in the figure's
@@ -321,7 +331,7 @@ def plot_trajectory_panels(
     :param candidates: classified candidates to choose from (classified with the same ``threshold``)
     :return: the figure
     """
-    policy, env = _policy_of(model), black_box_env(env)
+    policy, env = mixture_policy(model), black_box_env(env)
     if isinstance(contexts, str):
         kind, candidates = contexts, _candidates(policy, env, candidates, n_candidates, threshold, seed)
         chosen = candidates.indices(kind, n_contexts)
@@ -333,7 +343,8 @@ def plot_trajectory_panels(
     axes = fig.subplots(1, ncols, squeeze=False)[0]
     for i, context in enumerate(contexts):  # no context of the kind: one empty panel
         title = None if solved is None else f"{'solved' if solved[i] else 'unsolved'}: {_context_text(context[None])}"
-        _draw_trajectories(policy, env, context[None], axes[i], n_samples, threshold, path_fn, seed, title)
+        _draw_trajectories(policy, env, context[None], axes[i], n_samples, threshold, path_fn, seed, title, False)
+    entries = _shared_legend_entries(axes)
     if kind is not None:
         fig.suptitle(candidates.title(kind))
         if contexts.shape[0] == 0:
@@ -343,5 +354,21 @@ def plot_trajectory_panels(
         (x0, x1), (y0, y1) = axes[0].get_xlim(), axes[0].get_ylim()
         ratio = abs(y1 - y0) / max(abs(x1 - x0), 1e-12)
         extra = 1.9 if kind is not None else 1.3  # titles, tick and axis labels (and the figure's title)
-        fig.set_size_inches(4.3 * ncols, float(np.clip(3.6 * ratio + extra, 2.6, 4.4)))
+        extra += 0.35 if entries else 0.0  # the legend's row below the panels
+        fig.set_size_inches(4.3 * ncols, float(np.clip(3.6 * ratio + extra, 2.6, 4.4 + 0.35 * bool(entries))))
+    if entries:
+        # one legend for all panels, below them: inside an axes it covered the table and the paths (TT)
+        fig.legend(entries.values(), entries.keys(), loc="outside lower center", ncols=len(entries), fontsize=8)
     return fig
+
+
+def _shared_legend_entries(axes: np.ndarray) -> dict[str, Any]:
+    """The panels' legend entries, label -> the first handle with it (every panel draws the same kinds); the paths'
+    entry in grey, as its colour is each path's expert."""
+    entries: dict[str, Any] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            if label not in entries and label.endswith(PATH_COLOUR_NOTE) and isinstance(handle, Line2D):
+                handle = Line2D([], [], color="0.35", lw=handle.get_linewidth())
+            entries.setdefault(label, handle)
+    return entries

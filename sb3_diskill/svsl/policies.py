@@ -16,21 +16,16 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import PyTorchObs
 
 from sb3_diskill.moe import gaussian
-from sb3_diskill.moe.mixture import log_gating
-from sb3_diskill.moe.policies import predict_contexts
-from sb3_diskill_envs.mp.black_box import as_real_array
+from sb3_diskill.moe.policies import MixturePolicy
 
 __all__ = ["SVSLPolicy"]
 
 
-class SVSLPolicy(BasePolicy):
+class SVSLPolicy(MixturePolicy):
     """Linear Mixture of Experts with Gaussian per-expert context distributions (SVSL).
 
     All parameters are buffers (SVSL's updates are closed form: there is no optimiser). ``predict(c,
@@ -84,6 +79,11 @@ class SVSLPolicy(BasePolicy):
     def num_components(self) -> int:
         """Number K of active components."""
         return int(self._num_components)
+
+    @property
+    def num_experts(self) -> int:
+        """K of the mixture contract: the active components (:attr:`num_components`)."""
+        return self.num_components
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -150,16 +150,6 @@ class SVSLPolicy(BasePolicy):
         return getattr(self, name)[: self.num_components]
 
     # -------------------------------------------------------------------------------- densities
-    def _as_contexts(self, contexts: np.ndarray | th.Tensor) -> th.Tensor:
-        """Validated contexts as a (M, dc) tensor of the policy's dtype."""
-        contexts = contexts if th.is_tensor(contexts) else th.as_tensor(as_real_array(contexts, "contexts"))
-        contexts = contexts.to(dtype=self.dtype, device=self.device)
-        if contexts.ndim != 2 or contexts.shape[1] != self.context_dim:
-            raise ValueError(f"contexts must have shape (M, {self.context_dim}), got {tuple(contexts.shape)}")
-        if not th.all(th.isfinite(contexts)):
-            raise ValueError("contexts must be finite, got NaN or inf")
-        return contexts
-
     def expert_means(self, contexts: th.Tensor) -> th.Tensor:
         """Mean of every active expert at every context: (M, dc) -> (K, M, dtheta)."""
         weight, bias = self._active("expert_weight"), self._active("expert_bias")
@@ -174,53 +164,15 @@ class SVSLPolicy(BasePolicy):
         """log pi(theta_m|c_m, o) of every sample under every active expert: (M, dc), (M, dtheta) -> (K, M)."""
         return gaussian.log_prob(params[None], self.expert_means(contexts), self._active("expert_chol")[:, None])
 
-    def log_gating(self, contexts: th.Tensor) -> th.Tensor:
-        """log pi(o|c) by Bayes with the uniform prior (Di-SkilL paper Eq. 2): (M, dc) -> (K, M)."""
-        return log_gating(self.log_context_probs(contexts))
-
-    def gating(self, contexts: np.ndarray | th.Tensor) -> np.ndarray:
-        """pi(o|c) for a batch of contexts (M, dc): (M, K), rows summing to one."""
-        with th.no_grad():
-            return self.log_gating(self._as_contexts(contexts)).exp().T.cpu().numpy()
-
-    def context_probabilities(self, contexts: np.ndarray | th.Tensor) -> np.ndarray:
-        """pi(c|o) of every active component for a batch of contexts (M, dc): (K, M) densities."""
-        with th.no_grad():
-            return self.log_context_probs(self._as_contexts(contexts)).exp().cpu().numpy()
-
     # -------------------------------------------------------------------------------- inference
-    def select_experts(self, contexts: th.Tensor, deterministic: bool) -> th.Tensor:
-        """Expert per context: argmax of the gating (deterministic) or a sample from it. (M,) long."""
-        log_g = self.log_gating(contexts)  # (K, M)
-        if deterministic:
-            return log_g.argmax(dim=0)
-        return th.multinomial(log_g.T.exp(), 1).squeeze(-1)
+    def expert_params(self, contexts: th.Tensor, experts: th.Tensor, sample: bool) -> th.Tensor:
+        """Parameters of the given components at the contexts, their means W_o c + b_o or samples, drawn as SVSL's
+        training draws them (:func:`~sb3_diskill.moe.gaussian.sample` with the component's Cholesky factor).
 
-    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        contexts = self._as_contexts(observation)
-        experts = self.select_experts(contexts, deterministic)  # (M,)
-        weight, bias = self._active("expert_weight")[experts], self._active("expert_bias")[experts]
-        mean = (weight @ contexts[..., None])[..., 0] + bias  # (M, dtheta)
-        if deterministic:
-            return mean
-        return gaussian.sample(mean, self._active("expert_chol")[experts])
-
-    def predict(
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Motion-primitive parameters for a context (dc,) or a batch of contexts (M, dc).
-
-        :param observation: context(s)
-        :param state: unused (no recurrent state)
-        :param episode_start: unused
-        :param deterministic: the most probable expert's mean if True, else a sample of the mixture
-        :return: parameters (dtheta,) or (M, dtheta), and None
+        :param contexts: (M, dc)
+        :param experts: (M,) long, components < :attr:`num_components`
+        :param sample: a sample of pi(theta|c,o) instead of the mean
+        :return: (M, dtheta)
         """
-        contexts, vectorized = predict_contexts(observation, self.context_dim)  # the env's set: model.predict
-        with th.no_grad():
-            actions = self._predict(contexts, deterministic=deterministic).cpu().numpy()
-        return (actions if vectorized else actions[0]), None
+        mean = self.expert_means(contexts)[experts, th.arange(contexts.shape[0], device=contexts.device)]  # (M, dp)
+        return gaussian.sample(mean, self._active("expert_chol")[experts]) if sample else mean

@@ -4,12 +4,18 @@ SVSL's per-expert context distributions are Gaussians, so they sample contexts t
 Such contexts are not executed; their episode gets the return ``R_c(c) = -scale * d_c^2`` with ``d_c`` the
 distance of ``c`` to the valid region (``scale = 20`` on table tennis, as proposed by Celik et al.). A punishment
 is any callable mapping invalid contexts (B, dc) to returns (B,) <= 0; the algorithm calls it only on the contexts
-that the env's ``contexts_valid`` rejects. All classes here are picklable (they are saved with the model).
+that the env's ``contexts_valid`` rejects. All classes here are picklable (they are saved with the model), and
+each registers a plain-JSON description (:func:`~sb3_diskill.saving.codec.register_kind`), so that a model holding
+one loads with ``safe=True``.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+
+from sb3_diskill.saving.codec import Spec, register_kind
 
 __all__ = ["BallDistancePunishment", "BoxDistancePunishment", "NearestValidPunishment"]
 
@@ -99,3 +105,42 @@ class NearestValidPunishment(_DistancePunishment):
             sq = np.square(c).sum(-1)[:, None] - 2.0 * c @ ref.T + ref_sq  # (b, N)
             out[start : start + len(c)] = np.sqrt(np.maximum(sq.min(axis=1), 0.0))
         return out  # (B,)
+
+
+# ------------------------------------------------------------------------------------- plain-JSON descriptions
+# The kind names are written into the model files: never rename them.
+def _describe_box(punishment: BoxDistancePunishment, _: Any) -> dict[str, Any]:
+    return {"low": punishment.low.tolist(), "high": punishment.high.tolist(), "scale": punishment.scale}
+
+
+def _rebuild_box(spec: Spec) -> BoxDistancePunishment:
+    return BoxDistancePunishment(spec.float_array("low"), spec.float_array("high"), spec.number("scale"))
+
+
+def _describe_ball(punishment: BallDistancePunishment, _: Any) -> dict[str, Any]:
+    center = None if punishment.center is None else punishment.center.tolist()
+    return {"radius": punishment.radius, "center": center, "scale": punishment.scale}
+
+
+def _rebuild_ball(spec: Spec) -> BallDistancePunishment:
+    center = None if spec.get("center") is None else spec.float_array("center")
+    return BallDistancePunishment(spec.number("radius"), center, spec.number("scale"))
+
+
+def _describe_nearest(punishment: NearestValidPunishment, _: Any) -> dict[str, Any]:
+    return {
+        "reference_contexts": punishment.reference_contexts.tolist(),
+        "scale": punishment.scale,
+        "chunk_size": punishment.chunk_size,
+    }
+
+
+def _rebuild_nearest(spec: Spec) -> NearestValidPunishment:
+    reference = spec.float_array("reference_contexts")
+    chunk = spec.integer("chunk_size")
+    return NearestValidPunishment(reference, spec.number("scale"), chunk)
+
+
+register_kind("BoxDistancePunishment", BoxDistancePunishment, _describe_box, _rebuild_box)
+register_kind("BallDistancePunishment", BallDistancePunishment, _describe_ball, _rebuild_ball)
+register_kind("NearestValidPunishment", NearestValidPunishment, _describe_nearest, _rebuild_nearest)

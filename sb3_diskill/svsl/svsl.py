@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -20,6 +21,7 @@ from stable_baselines3.common.type_aliases import GymEnv
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
+from sb3_diskill.common.iteration_batch import IterationBatch
 from sb3_diskill.moe import gaussian
 from sb3_diskill.moe.mixture import active_experts, log_gating, log_responsibilities
 from sb3_diskill.moe.updates import all_finite
@@ -32,6 +34,26 @@ SelfSVSL = TypeVar("SelfSVSL", bound="SVSL")
 PUNISHMENTS = ("auto", "box", "ball", "nearest_valid")
 NUM_PROBE_CONTEXTS = 4096  # uniform Box points that test whether the valid set is the whole Box ("auto")
 NUM_REFERENCE_CONTEXTS = 2048  # valid contexts of the "nearest_valid" punishment
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)  # eq: tensors have no single truth value
+class SVSLBatch(IterationBatch):
+    """An SVSL iteration's samples with the components that drew them and their parameters before the update.
+
+    :param components: (J,) indices of the updated components, in the order of the batch's rows
+    :param context_mean: (J, dc) mu_o of pi_old(c|o)
+    :param context_chol: (J, dc, dc) Cholesky factor of pi_old(c|o)'s covariance
+    :param expert_weight: (J, dtheta, dc) W_o of pi_old(theta|c,o) = N(W_o c + b_o, Sigma_o)
+    :param expert_bias: (J, dtheta) b_o
+    :param expert_chol: (J, dtheta, dtheta) Cholesky factor of Sigma_o
+    """
+
+    components: th.Tensor  # (J,)
+    context_mean: th.Tensor  # (J, dc)
+    context_chol: th.Tensor  # (J, dc, dc)
+    expert_weight: th.Tensor  # (J, dtheta, dc)
+    expert_bias: th.Tensor  # (J, dtheta)
+    expert_chol: th.Tensor  # (J, dtheta, dtheta)
 
 
 class SVSL(BlackBoxAlgorithm):
@@ -162,19 +184,8 @@ class SVSL(BlackBoxAlgorithm):
         tensorboard_analysis_freq: int = DEFAULT_ANALYSIS_FREQ,
         _init_setup_model: bool = True,
     ) -> None:
-        super().__init__(
-            policy,
-            env,
-            0.0,  # no learning rate: the updates are closed form
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            torch_threads=torch_threads,
-            tensorboard_analysis_freq=tensorboard_analysis_freq,
-        )
+        # no learning rate: the updates are closed form
+        super().__init__(policy, env, 0.0, **self._base_arguments(locals()))
         self._check_integers(
             1,
             add_component_every=add_component_every,
@@ -188,8 +199,7 @@ class SVSL(BlackBoxAlgorithm):
                 f"num_initial_components ({num_initial_components}) must be <= max_components ({max_components})"
             )
         self._check_integers(2, samples_per_component=samples_per_component)
-        if alpha < 0 or beta < 0:
-            raise ValueError(f"alpha and beta must be >= 0, got alpha={alpha}, beta={beta}")
+        self._check_entropy_scales(alpha, beta)
         if not (expert_kl_bound > 0 and context_kl_bound > 0):
             raise ValueError(
                 f"expert_kl_bound and context_kl_bound must be > 0, got {expert_kl_bound} and {context_kl_bound}"
@@ -331,34 +341,23 @@ class SVSL(BlackBoxAlgorithm):
     # ------------------------------------------------------------------------------ one iteration
     def _iteration(self, callback: BaseCallback) -> bool:
         policy, n = self.policy, self.samples_per_component
-        dc, dp = policy.context_dim, policy.param_dim
         start = time.perf_counter()
         num_added = self._maybe_add_components()
-        updated = self._components_to_update()  # (J,)
-        num_updated = len(updated)
-        generator = th.Generator(device=self.device).manual_seed(int(self._rng.integers(2**63)))
-        with th.no_grad():
-            ctx_mean, ctx_chol = policy.context_mean[updated], policy.context_chol[updated]  # (J, dc), (J, dc, dc)
-            weight, bias, chol = policy.expert_weight[updated], policy.expert_bias[updated], policy.expert_chol[updated]
-            contexts = gaussian.sample(ctx_mean, ctx_chol, n, generator=generator).transpose(0, 1)  # (J, n, dc)
-            mean = contexts @ weight.transpose(-1, -2) + bias[:, None]  # (J, n, dp)
-            params = gaussian.sample(mean, chol[:, None], generator=generator)  # (J, n, dp)
+        batch = self._sample_batch(self._components_to_update())  # c ~ pi(c|o), theta ~ pi(theta|c,o)
+        num_updated, contexts = batch.num_groups, batch.contexts
+        ctx_mean, ctx_chol = batch.context_mean, batch.context_chol  # (J, dc), (J, dc, dc)
+        weight, bias, chol = batch.expert_weight, batch.expert_bias, batch.expert_chol
         start = self._time("sample", start)
 
-        flat_c, flat_p = contexts.reshape(-1, dc), params.reshape(-1, dp)  # (M, dc), (M, dp)
-        returns_np, infos = self._run_episodes(flat_c.cpu().numpy(), flat_p.cpu().numpy())
+        returns_np, infos = self._run_episodes(batch.flat_contexts().cpu().numpy(), batch.flat_params().cpu().numpy())
         start = self._time("execute", start)
         continue_training = self._on_episodes(callback, returns_np, infos)
-        returns = self._as_tensor(returns_np, params).reshape(num_updated, n)  # (J, n), punishments included
+        batch = batch.with_returns(self._as_tensor(returns_np, batch.params))  # (J, n), punishments included
+        returns = batch.executed_returns()
         executed = th.as_tensor(infos["context_valid"], device=self.device).reshape(num_updated, n)  # (J, n)
 
         with th.no_grad():
-            # Variational distributions pi~ = pi_old in closed form (appendix identities), over all K components.
-            log_gate_old = log_gating(policy.log_context_probs(flat_c))  # (K, M) pi_old(o|c)
-            log_resp_old = log_responsibilities(policy.log_expert_probs(flat_c, flat_p), log_gate_old)  # (K, M)
-            own = (updated.repeat_interleave(n), th.arange(flat_c.shape[0], device=self.device))
-            own_resp = log_resp_old[own].reshape(num_updated, n)  # (J, n) log pi_old(o|c,theta) of the sampler
-            own_gate = log_gate_old[own].reshape(num_updated, n)  # (J, n) log pi_old(o|c)
+            own_resp, own_gate = self._old_log_probs(batch)  # (J, n) each: pi~ = pi_old in closed form
 
             # Expert update (Eq. 4 with the KL bound): target R + alpha log pi~(o|c,theta), executed samples only.
             target = returns + self.alpha * own_resp  # (J, n)
@@ -366,7 +365,7 @@ class SVSL(BlackBoxAlgorithm):
             if self.normalize_expert_rewards:
                 target = _standardize(target, mask)
             expert = self._closed_form_update("expert_update", lambda: more_linear_gaussian_update(
-                weight, bias, chol, contexts, params, target, mask,
+                weight, bias, chol, contexts, batch.params, target, mask,
                 self.expert_kl_bound, self.alpha, self.surrogate_ridge, ctx_mean, ctx_chol,
             ))  # fmt: skip
             enough = executed.sum(dim=1) >= self.min_executed_samples  # (J,)
@@ -382,7 +381,7 @@ class SVSL(BlackBoxAlgorithm):
             # (the punished ones with R = R_c(c)); L_c uses the updated expert's entropy.
             expert_entropy = gaussian.entropy(new_chol)  # (J,)
             target_c = returns + self.alpha * (own_resp + expert_entropy[:, None]) + (self.beta - self.alpha) * own_gate
-            no_input = contexts.new_zeros(num_updated, n, 0)
+            dc, no_input = policy.context_dim, contexts.new_zeros(num_updated, n, 0)
             context = self._closed_form_update("context_update", lambda: more_linear_gaussian_update(
                 contexts.new_zeros(num_updated, dc, 0), ctx_mean, ctx_chol, no_input, contexts, target_c,
                 th.ones_like(target_c), self.context_kl_bound, self.beta, self.surrogate_ridge,
@@ -390,27 +389,94 @@ class SVSL(BlackBoxAlgorithm):
             if context is None:  # skipped: every context distribution keeps its parameters
                 zeros = ctx_mean.new_zeros(num_updated)
                 context = MOREResult(ctx_mean.new_zeros(num_updated, dc, 0), ctx_mean, ctx_chol, zeros, zeros, zeros)
-            policy.set_components(updated, new_weight, new_bias, new_chol, context.bias, context.chol)
+            policy.set_components(batch.components, new_weight, new_bias, new_chol, context.bias, context.chol)
             self._time("context_update", start)
 
-            stats = {
-                "num_components": float(policy.num_components),
-                "updated_components": float(num_updated),
-                "added_components": float(num_added),
-                "punished_rate": float(1.0 - mask.mean().item()),
-                "expert_kl": expert.kl[enough].mean().item() if bool(enough.any()) else 0.0,
-                "expert_eta": expert.eta[enough].mean().item() if bool(enough.any()) else 0.0,
-                "expert_updates_skipped": float((~enough).sum().item()),
-                "expert_entropy": gaussian.entropy(policy.expert_chol[: policy.num_components]).mean().item(),
-                "context_kl": context.kl.mean().item(),
-                "context_eta": context.eta.mean().item(),
-                "context_entropy": gaussian.entropy(policy.context_chol[: policy.num_components]).mean().item(),
-                "active_experts": active_experts(policy.log_gating(flat_c)).float().mean().item(),
-                "svsl_iteration": float(self._svsl_iteration),
-            }
+            stats = self._iteration_stats(batch, num_added, mask, expert, enough, context)
         self._train_stats = stats
         self._svsl_iteration += 1
         return continue_training
+
+    def _sample_batch(self, updated: th.Tensor) -> SVSLBatch:
+        """The sampling phase: every updated component draws n contexts from pi(c|o) and a parameter vector for each.
+
+        The draws come from a generator seeded by the model's rng, so that they do not depend on torch's global one.
+
+        :param updated: (J,) the components that sample and are updated
+        :return: the iteration's batch with the components' parameters before the update, without returns
+        """
+        policy = self.policy
+        generator = th.Generator(device=self.device).manual_seed(int(self._rng.integers(2**63)))
+        with th.no_grad():
+            ctx_mean, ctx_chol = policy.context_mean[updated], policy.context_chol[updated]  # (J, dc), (J, dc, dc)
+            weight, bias, chol = policy.expert_weight[updated], policy.expert_bias[updated], policy.expert_chol[updated]
+            n = self.samples_per_component
+            contexts = gaussian.sample(ctx_mean, ctx_chol, n, generator=generator).transpose(0, 1)  # (J, n, dc)
+            mean = contexts @ weight.transpose(-1, -2) + bias[:, None]  # (J, n, dp)
+            params = gaussian.sample(mean, chol[:, None], generator=generator)  # (J, n, dp)
+        return SVSLBatch(
+            contexts=contexts,
+            params=params,
+            components=updated,
+            context_mean=ctx_mean,
+            context_chol=ctx_chol,
+            expert_weight=weight,
+            expert_bias=bias,
+            expert_chol=chol,
+        )
+
+    def _old_log_probs(self, batch: SVSLBatch) -> tuple[th.Tensor, th.Tensor]:
+        """The variational distributions pi~ = pi_old at the samples, in closed form over all K components.
+
+        :param batch: the batch, sampled by the model before the update
+        :return: (J, n) log pi_old(o|c,theta) and (J, n) log pi_old(o|c) of each sample under the component o that
+            drew it (appendix identities)
+        """
+        policy, num_updated, n = self.policy, batch.num_groups, batch.samples_per_group
+        flat_c, flat_p = batch.flat_contexts(), batch.flat_params()  # (M, dc), (M, dp)
+        log_gate_old = log_gating(policy.log_context_probs(flat_c))  # (K, M) pi_old(o|c)
+        log_resp_old = log_responsibilities(policy.log_expert_probs(flat_c, flat_p), log_gate_old)  # (K, M)
+        own = (batch.components.repeat_interleave(n), th.arange(flat_c.shape[0], device=self.device))
+        own_resp = log_resp_old[own].reshape(num_updated, n)  # (J, n) log pi_old(o|c,theta) of the sampler
+        own_gate = log_gate_old[own].reshape(num_updated, n)  # (J, n) log pi_old(o|c)
+        return own_resp, own_gate
+
+    def _iteration_stats(
+        self,
+        batch: SVSLBatch,
+        num_added: int,
+        mask: th.Tensor,
+        expert: MOREResult,
+        enough: th.Tensor,
+        context: MOREResult,
+    ) -> dict[str, float]:
+        """The iteration's ``train/`` statistics, after the components were set.
+
+        :param batch: the executed batch
+        :param num_added: the components added at the iteration's start
+        :param mask: (J, n) 1 for an executed sample, 0 for a punished one
+        :param expert: the expert update (all J, applied where ``enough``)
+        :param enough: (J,) the experts with enough executed samples to be updated
+        :param context: the context update
+        :return: name -> value
+        """
+        policy, updated_any = self.policy, bool(enough.any())
+        num = policy.num_components
+        return {
+            "num_components": float(num),
+            "updated_components": float(batch.num_groups),
+            "added_components": float(num_added),
+            "punished_rate": float(1.0 - mask.mean().item()),
+            "expert_kl": expert.kl[enough].mean().item() if updated_any else 0.0,
+            "expert_eta": expert.eta[enough].mean().item() if updated_any else 0.0,
+            "expert_updates_skipped": float((~enough).sum().item()),
+            "expert_entropy": gaussian.entropy(policy.expert_chol[:num]).mean().item(),
+            "context_kl": context.kl.mean().item(),
+            "context_eta": context.eta.mean().item(),
+            "context_entropy": gaussian.entropy(policy.context_chol[:num]).mean().item(),
+            "active_experts": active_experts(policy.log_gating(batch.flat_contexts())).float().mean().item(),
+            "svsl_iteration": float(self._svsl_iteration),
+        }
 
     def _closed_form_update(self, name: str, update: Callable[[], MOREResult]) -> MOREResult | None:
         """Run one batched MORE update as a transaction: None (nothing is applied) when it fails numerically.

@@ -149,7 +149,7 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
     #: in ``infos["mode"]`` (int64, one of ``range(len(mode_names))``, or -1: no mode, e.g. a table-tennis episode
     #: without a hit or a MuJoCo trajectory rejected before simulation); a task without (empty) has no ``"mode"``
     #: key. The label is computed from the executed episode and changes nothing else (returns, successes, random
-    #: streams); it is meant for successful episodes (:mod:`sb3_diskill.common.diversity`).
+    #: streams); it is meant for successful episodes (:mod:`sb3_diskill.analysis.diversity`).
     mode_names: tuple[str, ...] = ()
 
     def __init_subclass__(cls, **kwargs: Any) -> None:

@@ -405,11 +405,49 @@ def prodmp_trajectory(
     :param init_time: time of the initial condition, a float or a tensor broadcastable to (*B)
     :return: ``(pos, vel)``, each of shape (*B, T, D)
     """
+    init_pos, init_vel, times, init_time, batch = _checked_inputs(config, params, init_pos, init_vel, times, init_time)
+    tau, delay, mp_params = _split_params(config, params)  # (*Bp) or (), (*Bp) or (), (*Bp, D, n + g?)
+    pairs, scale = _basis_table(
+        config.num_basis,
+        float(config.basis_bandwidth_factor),
+        config.num_basis_outside,
+        float(config.alpha),
+        float(config.alpha_phase),
+        config.steps_per_tau,
+        config.auto_scale_basis,
+        float(config.weights_scale),
+        float(config.goal_scale),
+        params.dtype,
+        params.device,
+    )
+    s_times, s_init = _scaled_times(config, times, init_time, init_vel, tau, delay)
+    steps = config.grid_index_scale
+    vals_times = _lookup(pairs, s_times * steps)  # (T, 2K) or (*Bp, T, 2K)
+    vals_init = _lookup(pairs, s_init * steps)  # (*Bi, 2K)
+    wg = _effective_weights(config, mp_params, scale, init_pos, batch)  # (*B, D, n + 1)
+    c1, c2 = _initial_coefficients(config.num_basis, vals_init, wg, init_pos, init_vel, tau)  # (*B, D) each
+    # ---- [P4] y(s) = Phi(s)^T [w; g] + c1 y1(s) + c2 y2(s) ----
+    coef = torch.cat([wg, c1[..., None], c2[..., None]], dim=-1)  # (*B, D, K)
+    return _positions_and_velocities(vals_times, coef, tau, batch)
+
+
+def _checked_inputs(
+    config: ProDMPConfig,
+    params: Tensor,
+    init_pos: Tensor,
+    init_vel: Tensor,
+    times: Tensor,
+    init_time: float | Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, torch.Size]:
+    """Check :func:`prodmp_trajectory`'s arguments and bring them to ``params``' dtype and device.
+
+    :return: ``init_pos``, ``init_vel``, ``times``, ``init_time`` as tensors and the broadcast batch shape (*B)
+    """
     if not isinstance(config, ProDMPConfig):
         raise ValueError(f"config must be a ProDMPConfig, got {type(config).__name__}")
     if not isinstance(params, Tensor) or not params.is_floating_point():
         raise ValueError(f"params must be a floating-point torch.Tensor of shape (*B, {config.num_params})")
-    num_dof, num_basis, num_params = config.num_dof, config.num_basis, config.num_params
+    num_dof, num_params = config.num_dof, config.num_params
     if params.ndim < 1 or params.shape[-1] != num_params:
         raise ValueError(f"params must have shape (*B, P={num_params}) for this config, got {tuple(params.shape)}")
     dtype, device = params.dtype, params.device
@@ -431,8 +469,16 @@ def prodmp_trajectory(
             f"{tuple(init_vel.shape)}, init_time (*B) {tuple(init_time.shape)}"
         ) from exc
     _check_finite(params=params, init_pos=init_pos, init_vel=init_vel, times=times, init_time=init_time)
+    return init_pos, init_vel, times, init_time, batch
 
-    # ---- split the parameter vector (layout of mp_pytorch's ProDMP) ----
+
+def _split_params(config: ProDMPConfig, params: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Split the parameter vector (layout of mp_pytorch's ProDMP) into tau, delay and the per-DoF weights.
+
+    :param params: (*Bp, P)
+    :return: tau (*Bp) or () when fixed, delay likewise, and the weights (and goals) (*Bp, D, n + g?)
+    """
+    dtype, device = params.dtype, params.device
     offset = 0
     if config.learn_tau:
         tau = params[..., offset]  # (*Bp)
@@ -446,24 +492,18 @@ def prodmp_trajectory(
         offset += 1
     else:
         delay = torch.tensor(config.delay, dtype=dtype, device=device)  # ()
-    mp_params = params[..., offset:].reshape(*params.shape[:-1], num_dof, config.params_per_dof)  # (*Bp, D, n + g?)
+    mp_params = params[..., offset:].reshape(*params.shape[:-1], config.num_dof, config.params_per_dof)
+    return tau, delay, mp_params
 
-    pairs, scale = _basis_table(
-        num_basis,
-        float(config.basis_bandwidth_factor),
-        config.num_basis_outside,
-        float(config.alpha),
-        float(config.alpha_phase),
-        config.steps_per_tau,
-        config.auto_scale_basis,
-        float(config.weights_scale),
-        float(config.goal_scale),
-        dtype,
-        device,
-    )
-    k_cols = num_basis + 3  # [Phi_w (n), Phi_g, y1, y2]
 
-    # ---- scaled time of the query times and of the initial condition (phase with delay, left-bounded at 0) ----
+def _scaled_times(
+    config: ProDMPConfig, times: Tensor, init_time: Tensor, init_vel: Tensor, tau: Tensor, delay: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Scaled time of the query times and of the initial condition (phase with delay, left-bounded at 0), checked
+    against the pre-computed horizon and the delay.
+
+    :return: (T,) or (*Bp, T), and a tensor broadcastable to (*B)
+    """
     s_times = ((times - delay[..., None]) / tau[..., None]).clamp(min=0.0)  # (T,) or (*Bp, T)
     s_init = ((init_time - delay) / tau).clamp(min=0.0)  # broadcastable to (*B)
     s_max = torch.stack([s_times.max(), s_init.max()]).tolist()
@@ -481,22 +521,43 @@ def prodmp_trajectory(
         waiting = (init_time < delay).unsqueeze(-1) & (init_vel != 0)
         if bool(waiting.any()):
             raise ValueError("init_vel must be zero where init_time < delay (the movement has not started yet)")
+    return s_times, s_init
 
-    steps = config.grid_index_scale
-    vals_times = _lookup(pairs, s_times * steps)  # (T, 2K) or (*Bp, T, 2K)
-    vals_init = _lookup(pairs, s_init * steps)  # (*Bi, 2K)
 
-    # ---- effective weights and goal ----
+def _effective_weights(
+    config: ProDMPConfig, mp_params: Tensor, scale: Tensor, init_pos: Tensor, batch: torch.Size
+) -> Tensor:
+    """The scaled weights and goal [w; g] of every DoF (goal 0 when disabled, relative to ``init_pos`` if asked).
+
+    :param mp_params: (*Bp, D, n + g?)
+    :param scale: (n + 1,) the basis' scale of each column
+    :param init_pos: (*B, D)
+    :return: (*B, D, n + 1)
+    """
+    num_basis = config.num_basis
     if config.disable_goal:
         mp_params = torch.cat([mp_params, mp_params.new_zeros(*mp_params.shape[:-1], 1)], dim=-1)
     wg = mp_params * scale  # (*Bp, D, n + 1)
     if config.relative_goal:
-        goal_offset = torch.zeros(num_basis + 1, dtype=dtype, device=device)
+        goal_offset = torch.zeros(num_basis + 1, dtype=mp_params.dtype, device=mp_params.device)
         goal_offset[-1] = 1.0
         wg = wg + init_pos[..., None] * goal_offset  # (*B, D, n + 1); goal += init_pos
-    wg = wg.expand(*batch, num_dof, num_basis + 1)
+    return wg.expand(*batch, config.num_dof, num_basis + 1)
 
-    # ---- initial conditions -> coefficients c1, c2 of the homogeneous solutions [P4] ----
+
+def _initial_coefficients(
+    num_basis: int, vals_init: Tensor, wg: Tensor, init_pos: Tensor, init_vel: Tensor, tau: Tensor
+) -> tuple[Tensor, Tensor]:
+    """The coefficients c1, c2 of the homogeneous solutions that meet the initial conditions [P4].
+
+    :param vals_init: (*Bi, 2K) basis values and derivatives at the initial condition
+    :param wg: (*B, D, n + 1) weights and goal
+    :param init_pos: (*B, D)
+    :param init_vel: (*B, D) per second
+    :param tau: (*Bp) or ()
+    :return: c1 and c2, (*B, D) each
+    """
+    k_cols = num_basis + 3  # [Phi_w (n), Phi_g, y1, y2]
     phi_b = vals_init[..., : num_basis + 1]  # (*Bi, n + 1)
     y1_b, y2_b = vals_init[..., num_basis + 1], vals_init[..., num_basis + 2]  # (*Bi)
     dphi_b = vals_init[..., k_cols : k_cols + num_basis + 1]
@@ -509,10 +570,22 @@ def prodmp_trajectory(
     inv_det = 1.0 / ((d - b * c) * y1_b)  # (*Bi)
     c1 = (d[..., None] * res_pos - b[..., None] * res_vel) * inv_det[..., None]  # (*B, D)
     c2 = (res_vel - c[..., None] * res_pos) * inv_det[..., None]  # (*B, D)
+    return c1, c2
 
-    # ---- [P4] y(s) = Phi(s)^T [w; g] + c1 y1(s) + c2 y2(s) for positions and velocities in one matmul ----
-    coef = torch.cat([wg, c1[..., None], c2[..., None]], dim=-1)  # (*B, D, K)
-    num_times = times.shape[0]
+
+def _positions_and_velocities(
+    vals_times: Tensor, coef: Tensor, tau: Tensor, batch: torch.Size
+) -> tuple[Tensor, Tensor]:
+    """Positions and velocities from the basis at the query times, in one product.
+
+    :param vals_times: (T, 2K) basis values and derivatives shared by the batch, or (*Bp, T, 2K) per sample
+    :param coef: (*B, D, K) [w; g; c1; c2]
+    :param tau: (*Bp) or ()
+    :param batch: the batch shape (*B)
+    :return: ``(pos, vel)``, each (*B, T, D)
+    """
+    num_dof, k_cols = coef.shape[-2], coef.shape[-1]
+    num_times = vals_times.shape[-2]
     if vals_times.ndim == 2:
         # Basis shared by the batch; 1/tau folded into the velocity basis. A broadcast multiply and a sum over the
         # K basis columns rather than one GEMM: a GEMM's rounding depends on the batch size, and contact-rich
