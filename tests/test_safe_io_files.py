@@ -377,8 +377,7 @@ def test_the_old_safe_io_names_are_the_new_objects():
     from sb3_diskill.common import loading
     from sb3_diskill.evaluate import paths, policy_kwargs
 
-    homes = {"eval_policy_kwargs": policy_kwargs, "resolve_inside": paths}
-    homes.update({name: loading for name in ("REBUILT_ON_LOAD", "SafeLoading", "read_model_data")})
+    homes = {name: loading for name in ("REBUILT_ON_LOAD", "SafeLoading", "read_model_data")}
     homes.update({"safe_custom_objects": loading, "SPEC_KEY": codec, "describe": codec, "describe_attributes": codec})
     homes.update({"rebuild": codec, **{name: atomic for name in atomic.__all__}})
     assert sorted(homes) == sorted(safe_io.__all__)
@@ -386,6 +385,11 @@ def test_the_old_safe_io_names_are_the_new_objects():
         assert getattr(safe_io, name) is getattr(home, name), name
     with pytest.raises(AttributeError, match="no attribute 'nothing'"):
         safe_io.nothing  # noqa: B018
+    # the names that went up to evaluate/ are not re-exported (no import from common up to evaluate): the error
+    # names their module
+    for name, home in {"eval_policy_kwargs": policy_kwargs, "resolve_inside": paths}.items():
+        with pytest.raises(AttributeError, match=f"{name} moved to {home.__name__}"):
+            getattr(safe_io, name)
 
 
 def test_nothing_in_the_package_imports_the_old_safe_io():

@@ -9,14 +9,13 @@
 - rl-zoo3 ``policy_kwargs`` parsing (:func:`eval_policy_kwargs`): :mod:`sb3_diskill.evaluate.policy_kwargs`;
 - contained paths (:func:`resolve_inside`): :mod:`sb3_diskill.evaluate.paths`.
 
-Import from those modules; nothing inside the package imports this one. The two names of ``sb3_diskill.evaluate``
-(a higher layer than ``common``) are imported when first asked for, so that importing this alias does not import
-the evaluation tools.
+Import from those modules; nothing inside the package imports this one. The two names that went to
+``sb3_diskill.evaluate`` (a higher layer than ``common``) are not re-exported, so that this alias imports nothing above
+it: asking for them raises an AttributeError that names their new module.
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 from sb3_diskill.common.loading import REBUILT_ON_LOAD, SafeLoading, read_model_data, safe_custom_objects
@@ -32,15 +31,13 @@ __all__ = [
     "atomic_write_text",
     "describe",
     "describe_attributes",
-    "eval_policy_kwargs",  # noqa: F822  (given by __getattr__)
     "read_model_data",
     "rebuild",
-    "resolve_inside",  # noqa: F822  (given by __getattr__)
     "safe_custom_objects",
     "zip_target",
 ]
 
-#: names of a higher layer: name -> the module that holds it (imported on first use, PEP 562)
+#: names that moved to a higher layer: name -> the module that holds it now
 _MOVED_UP = {
     "eval_policy_kwargs": "sb3_diskill.evaluate.policy_kwargs",
     "resolve_inside": "sb3_diskill.evaluate.paths",
@@ -49,9 +46,5 @@ _MOVED_UP = {
 
 def __getattr__(name: str) -> Any:
     if name in _MOVED_UP:
-        return getattr(importlib.import_module(_MOVED_UP[name]), name)
+        raise AttributeError(f"{name} moved to {_MOVED_UP[name]}: import it from there")
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_MOVED_UP))
