@@ -28,34 +28,29 @@ from pathlib import Path
 
 import numpy as np
 
-REACHER_5LR = {  # paper, table tab:Reacher_bbrl_ours
-    "diskill": dict(
-        policy="MPPolicy",
-        num_experts=10,
-        samples_per_expert=25,
-        context_batch_size=5000,
-        alpha=1e-2,
-        beta=8.0,
-        expert_hidden_sizes=[32, 32],
-        critic_hidden_sizes=[32, 32],
-        context_hidden_sizes=[16, 16],
-        cov_bound=1e-3,
-        mean_bound=0.05,
-        trust_region_coeff=100.0,
-    ),
-    "lindiskill": dict(
-        policy="LinearMPPolicy",
-        num_experts=10,
-        samples_per_expert=25,
-        context_batch_size=5000,
-        alpha=1e-2,
-        beta=8.0,
-        critic_hidden_sizes=[32, 32],
-        context_hidden_sizes=[16, 16],
-        cov_bound=5e-4,
-        mean_bound=0.05,
-        trust_region_coeff=100.0,
-    ),
+# paper, table tab:Reacher_bbrl_ours: Di-SkilL's column
+_DISKILL_5LR = dict(
+    policy="MPPolicy",
+    num_experts=10,
+    samples_per_expert=25,
+    context_batch_size=5000,
+    alpha=1e-2,
+    beta=8.0,
+    expert_hidden_sizes=[32, 32],
+    critic_hidden_sizes=[32, 32],
+    context_hidden_sizes=[16, 16],
+    cov_bound=1e-3,
+    mean_bound=0.05,
+    trust_region_coeff=100.0,
+)
+REACHER_5LR = {
+    "diskill": _DISKILL_5LR,
+    # LinDi-SkilL's column: Di-SkilL's but for linear experts (no hidden sizes) and a tighter covariance bound
+    "lindiskill": {
+        **{key: value for key, value in _DISKILL_5LR.items() if key != "expert_hidden_sizes"},
+        "policy": "LinearMPPolicy",
+        "cov_bound": 5e-4,
+    },
     "bbrl": dict(
         policy="MPPolicy",
         samples_per_iteration=240,

@@ -3,8 +3,12 @@ tiny model per algorithm and policy, random inputs."""
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import Any
 
+import numpy as np
 import torch as th
 
 from sb3_diskill import BBRL, SVSL, DiSkilL
@@ -12,21 +16,32 @@ from sb3_diskill import BBRL, SVSL, DiSkilL
 BANDIT = "diskill/MultimodalBandit-v0"
 REACHER = "diskill/Reacher5L-v0"
 
-TINY = dict(
-    num_experts=3,
-    samples_per_expert=8,
-    context_batch_size=64,
-    num_reference_contexts=64,
-    expert_hidden_sizes=[16],
-    critic_hidden_sizes=[8],
-    context_hidden_sizes=[8],
-    expert_epochs=5,
-    critic_epochs=5,
-    context_epochs=5,
+#: Di-SkilL's and BBRL's sizes that ``tests/data/iteration_reference.npz`` was written with
+#: (tests/test_iteration_identical.py). Frozen: never edit them (that reference would no longer match); a test that
+#: wants other sizes changes :data:`TINY` / :data:`TINY_BBRL`, copies of these.
+ITERATION_REFERENCE_SIZES: Mapping[str, Any] = MappingProxyType(
+    dict(
+        num_experts=3,
+        samples_per_expert=8,
+        context_batch_size=64,
+        num_reference_contexts=64,
+        expert_hidden_sizes=[16],
+        critic_hidden_sizes=[8],
+        context_hidden_sizes=[8],
+        expert_epochs=5,
+        critic_epochs=5,
+        context_epochs=5,
+    )
+)
+ITERATION_REFERENCE_BBRL_SIZES: Mapping[str, Any] = MappingProxyType(
+    dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
 )
 
+#: Di-SkilL at a few milliseconds per iteration: 3 experts x 8 episodes (a deep copy: its lists are not the frozen ones)
+TINY = copy.deepcopy(dict(ITERATION_REFERENCE_SIZES))
+
 #: BBRL (one expert) at the same scale: 20 episodes per iteration
-TINY_BBRL = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
+TINY_BBRL = copy.deepcopy(dict(ITERATION_REFERENCE_BBRL_SIZES))
 
 #: LinDi-SkilL: linear experts (no hidden layer), otherwise Di-SkilL's sizes
 TINY_LINEAR = {**TINY, "expert_hidden_sizes": []}
@@ -70,3 +85,18 @@ def random_chol(*batch: int, d: int, generator: th.Generator, dtype: th.dtype = 
     """Random well-conditioned Cholesky factors (*batch, d, d): chol(A A^T / d + I / 2) of a Gaussian A."""
     a = th.randn(*batch, d, d, generator=generator, dtype=dtype)
     return th.linalg.cholesky(a @ a.mT / d + 0.5 * th.eye(d, dtype=dtype))
+
+
+def assert_reproducible_by_seed(rollout: Callable[[int], tuple[Any, Any]], seed: int, other_seed: int) -> None:
+    """Two rollouts under ``seed`` give the same observations and returns; one under ``other_seed``, other observations.
+
+    :param rollout: seed -> (observations, returns) of a fresh env seeded with it
+    :param seed: the seed of the two rollouts that must agree
+    :param other_seed: the seed whose rollout must differ
+    """
+    obs_a, ret_a = rollout(seed)
+    obs_b, ret_b = rollout(seed)
+    obs_c, _ = rollout(other_seed)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    assert ret_a == ret_b
+    assert not np.array_equal(obs_a, obs_c)

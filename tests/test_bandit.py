@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
+from tests.sizes import assert_reproducible_by_seed
 
 # Advice the checkers give for any parameter Box that is not [-1, 1] float32 or for an env without a spec;
 # the parameter space of this package's black-box tasks is float64 and not normalised by design.
@@ -112,12 +113,7 @@ def test_determinism_under_seed():
             obs, _ = env.reset()
         return np.array(contexts), rets
 
-    ctx_a, ret_a = rollout(7)
-    ctx_b, ret_b = rollout(7)
-    ctx_c, _ = rollout(8)
-    np.testing.assert_array_equal(ctx_a, ctx_b)
-    assert ret_a == ret_b
-    assert not np.array_equal(ctx_a, ctx_c)
+    assert_reproducible_by_seed(rollout, 7, 8)
     env = MultimodalBanditEnv()
     np.testing.assert_array_equal(
         env.sample_contexts(5, np.random.default_rng(3)), env.sample_contexts(5, np.random.default_rng(3))

@@ -330,12 +330,7 @@ def test_sensor_names_match_the_model(env):
         assert name in env._sensors
 
 
-def test_render_frame():
-    try:
-        renderer = mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8)
-        renderer.close()
-    except Exception as exc:  # noqa: BLE001  (any GL failure means: no offscreen rendering here)
-        pytest.skip(f"offscreen GL unavailable: {exc}")
+def test_render_frame(offscreen_gl: None) -> None:
     env = gym.make("diskill/BoxPushingObstacle-v0", render_mode="rgb_array", width=96, height=96).unwrapped
     env.reset(options={"context": CONTEXT})
     frame = env.render()

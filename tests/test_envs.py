@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import pickle
 
 import gymnasium as gym
@@ -14,6 +13,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_diskill_envs import BLACK_BOX_IDS, STEP_BASED_IDS
+from tests.sizes import assert_reproducible_by_seed
 
 ALL_IDS = sorted(BLACK_BOX_IDS) + sorted(STEP_BASED_IDS)
 
@@ -43,12 +43,7 @@ def test_determinism_under_seed(env_id):
         env.close()
         return obs, out[1]
 
-    obs_a, ret_a = run(3)
-    obs_b, ret_b = run(3)
-    obs_c, _ = run(4)
-    np.testing.assert_array_equal(obs_a, obs_b)
-    assert ret_a == ret_b
-    assert not np.array_equal(obs_a, obs_c)
+    assert_reproducible_by_seed(run, 3, 4)
 
 
 @pytest.mark.parametrize("env_id", ALL_IDS)
@@ -129,21 +124,11 @@ def test_bad_input_raises(env_id):
     env.close()
 
 
-def _offscreen_gl_or_skip():
-    import mujoco
-
-    try:
-        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
-    except Exception as exc:  # no EGL/OSMesa on this machine
-        pytest.skip(f"offscreen GL unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}")
-
-
 MUJOCO_BLACK_BOX_IDS = sorted(i for i in BLACK_BOX_IDS if i != "diskill/MultimodalBandit-v0")
 
 
 @pytest.mark.parametrize("env_id", MUJOCO_BLACK_BOX_IDS)
-def test_render_rgb_array_and_episode_gif(env_id, tmp_path):
-    _offscreen_gl_or_skip()
+def test_render_rgb_array_and_episode_gif(env_id, tmp_path, offscreen_gl):
     from sb3_diskill_envs.rendering import save_episode
 
     env = gym.make(env_id, render_mode="rgb_array", width=64, height=48)
@@ -172,7 +157,7 @@ def test_render_without_an_opengl_context_names_mujoco_gl(monkeypatch):
     env.close()
 
 
-def test_tile_episodes_holds_the_shorter_episode_and_save_episode_tiles(tmp_path):
+def test_tile_episodes_holds_the_shorter_episode_and_save_episode_tiles(tmp_path, request):
     from sb3_diskill_envs.rendering import tile_episodes
 
     a = np.zeros((3, 2, 2, 3), dtype=np.uint8)
@@ -183,7 +168,7 @@ def test_tile_episodes_holds_the_shorter_episode_and_save_episode_tiles(tmp_path
     assert np.all(tiled[4, :, :2] == 0) and np.all(tiled[4, :, 3:] == 50)  # a held at its last frame
     with pytest.raises(ValueError, match="one size"):
         tile_episodes([a, np.zeros((3, 4, 2, 3), dtype=np.uint8)])
-    _offscreen_gl_or_skip()
+    request.getfixturevalue("offscreen_gl")  # here: the tiling above is checked also where nothing renders
     from sb3_diskill_envs.rendering import save_episode
 
     env = gym.make("diskill/Reacher5L-v0", render_mode="rgb_array", width=32, height=24)

@@ -23,6 +23,7 @@ import pytest
 import torch as th
 
 from sb3_diskill import BBRL, SVSL, DiSkilL
+from tests.sizes import ITERATION_REFERENCE_BBRL_SIZES, ITERATION_REFERENCE_SIZES
 
 # the small sizes are not the paper's: its settings warning says so, and is not what these tests are about
 pytestmark = pytest.mark.filterwarnings("ignore::sb3_diskill.common.black_box_algorithm.PaperSettingsWarning")
@@ -31,18 +32,7 @@ REFERENCE = Path(__file__).parent / "data" / "iteration_reference.npz"
 REACHER = "diskill/Reacher5L-v0"
 
 # Small enough for a few seconds per case, large enough that every phase of an iteration runs.
-DISKILL_SIZES = dict(
-    num_experts=3,
-    samples_per_expert=8,
-    context_batch_size=64,
-    num_reference_contexts=64,
-    expert_hidden_sizes=[16],
-    critic_hidden_sizes=[8],
-    context_hidden_sizes=[8],
-    expert_epochs=5,
-    critic_epochs=5,
-    context_epochs=5,
-)
+DISKILL_SIZES = ITERATION_REFERENCE_SIZES
 # The release's variants and the autograd references of the fused gradients, in one case.
 DISKILL_VARIANTS = dict(
     expert_update_backend="autograd",
@@ -52,7 +42,7 @@ DISKILL_VARIANTS = dict(
     baseline_window=2,
     curriculum=False,
 )
-BBRL_SIZES = dict(samples_per_iteration=20, expert_hidden_sizes=[16], critic_hidden_sizes=[8], expert_epochs=5)
+BBRL_SIZES = ITERATION_REFERENCE_BBRL_SIZES
 # Three iterations: the second adds a component and updates only it, the third adds one and fine-tunes all.
 SVSL_SIZES = dict(samples_per_component=20, add_component_every=1, fine_tune_every=2, max_components=3)
 

@@ -323,12 +323,7 @@ def test_ball_off_the_gate_bounces_back(env, paper_env):
     np.testing.assert_allclose(paper["reward_task"], expected)
 
 
-def test_render_frame():
-    try:
-        renderer = mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8)
-        renderer.close()
-    except Exception as exc:  # noqa: BLE001  (any GL failure means: no offscreen rendering here)
-        pytest.skip(f"offscreen GL unavailable: {exc}")
+def test_render_frame(offscreen_gl: None) -> None:
     env = gym.make("diskill/MiniGolf-v0", render_mode="rgb_array", width=96, height=96, camera="top").unwrapped
     env.reset(options={"context": CONTEXT})
     frame = env.render()

@@ -9,69 +9,23 @@ import pytest
 import torch
 
 from sb3_diskill_envs.mp.prodmp import PRECOMPUTE_HORIZON, ProDMPConfig, prodmp_trajectory
+from sb3_diskill_envs.tasks.box_pushing import box_pushing_mp_config
+from sb3_diskill_envs.tasks.mini_golf import mini_golf_mp_config
+from sb3_diskill_envs.tasks.reacher import reacher_mp_config
+from sb3_diskill_envs.tasks.table_tennis import table_tennis_mp_config
 
 F64 = torch.float64
 
-# Task configurations of the Di-SkilL benchmarks: (config, times)
-REACHER = ProDMPConfig(
-    num_dof=5,
-    duration=4.0,
-    num_basis=5,
-    basis_bandwidth_factor=3.0,
-    alpha=10.0,
-    alpha_phase=3.0,
-    weights_scale=0.3,
-    goal_scale=0.3,
-    auto_scale_basis=True,
-    relative_goal=True,
-    dt=0.02,
-)
-TABLE_TENNIS = ProDMPConfig(
-    num_dof=7,
-    duration=2.8,
-    num_basis=3,
-    basis_bandwidth_factor=3.0,
-    alpha=25.0,
-    alpha_phase=3.0,
-    weights_scale=0.7,
-    auto_scale_basis=True,
-    relative_goal=True,
-    disable_goal=True,
-    learn_tau=True,
-    tau_bound=(0.56, 1.5),
-    learn_delay=True,
-    delay_bound=(0.05, 0.6),
-    dt=0.008,
-)
-BOX_PUSHING = ProDMPConfig(
-    num_dof=7,
-    duration=2.0,
-    num_basis=4,
-    basis_bandwidth_factor=3.0,
-    alpha=10.0,
-    alpha_phase=3.0,
-    auto_scale_basis=True,
-    relative_goal=False,
-    weights_scale=0.3,
-    goal_scale=0.3,
-    dt=0.02,
-)
-MINI_GOLF = ProDMPConfig(
-    num_dof=2,
-    duration=2.0,
-    num_basis=6,
-    num_basis_outside=1,
-    basis_bandwidth_factor=3.0,
-    alpha=25.0,
-    alpha_phase=3.0,
-    learn_tau=True,
-    tau_bound=(0.45, 1.7),
-    disable_goal=True,
-    relative_goal=True,
-    auto_scale_basis=True,
-    dt=0.02,
+# The tasks' ProDMPs (the package's own configs), with a longer duration where a test wants more of the movement,
+# and mini golf's reduced to 2 joints with a basis function outside the grid and unit scales (num_basis_outside > 0).
+REACHER = dataclasses.replace(reacher_mp_config(), duration=4.0)
+TABLE_TENNIS = dataclasses.replace(table_tennis_mp_config(), duration=2.8)
+BOX_PUSHING = dataclasses.replace(box_pushing_mp_config(), duration=2.0)
+MINI_GOLF = dataclasses.replace(
+    mini_golf_mp_config(), num_dof=2, duration=2.0, num_basis=6, num_basis_outside=1, weights_scale=1.0, goal_scale=1.0
 )
 
+# (config, times) of each task
 TASKS = {
     "reacher": (REACHER, 0.02 * torch.arange(200, dtype=F64)),
     "table_tennis": (TABLE_TENNIS, 0.008 * torch.arange(351, dtype=F64)),
@@ -252,6 +206,17 @@ def test_gradients_reach_parameters(task: str) -> None:
 # ---------------------------------------------------------------------------------------------------------------------
 
 
+#: the fields of a ProDMPConfig that mp_pytorch's ProDMP takes, under the same names, in ``mp_args``
+MP_PYTORCH_ARGS = (
+    "num_basis basis_bandwidth_factor num_basis_outside alpha alpha_phase dt weights_scale goal_scale"
+    " auto_scale_basis relative_goal disable_goal"
+).split()
+#: the other keywords of mp_pytorch's ``MPFactory.init_mp`` -> the ProDMPConfig field each takes
+MP_PYTORCH_KWARGS = dict(
+    num_dof="num_dof", tau="duration", delay="delay", learn_tau="learn_tau", learn_delay="learn_delay"
+)
+
+
 def mp_pytorch_reference(
     config: ProDMPConfig,
     params: torch.Tensor,
@@ -270,24 +235,8 @@ def mp_pytorch_reference(
     try:
         mp = MPFactory.init_mp(
             mp_type="prodmp",
-            mp_args=dict(
-                num_basis=config.num_basis,
-                basis_bandwidth_factor=config.basis_bandwidth_factor,
-                num_basis_outside=config.num_basis_outside,
-                alpha=config.alpha,
-                alpha_phase=config.alpha_phase,
-                dt=config.dt,
-                weights_scale=config.weights_scale,
-                goal_scale=config.goal_scale,
-                auto_scale_basis=config.auto_scale_basis,
-                relative_goal=config.relative_goal,
-                disable_goal=config.disable_goal,
-            ),
-            num_dof=config.num_dof,
-            tau=config.duration,
-            delay=config.delay,
-            learn_tau=config.learn_tau,
-            learn_delay=config.learn_delay,
+            mp_args={name: getattr(config, name) for name in MP_PYTORCH_ARGS},
+            **{keyword: getattr(config, field) for keyword, field in MP_PYTORCH_KWARGS.items()},
             dtype=params.dtype,
         )
     finally:

@@ -22,31 +22,22 @@ from sb3_diskill import zoo
 from sb3_diskill.diskill import DiSkilL, LinearMPPolicy, MPPolicy
 
 ALGOS = ("diskill", "lindiskill", "bbrl", "ppo", "svsl")
-# Every (algorithm, task) of the paper's hyperparameter tables.
+# The black-box tasks of the paper's hyperparameter tables (Di-SkilL's and BBRL's columns).
+BLACK_BOX_TASKS = frozenset(
+    {
+        "diskill/TableTennis-v0",
+        "diskill/TableTennisHard-v0",
+        "diskill/Reacher5L-v0",
+        "diskill/BoxPushingObstacle-v0",
+        "diskill/HopperJump-v0",
+        "diskill/MiniGolf-v0",
+    }
+)
+# Every (algorithm, task) of the paper's hyperparameter tables: LinDi-SkilL has no column for TT (only TT-H).
 PAPER_ENTRIES = {
-    "diskill": {
-        "diskill/TableTennis-v0",
-        "diskill/TableTennisHard-v0",
-        "diskill/Reacher5L-v0",
-        "diskill/BoxPushingObstacle-v0",
-        "diskill/HopperJump-v0",
-        "diskill/MiniGolf-v0",
-    },
-    "lindiskill": {
-        "diskill/TableTennisHard-v0",
-        "diskill/Reacher5L-v0",
-        "diskill/BoxPushingObstacle-v0",
-        "diskill/HopperJump-v0",
-        "diskill/MiniGolf-v0",
-    },
-    "bbrl": {
-        "diskill/TableTennis-v0",
-        "diskill/TableTennisHard-v0",
-        "diskill/Reacher5L-v0",
-        "diskill/BoxPushingObstacle-v0",
-        "diskill/HopperJump-v0",
-        "diskill/MiniGolf-v0",
-    },
+    "diskill": BLACK_BOX_TASKS,
+    "lindiskill": BLACK_BOX_TASKS - {"diskill/TableTennis-v0"},
+    "bbrl": BLACK_BOX_TASKS,
     "ppo": {"diskill/Reacher5LStep-v0", "diskill/BoxPushingObstacleStep-v0"},
     "svsl": {"diskill/TableTennis-v0"},
 }
