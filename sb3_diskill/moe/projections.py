@@ -569,14 +569,7 @@ class TrustRegionProjection:
     def project(
         self, mean: torch.Tensor, chol: torch.Tensor, mean_old: torch.Tensor, chol_old: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Same as calling the layer.
-
-        :param mean: new means (K, n, d)
-        :param chol: new Cholesky factors (K, d, d)
-        :param mean_old: old means (K, n, d)
-        :param chol_old: old Cholesky factors (K, d, d)
-        :return: projected means (K, n, d) and projected Cholesky factors (K, d, d)
-        """
+        """Same as calling the layer (:meth:`__call__`, whose parameters it takes)."""
         _check_mean(mean, "mean")
         _check_chol(chol, "chol")
         if chol.shape[-1] != mean.shape[-1]:
