@@ -44,7 +44,7 @@ def _guard_hub_download() -> None:
     that are not found locally; without ``requests`` it is replaced by one that raises a clear error.
     """
     try:
-        import rl_zoo3.load_from_hub  # noqa: F401
+        import rl_zoo3.load_from_hub  # noqa: F401  (may fail: it needs requests, which rl-zoo3 does not declare)
     except ModuleNotFoundError as error:
         missing = error.name
 
@@ -106,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     """
     algos = register_algorithms()
     _guard_hub_download()
-    import rl_zoo3.enjoy
+    import rl_zoo3.enjoy  # after _guard_hub_download (it imports load_from_hub); patches gymnasium on import
 
     args = list(sys.argv[1:] if argv is None else argv)
     unsafe = "--unsafe-load" in args

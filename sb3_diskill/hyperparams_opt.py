@@ -30,6 +30,8 @@ from collections.abc import Callable
 from typing import Any
 
 import optuna
+import rl_zoo3.exp_manager
+import rl_zoo3.hyperparams_opt
 from rl_zoo3.callbacks import TrialEvalCallback
 
 from sb3_diskill.common.black_box_algorithm import BlackBoxAlgorithm
@@ -203,9 +205,6 @@ def register_samplers() -> None:
     Idempotent. ``rl_zoo3.exp_manager`` reads ``HYPERPARAMS_SAMPLER``/``HYPERPARAMS_CONVERTER`` (the dicts of
     ``rl_zoo3.hyperparams_opt``) and its module-level ``TrialEvalCallback`` when ``-optimize`` runs.
     """
-    import rl_zoo3.exp_manager
-    import rl_zoo3.hyperparams_opt
-
     for algo, sampler in SAMPLERS.items():
         rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = sampler
         rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = convert_params

@@ -24,6 +24,7 @@ Headless machines need an offscreen GL: ``MUJOCO_GL=egl`` (or ``osmesa``).
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import runpy
 import sys
@@ -31,8 +32,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import gymnasium as gym
+import imageio.v3 as iio
 import numpy as np
 import yaml
+from huggingface_sb3 import EnvironmentName
 
 from sb3_diskill.zoo import (
     BLACK_BOX_ALGORITHMS,
@@ -51,8 +54,7 @@ SHIPPED_VIDEOS_DIR = Path("videos")
 
 def _parser(algos: Sequence[str]) -> argparse.ArgumentParser:
     """rl-zoo3's ``record_video`` options (same names and defaults), ``--device`` and ``--format``."""
-    from huggingface_sb3 import EnvironmentName
-    from rl_zoo3.utils import StoreDict
+    from rl_zoo3.utils import StoreDict  # rl_zoo3 patches gymnasium's TimeLimit on import: only when the command runs
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", help="Environment ID", type=EnvironmentName, default="CartPole-v1")
@@ -113,8 +115,6 @@ def record_episodes(
     :return: number of frames written and the episode returns (n_episodes,)
     :raises ValueError: for ``n_episodes < 1``, ``every < 1`` or an env that does not render episodes
     """
-    import imageio.v3 as iio
-
     if int(n_episodes) != n_episodes or n_episodes < 1:
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes}")
     if every is not None and (int(every) != every or every < 1):
@@ -167,7 +167,7 @@ def video_folder(output_folder: str | None, log_path: str | Path) -> Path:
 
 
 def _record_black_box(args: argparse.Namespace) -> Path:
-    from rl_zoo3.utils import ALGOS, get_model_path
+    from rl_zoo3.utils import ALGOS, get_model_path  # rl_zoo3 patches gymnasium's TimeLimit on import
 
     env_name = args.env
     name_prefix, model_path, log_path = get_model_path(
@@ -205,8 +205,6 @@ def main(argv: Sequence[str] | None = None) -> Path | None:
     :return: the video file written for our algorithms (None for rl-zoo3's, whose script names its file)
     :raises ModelNotFoundError: without ``-f``, when neither ``logs`` nor the shipped models have the run
     """
-    import importlib
-
     algos = register_algorithms()
     importlib.import_module(ENV_PACKAGE)
     argv = list(sys.argv[1:] if argv is None else argv)

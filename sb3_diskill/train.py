@@ -33,6 +33,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
+from sb3_diskill.common.batched_vec_env import batched_or_dummy_vec_env
 from sb3_diskill.zoo import batches_envs, register_algorithms, zoo_argv
 
 
@@ -42,10 +43,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     :param argv: command-line arguments without the program name
     """
     register_algorithms()
-    import rl_zoo3.train
-    from rl_zoo3.exp_manager import ExperimentManager
-
-    from sb3_diskill.common.batched_vec_env import batched_or_dummy_vec_env
+    import rl_zoo3.train  # rl_zoo3 patches gymnasium's TimeLimit on import: only when the command runs
+    from rl_zoo3.exp_manager import ExperimentManager  # rl_zoo3 patches gymnasium's TimeLimit on import
 
     args = sys.argv[1:] if argv is None else argv
     program, saved, saved_cls = sys.argv[0], sys.argv, ExperimentManager.__dict__["default_vec_env_cls"]

@@ -42,6 +42,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
+
 from sb3_diskill.common.paper_settings import (
     HYPERPARAMS_DIR,
     PaperSettingsWarning,
@@ -155,9 +157,9 @@ def register_algorithms() -> dict[str, Any]:
 
     :return: rl-zoo3's (updated) algorithm table
     """
-    import rl_zoo3.utils
+    import rl_zoo3.utils  # rl_zoo3 patches gymnasium's TimeLimit on import; the evaluate CLI imports this module
 
-    from sb3_diskill.hyperparams_opt import register_samplers
+    from sb3_diskill.hyperparams_opt import register_samplers  # imports optuna and rl_zoo3 (see above)
 
     importlib.import_module(ENV_PACKAGE)
     algos = rl_zoo3.utils.ALGOS  # the one dict that train, enjoy and exp_manager read
@@ -183,7 +185,7 @@ def _build_with_chosen_settings() -> None:
 
     Idempotent: each method is wrapped once (marked by ``_sb3_diskill_chosen_settings``).
     """
-    from rl_zoo3.exp_manager import ExperimentManager
+    from rl_zoo3.exp_manager import ExperimentManager  # rl_zoo3 patches gymnasium's TimeLimit on import
 
     for name in _CONSTRUCTING_METHODS:
         method = getattr(ExperimentManager, name)
@@ -232,8 +234,6 @@ def warn_missing_entry(algo: str, env_id: str) -> bool:
 
 def _env_class(env_id: str) -> Any:
     """The class (or creator) a registered id makes, None for an unknown id (rl-zoo3 reports those itself)."""
-    import gymnasium as gym
-
     importlib.import_module(ENV_PACKAGE)
     if env_id not in gym.registry:
         return None
@@ -300,7 +300,7 @@ def run_folder(folder: str | Path, algo: str, env_name: str, exp_id: int = 0) ->
     :return: ``<folder>/<algo>/<env name>_<n>`` when it exists, or ``<folder>/<algo>`` when it holds
         ``<env name>.zip`` and no numbered run (rl-zoo3's ``--exp-id -1`` layout); None otherwise
     """
-    from rl_zoo3.utils import get_latest_run_id
+    from rl_zoo3.utils import get_latest_run_id  # rl_zoo3 patches gymnasium's TimeLimit on import
 
     if exp_id == 0:
         exp_id = get_latest_run_id(os.path.join(folder, algo), env_name)
@@ -331,7 +331,7 @@ def model_folder(algo: str, env_id: str, exp_id: int = 0, default: str = "logs",
     :return: the folder to give rl-zoo3
     :raises ModelNotFoundError: when no folder has a run, naming the folders searched
     """
-    from huggingface_sb3 import EnvironmentName
+    from huggingface_sb3 import EnvironmentName  # heavy (~0.25 s): the evaluate CLI imports this module
 
     env_name = env_id if isinstance(env_id, EnvironmentName) else EnvironmentName(env_id)
     if run_folder(default, algo, env_name, exp_id) is not None:

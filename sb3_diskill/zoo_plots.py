@@ -26,6 +26,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import matplotlib
+
 #: tool name -> rl-zoo3 module (each defines a function of the same name that parses ``sys.argv``)
 TOOLS: dict[str, str] = {
     "all_plots": "rl_zoo3.plots.all_plots",
@@ -68,7 +70,7 @@ def _is_number(text: str) -> bool:
 
 def _figure_saver(path: Path) -> Callable[..., None]:
     """A stand-in for ``plt.show``: writes the open figures (the first to ``path``, then ``path``-2, -3, ...)."""
-    from matplotlib import pyplot as plt
+    from matplotlib import pyplot as plt  # after main's matplotlib.use("Agg"), which must precede pyplot
 
     written: list[Path] = []
 
@@ -104,8 +106,6 @@ def main(argv: Sequence[str] | None = None) -> list[Path]:
         save = Path(arguments[index + 1])
         arguments = arguments[:index] + arguments[index + 2 :]
     if save is not None:
-        import matplotlib
-
         matplotlib.use("Agg")  # before pyplot is imported by the tool: no window
     module = importlib.import_module(TOOLS[tool])
     program, saved_argv = sys.argv[0], sys.argv

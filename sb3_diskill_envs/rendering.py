@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import gymnasium as gym
+import imageio.v3 as iio
 import numpy as np
 
 TILE_GAP = 4  # white pixels between two tiled episodes
@@ -52,8 +53,6 @@ def save_episode(
         give smaller files (e.g. the tiled GIFs of :mod:`sb3_diskill.evaluate.export`)
     :return: number of frames written
     """
-    import imageio.v3 as iio
-
     base = env.unwrapped
     if getattr(base, "render_mode", None) != "rgb_array":
         raise ValueError("env must be made with render_mode='rgb_array'")

@@ -737,7 +737,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         """SB3's callback set-up, plus the default TensorBoard analysis callback (``tensorboard_analysis_freq``)."""
-        from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback  # it imports plotting lazily
+        from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback  # matplotlib: ~1 s, not at import
 
         freq = getattr(self, "tensorboard_analysis_freq", DEFAULT_ANALYSIS_FREQ)  # older files lack it
         logs_tensorboard = any(isinstance(f, TensorBoardOutputFormat) for f in self.logger.output_formats)

@@ -146,7 +146,7 @@ def paper_hyperparams(algo: str, env_id: str) -> tuple[dict[str, Any], int | Non
         )
     schedules = {key: value for key, value in kwargs.items() if isinstance(value, str) and key in _SCHEDULE_KEYS}
     if schedules or isinstance(kwargs.get("policy_kwargs"), str):
-        import rl_zoo3.exp_manager  # heavy (optuna, ...): only for the entries that need it
+        import rl_zoo3.exp_manager  # heavy (~1.4 s: optuna, scipy), patches gymnasium's TimeLimit: only if needed
 
         kwargs.update(rl_zoo3.exp_manager.ExperimentManager._preprocess_schedules(schedules))
         if isinstance(kwargs.get("policy_kwargs"), str):  # rl-zoo3 evaluates it in its module (nn, th, ...)

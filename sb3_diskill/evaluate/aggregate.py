@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sb3_diskill.analysis.evaluation import load_evaluations
+from sb3_diskill.evaluate.aggregation import iqm_interval_estimates, rliable_available
 from sb3_diskill.evaluate.specs import ALGOS
 
 #: Diversity metrics of :func:`~sb3_diskill.analysis.evaluation.load_evaluations` (per checkpoint, averaged over the
@@ -40,9 +44,6 @@ def permutation_test(
     :param seed: seed of the random splits
     :return: p
     """
-    import itertools
-    import math
-
     x, y = np.asarray(a, dtype=np.float64).ravel(), np.asarray(b, dtype=np.float64).ravel()
     if not len(x) or not len(y):
         raise ValueError(f"permutation_test needs values of both groups, got {len(x)} and {len(y)}")
@@ -70,8 +71,6 @@ def collect_runs(
     :param out: the results folder
     :param finished_only: only runs with a ``summary.json`` (unfinished runs of a campaign left out)
     """
-    from sb3_diskill.analysis.evaluation import load_evaluations
-
     runs: dict[tuple[str, str], list[tuple[int, dict[str, np.ndarray]]]] = {}
     for npz in sorted(out.rglob("evaluations.npz")):
         run_dir = npz.parent
@@ -211,8 +210,6 @@ def _task_estimates(
     :param seed: seed of the bootstrap
     :param backend: ``"rliable"`` or ``"numpy"``
     """
-    from sb3_diskill.evaluate.aggregation import iqm_interval_estimates
-
     estimates = {
         metric: iqm_interval_estimates(
             {a: v[metric] for a, v in by_algo.items()}, reps, confidence, seed, backend=backend
@@ -306,8 +303,7 @@ def aggregate(
     :param finished_only: aggregate only finished runs (with a ``summary.json``)
     :return: one row per (task, algorithm, checkpoint)
     """
-    from sb3_diskill.evaluate.aggregation import rliable_available
-    from sb3_diskill.plots import plot_learning_curves
+    from sb3_diskill.plots import plot_learning_curves  # matplotlib: ~1 s, not for the CLI's start
 
     runs = {
         key: value

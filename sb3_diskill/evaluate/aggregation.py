@@ -20,7 +20,7 @@ def iqm(scores: np.ndarray) -> np.ndarray:
     :param scores: (n_runs, T)
     :return: (T,)
     """
-    from rliable import metrics
+    from rliable import metrics  # heavy (~1.6 s, scipy): not for the evaluate CLI's start
 
     scores = np.asarray(scores, dtype=np.float64)
     return np.array([metrics.aggregate_iqm(scores[:, t]) for t in range(scores.shape[1])])
@@ -37,7 +37,7 @@ def _rliable_library() -> Any | None:
     """
     if not _RLIABLE_LIBRARY:
         try:
-            from rliable import library
+            from rliable import library  # may fail (arch under pandas 3); heavy (~4 s)
 
             _RLIABLE_LIBRARY.append(library)
         except Exception as error:  # noqa: BLE001  (ImportError, or arch's TypeError under pandas 3)
@@ -59,7 +59,7 @@ def _numpy_interval_estimates(
     scores: np.ndarray, reps: int, confidence: float, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
     """Percentile bootstrap of the IQM over runs, vectorised (rliable's method for one task)."""
-    from scipy.stats import trim_mean
+    from scipy.stats import trim_mean  # heavy (~2 s): not for the evaluate CLI's start
 
     n_runs = scores.shape[0]
     idx = rng.integers(0, n_runs, size=(reps, n_runs))  # (reps, n_runs)
@@ -104,7 +104,7 @@ def iqm_interval_estimates(
         results = {name: _numpy_interval_estimates(s, reps, confidence, rng) for name, s in scores.items()}
         return {k: v[0] for k, v in results.items()}, {k: v[1] for k, v in results.items()}
 
-    from scipy.stats import trim_mean
+    from scipy.stats import trim_mean  # heavy (~2 s): not for the evaluate CLI's start
 
     def per_checkpoint_iqm(s: np.ndarray) -> np.ndarray:  # (n_runs, 1, T) -> (T,)
         # = [rliable.metrics.aggregate_iqm(s[..., t]) for t in range(T)], one vectorised call per resample

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import CSVOutputFormat
 
 from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback
 from sb3_diskill.saving.atomic import atomic_write_bytes, atomic_write_text
@@ -337,8 +338,6 @@ def restore_progress_csv(logger: Any, content: str) -> None:
     :param logger: the run's SB3 logger
     :param content: from :func:`trim_progress_csv`
     """
-    from stable_baselines3.common.logger import CSVOutputFormat
-
     if not content:
         return
     for output in logger.output_formats:

@@ -11,6 +11,7 @@ from typing import Any
 
 from sb3_diskill.evaluate.aggregate import aggregate
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
+from sb3_diskill.evaluate.export import export_trained
 from sb3_diskill.evaluate.launch import run_experiments
 from sb3_diskill.evaluate.runs import extendable_budget, keep_saved_settings, resume_mismatch
 from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, RunSpec, build_specs
@@ -303,7 +304,5 @@ def main(argv: Sequence[str] | None = None) -> int:
             log(f"error: {error}")
         return 1
     if args.export_trained:
-        from sb3_diskill.evaluate.export import export_trained
-
         export_trained(out, Path(args.export_trained), gif=not args.no_gif, log=log, algos=args.algos, envs=args.envs)
     return 1 if failed else 0

@@ -32,11 +32,18 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+import torch as th
 import yaml
 
+import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
+from sb3_diskill.analysis.diversity import evaluate_diversity
+from sb3_diskill.analysis.evaluation import black_box_env, evaluate_black_box, expert_params
+from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.specs import load_algo_class
 from sb3_diskill.saving.atomic import atomic_write_text
+from sb3_diskill_envs.rendering import TILE_GAP, save_episode
 
 #: Width (px) of the tiled frames of ``skills.gif``: GitHub shows a README image about 880 px wide, and a GIF's size
 #: grows with its pixels (the first 5LR ``skills.gif``, three 480 px tiles, was 2.6 MB).
@@ -45,7 +52,7 @@ SKILLS_GIF_WIDTH = 960
 
 def env_name(env_id: str) -> str:
     """rl-zoo3's folder name of an env id (``diskill/Reacher5L-v0`` -> ``diskill-Reacher5L-v0``)."""
-    from rl_zoo3.utils import EnvironmentName
+    from rl_zoo3.utils import EnvironmentName  # rl_zoo3 patches gymnasium's TimeLimit on import (and takes ~0.4 s)
 
     return str(EnvironmentName(env_id))
 
@@ -75,13 +82,10 @@ def solved_episode(model: Any, env: Any, n_candidates: int = 64, seed: int = 0) 
     :param seed: seed of the contexts and the expert choice
     :return: context (dc,), parameters (P,), whether it is solved (else the highest-return candidate)
     """
-    from sb3_diskill.analysis.evaluation import evaluate_black_box, expert_params
-
     result = evaluate_black_box(model, env, n_candidates, np.random.default_rng(seed))
     solved = np.flatnonzero(result.successes)
     index = int(solved[0]) if len(solved) else int(np.argmax(result.returns))
     policy = model.policy
-    import torch as th
 
     with th.no_grad():
         contexts = policy._as_contexts(result.contexts[index : index + 1])  # (1, dc)
@@ -107,11 +111,6 @@ def diverse_episodes(
     :return: contexts (B, dc) (the same context B times), parameters (B, P) and a description; None when no
         candidate has two successful skills
     """
-    import torch as th
-
-    from sb3_diskill.analysis.diversity import evaluate_diversity
-    from sb3_diskill.analysis.evaluation import black_box_env, expert_params
-
     bb_env = black_box_env(env)
     contexts = np.asarray(bb_env.sample_contexts(n_candidates, np.random.default_rng(seed)), dtype=np.float64)
     result = evaluate_diversity(model, bb_env, contexts)
@@ -149,10 +148,6 @@ def save_skills_gif(
     :param params: (S, P), one per skill
     :return: number of frames written
     """
-    import gymnasium as gym
-
-    from sb3_diskill_envs.rendering import TILE_GAP, save_episode
-
     side = min(480, (SKILLS_GIF_WIDTH - TILE_GAP * (len(contexts) - 1)) // len(contexts))
     env = gym.make(env_id, render_mode="rgb_array", **{**env_kwargs, "width": side, "height": side})
     try:
@@ -180,12 +175,6 @@ def export_trained(
     :param envs: only these tasks (None: all found)
     :return: the cards written
     """
-    import gymnasium as gym
-
-    import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
-    from sb3_diskill.evaluate import step_based
-    from sb3_diskill_envs.rendering import save_episode
-
     cards = []
     for (algo, env_id), runs in sorted(finished_runs(out).items()):
         if (algos is not None and algo not in algos) or (envs is not None and env_id not in envs):

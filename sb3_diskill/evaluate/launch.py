@@ -18,6 +18,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import torch as th
+
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
 from sb3_diskill.evaluate.paths import resolve_inside
 from sb3_diskill.evaluate.runs import (
@@ -80,8 +82,6 @@ def _init_worker(threads: int, stop_event: Any = None) -> None:
     reset_stop(stop_event)
     signal.signal(signal.SIGTERM, lambda signum, frame: request_stop())  # a run's RunCheckpoint chains to it
     limit_threads(threads)
-    import torch as th
-
     th.set_num_threads(threads)
 
 
@@ -203,7 +203,7 @@ def _on_sigterm(handler: Callable[[], None]) -> Iterator[None]:
 
 def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log: Callable[[str], None]) -> list:
     try:
-        import ray
+        import ray  # optional: the extra sb3-diskill[ray]
     except ImportError as error:
         raise SystemExit(
             f"--ray-address needs Ray, an optional extra: pip install 'sb3-diskill[ray]' ({error})"

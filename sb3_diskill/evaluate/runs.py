@@ -12,15 +12,26 @@ import io
 import json
 import os
 import shutil
+import subprocess
+import threading
 import time
 import traceback
+import zipfile
 from collections.abc import Callable
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.logger import TensorBoardOutputFormat, configure
+from stable_baselines3.common.utils import LinearSchedule
+from torch.utils.tensorboard import SummaryWriter
 
+import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
+from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback
 from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.checkpoints import (
     CHECKPOINT_NAME,
@@ -36,6 +47,7 @@ from sb3_diskill.evaluate.checkpoints import (
     trim_progress_csv,
     write_final_state,
 )
+from sb3_diskill.evaluate.policy_kwargs import eval_policy_kwargs
 from sb3_diskill.evaluate.specs import (
     RunSpec,
     analysis_plot_freq,
@@ -57,10 +69,6 @@ def _materialize(hyperparams: dict[str, Any]) -> dict[str, Any]:
     only literals, ``dict``/``list``/``tuple`` and torch's activation and optimiser classes are allowed
     (:func:`~sb3_diskill.common.safe_io.eval_policy_kwargs`); ``"lin_<x>"`` is a linear schedule from x to 0 (SB3's
     ``LinearSchedule``, which a saved model describes in plain data for ``load(safe=True)``)."""
-    from stable_baselines3.common.utils import LinearSchedule
-
-    from sb3_diskill.evaluate.policy_kwargs import eval_policy_kwargs
-
     kwargs = dict(hyperparams)
     if isinstance(kwargs.get("policy_kwargs"), str):
         kwargs["policy_kwargs"] = eval_policy_kwargs(kwargs["policy_kwargs"])
@@ -72,10 +80,6 @@ def _materialize(hyperparams: dict[str, Any]) -> dict[str, Any]:
 
 def make_env(env_id: str, env_kwargs: dict[str, Any], threads: int) -> Any:
     """``gym.make`` with ``num_threads=threads`` where the env takes it (MuJoCo batch execution)."""
-    import gymnasium as gym
-
-    import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
-
     kwargs = dict(env_kwargs)
     try:
         creator = gym.envs.registration.load_env_creator(gym.spec(env_id).entry_point)
@@ -172,8 +176,6 @@ class EvaluationWatch:
         )
 
     def _timed(self) -> Any:
-        import threading
-
         timer = threading.Timer(self.after_s, self._announce, args=(int(self.callback.num_timesteps),))
         timer.daemon = True
         start = time.perf_counter()
@@ -296,8 +298,6 @@ def code_version() -> str:
 
     :return: e.g. ``"fc8d4a6...+dirty"`` or ``"sb3-diskill 0.2.0"`` (installed without git)
     """
-    import subprocess
-
     root = Path(__file__).resolve().parents[2]
     try:
         commit = subprocess.run(
@@ -322,8 +322,6 @@ def code_version() -> str:
         ).stdout.strip()
         return commit + ("+dirty" if changes else "")
     except (OSError, subprocess.SubprocessError):
-        from importlib.metadata import PackageNotFoundError, version
-
         try:
             return f"sb3-diskill {version('sb3-diskill')}"
         except PackageNotFoundError:
@@ -372,8 +370,6 @@ def _extension_state(spec: dict[str, Any], run_dir: Path, old_budget: int) -> tu
         raise ValueError(
             f"cannot extend {run_dir}: a step-based run without {FINAL_STATE_NAME} (its training envs' state is lost)"
         )
-    import zipfile
-
     with zipfile.ZipFile(io.BytesIO(model_bytes)) as zf:  # SB3's zip: the counters are in its JSON "data"
         num_timesteps = int(json.loads(zf.read("data"))["num_timesteps"])
     seed = int(spec["seed"])
@@ -396,9 +392,6 @@ def _purge_tensorboard_after(logger: Any, step: int) -> None:
     :param step: the checkpoint's ``num_timesteps`` (the logger's step: episodes for black-box algorithms; the
         checkpoint's own iteration was logged at it before the checkpoint was written)
     """
-    from stable_baselines3.common.logger import TensorBoardOutputFormat
-    from torch.utils.tensorboard import SummaryWriter
-
     for output in logger.output_formats:
         if isinstance(output, TensorBoardOutputFormat):
             log_dir = output.writer.log_dir
@@ -576,8 +569,6 @@ def _attach_logger(spec: dict[str, Any], run_dir: Path, model: Any, start: _RunS
     """Give the model the run's logger (``<run_dir>/tb``: ``progress.csv``, TensorBoard where asked, stdout with
     ``verbose``); a continued run's kept ``progress.csv`` rows go back in and its later TensorBoard events are hidden.
     """
-    from stable_baselines3.common.logger import configure
-
     formats = ["csv"] + (["tensorboard"] if spec["tensorboard"] else []) + (["stdout"] if spec["verbose"] else [])
     logger = configure(str(run_dir / "tb"), formats)  # opens progress.csv anew: the kept rows go back in
     restore_progress_csv(logger, start.progress)
@@ -598,8 +589,6 @@ def _make_eval_checkpoint(
     :return: the evaluation callback, the :class:`~sb3_diskill.evaluate.checkpoints.RunCheckpoint`, and the test of
         whether the run may checkpoint now (a step-based run: at an episode start; None: always)
     """
-    from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback
-
     eval_kwargs = {
         "n_eval_contexts": spec["n_eval_contexts"],
         "eval_freq": spec["eval_freq"],
@@ -642,7 +631,7 @@ def _run_callbacks(
 ) -> list[BaseCallback]:
     """The callbacks of ``learn``: evaluation, checkpoint, progress lines and, with TensorBoard, the hyperparameters
     and the analysis plots (none in a run of fewer iterations than ``analysis_freq``: :func:`analysis_plot_freq`)."""
-    from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback
+    from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback  # matplotlib: ~1 s, not in the CLI
 
     callbacks = [eval_callback, checkpoint, RunProgress(label, spec["budget"], episodes=eval_callback.episodes_done)]
     if spec["tensorboard"] and not run.step_based:  # the Fig. 2 plots are of mixtures of experts
@@ -727,10 +716,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     :func:`_run_callbacks`, ``learn``, :func:`_save_final`, :func:`_close_attempt`.
     """
     limit_threads(spec["threads"])
-    import torch as th
-
     th.set_num_threads(spec["threads"])
-    from stable_baselines3.common.callbacks import CallbackList
 
     run_dir = Path(spec["run_dir"])
     summary: dict[str, Any] = {k: spec[k] for k in ("algo", "env_id", "seed", "budget", "policy")}

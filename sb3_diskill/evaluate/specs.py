@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import yaml
 
+import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.evaluate.paths import resolve_inside
 from sb3_diskill.evaluate.step_based import STEP_BASED_ALGOS, VEC_ENV_KEYS, horizon_of, step_twin
 from sb3_diskill.zoo import ABLATIONS
@@ -166,10 +168,6 @@ def check_env_id(env_id: str) -> None:
 
     :param env_id: env id given on the command line
     """
-    import gymnasium as gym
-
-    import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
-
     try:
         gym.spec(env_id)
     except gym.error.Error as error:

@@ -41,6 +41,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback, EvalResult
 from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
+from sb3_diskill_envs import STEP_BASED_IDS
 
 #: evaluate's step-based algorithms (class "module:Name", policy)
 STEP_BASED_ALGOS: dict[str, tuple[str, str]] = {"ppo": ("stable_baselines3.ppo:PPO", "MlpPolicy")}
@@ -59,8 +60,6 @@ def step_twin(env_id: str) -> str:
     :return: the twin's id
     :raises ValueError: a task without a step-based twin
     """
-    from sb3_diskill_envs import STEP_BASED_IDS
-
     name, _, version = env_id.rpartition("-")
     twin = f"{name}Step-{version}"
     if twin not in STEP_BASED_IDS:
@@ -71,8 +70,6 @@ def step_twin(env_id: str) -> str:
 
 def horizon_of(twin: str) -> int:
     """The fixed episode length of a step-based id (its ``max_episode_steps``)."""
-    import sb3_diskill_envs  # noqa: F401  (registers the ids)
-
     steps = gym.spec(twin).max_episode_steps
     if not steps:
         raise ValueError(f"{twin} has no max_episode_steps: step-based runs need a fixed horizon")
@@ -91,8 +88,6 @@ def make_training_env(
     :param env_kwargs: keyword arguments of the envs (the black-box env of the run gets the same)
     :return: the VecEnv
     """
-    import sb3_diskill_envs  # noqa: F401
-
     n_envs = int(vec_env.get("n_envs", 1))
     venv: VecEnv = make_vec_env(twin, n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=BatchedStepVecEnv)
     if vec_env.get("normalize"):

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill_envs.tasks.reacher import GOAL_RADIUS, LINK_LENGTHS
 
 
 @dataclass
@@ -110,8 +111,6 @@ def reacher_tip_paths(env: Any, contexts: np.ndarray, params: np.ndarray) -> Tas
     The path starts at the straight initial arm; the pose is the arm at the end of the desired
     trajectory. (The executed path differs from the desired one by the PD tracking error.)
     """
-    from sb3_diskill_envs.tasks.reacher import GOAL_RADIUS, LINK_LENGTHS
-
     pos, _ = env.desired_trajectories(contexts, params)  # (B, T, 5)
     pos = np.concatenate([np.zeros_like(pos[:, :1]), pos], axis=1)  # (B, T + 1, 5) from the initial state
     joints = planar_arm_fk(pos, LINK_LENGTHS)  # (B, T + 1, 6, 2)
