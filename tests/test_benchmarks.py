@@ -47,6 +47,7 @@ def test_monitor_rows_benchmark_reports_its_share() -> None:
     assert re.search(r"10 episodes per batch, 2 batches: median [0-9.]+ ms, min [0-9.]+ ms; [0-9.]+% of a", out), out
 
 
+@pytest.mark.slow  # a benchmark's smoke test: ~9 s quiet (make test-all runs it)
 def test_episodes_benchmark_one_task() -> None:
     out = run_benchmark(
         "episodes.py", "--batch", "4", "--repeats", "1", "--memory-batch", "8", "--ids", "diskill/Reacher5L-v0"
@@ -83,6 +84,7 @@ def test_learning_benchmark_reports_the_committed_5lr_table() -> None:
     assert re.search(r"\| lindiskill \| -112\.0 \| .* \| -36\.2 \| \d+ \|", first_table), out
 
 
+@pytest.mark.slow  # a benchmark's smoke test: ~8 s quiet, two interpreters (make test-all runs it)
 def test_threads_benchmark_one_measurement() -> None:
     out = run_benchmark("threads.py", "--episodes", "25", "--threads", "1", "--busy", "0", "--repeats", "1")
     assert re.search(r"\| 0 \| 1 \| [0-9.]+ \| [0-9.]+ \| [0-9.]+ -> [0-9.]+ \|", out), out

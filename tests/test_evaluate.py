@@ -278,6 +278,7 @@ def test_cli_two_algos_two_seeds_local_processes(tmp_path):
         assert {r["algo"] for r in csv.DictReader(f)} == {"bbrl"}  # --aggregate-only selects
 
 
+@pytest.mark.slow  # the optional ray extra starts a local cluster: ~7 s quiet (make test-all runs it)
 def test_ray_backend(tmp_path):
     if importlib.util.find_spec("ray") is None:
         with pytest.raises(SystemExit, match=r"sb3-diskill\[ray\]"):
