@@ -1,5 +1,5 @@
-"""Issue 36: a short run logs its analysis figures at the end of ``learn``, the figures degrade to what a task
-supports (a 1-D context, no path extractor) without warnings, and readability fixes of the figures."""
+"""The analysis figures: a short run logs them at the end of ``learn``, they degrade to what a task supports (a 1-D
+context, no path extractor) without warnings, and each has a legend and named axes."""
 
 from __future__ import annotations
 
