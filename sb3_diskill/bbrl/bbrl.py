@@ -17,7 +17,7 @@ import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.bbrl.policies import BBRLPolicy
 from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
 from sb3_diskill.common.iteration_batch import IterationBatch
-from sb3_diskill.moe import gaussian
+from sb3_diskill.moe import gaussian, sample_reuse
 from sb3_diskill.moe.updates import normalize_per_expert
 
 
@@ -55,6 +55,13 @@ class BBRL(BlackBoxAlgorithm):
         autograd for W2 and Frobenius)
     :param normalize_advantages: standardise the advantages
     :param init_std: initial standard deviation of the expert
+    :param reuse_iterations: M, the past iterations whose samples the expert update reuses with truncated,
+        self-normalised importance weights against the current expert (:mod:`sb3_diskill.moe.sample_reuse`: the
+        estimator and its derivation); the samples are kept in a buffer of M iterations saved with the model. 0
+        (default): the paper's update, bit for bit. The critic fits only the iteration's own samples
+    :param reuse_weight_clip: c_max, the truncation of the importance weights of the kept samples (Retrace /
+        V-trace); default 1 (:data:`~sb3_diskill.moe.sample_reuse.DEFAULT_WEIGHT_CLIP`): a kept sample never
+        weighs more than a fresh one
     :param stats_window_size: window of the rolling episode statistics
     :param tensorboard_log: TensorBoard log folder (None: no TensorBoard)
     :param policy_kwargs: extra keyword arguments of the policy
@@ -92,6 +99,8 @@ class BBRL(BlackBoxAlgorithm):
         expert_update_backend: str = "auto",
         normalize_advantages: bool = True,
         init_std: float = 1.0,
+        reuse_iterations: int = 0,
+        reuse_weight_clip: float = sample_reuse.DEFAULT_WEIGHT_CLIP,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -106,6 +115,7 @@ class BBRL(BlackBoxAlgorithm):
         self._check_integers(2, samples_per_iteration=samples_per_iteration)
         self._init_trust_region_experts(**self._trust_region_arguments(locals()))
         self.samples_per_iteration = int(samples_per_iteration)
+        self._init_sample_reuse(reuse_iterations, reuse_weight_clip)
         self._init_black_box_state(seed)
         if _init_setup_model:
             self._setup_model()
@@ -125,9 +135,10 @@ class BBRL(BlackBoxAlgorithm):
 
     def _setup_model(self) -> None:
         self._setup_trust_region_policy(self._policy_kwargs())
+        self._setup_reuse_buffer(1, self.samples_per_iteration)  # (M, 1, n, D) the kept samples
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return ["policy", "policy.expert_optimizer", "policy.critic_optimizer"], []
+        return ["policy", "policy.expert_optimizer", "policy.critic_optimizer"], self._reuse_torch_variables()
 
     def _iteration(self, callback: BaseCallback) -> bool:
         policy = self.policy
@@ -139,21 +150,53 @@ class BBRL(BlackBoxAlgorithm):
         start = self._time("execute", start)
         continue_training = self._on_episodes(callback, returns_np, infos)
         batch = batch.with_returns(self._as_tensor(returns_np, batch.params))  # (1, n)
-        with th.no_grad():
-            advantages = batch.executed_returns() - policy.critics(batch.contexts)  # (1, n) R - V(c)
-            if self.normalize_advantages:
-                advantages = normalize_per_expert(advantages)
+        if self._reuses_samples():  # the kept samples of the last M iterations too (sb3_diskill.moe.sample_reuse)
+            expert_batch, advantages, log_b_theta, reuse_stats = self._reuse_terms(batch)
+        else:
+            expert_batch, reuse_stats = batch, {}
+            with th.no_grad():
+                advantages = batch.executed_returns() - policy.critics(batch.contexts)  # (1, n) R - V(c)
+                if self.normalize_advantages:
+                    advantages = normalize_per_expert(advantages)
         # transactions (BlackBoxAlgorithm._update): an update with non-finite values is undone and skipped
         with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
-            update.stats = self._trust_region_expert_update(batch, advantages, 0.0)  # no entropy terms
+            update.stats = self._trust_region_expert_update(expert_batch, advantages, 0.0)  # no entropy terms
         stats = update.stats
+        stats.update(reuse_stats)
         start = self._time("expert_update", start)
         with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
             update.stats = self._critic_update(batch)
         stats.update(update.stats)
         self._time("critic_update", start)
+        if self._reuses_samples():
+            self._push_samples(batch, log_b_theta)  # contexts from the env's fixed p(c): log b(c) = 0
         self._train_stats = stats
         return continue_training
+
+    def _reuse_terms(self, batch: IterationBatch) -> tuple[IterationBatch, th.Tensor, th.Tensor, dict[str, float]]:
+        """The expert update's samples and weighted advantages with the kept samples (before the update).
+
+        Weights ``min(pi_old(theta|c) / b(theta|c), c_max)``, self-normalised, this iteration's samples 1
+        (:func:`~sb3_diskill.moe.sample_reuse.reuse_weights`); advantages ``w~ standardise_w(R - V(c))``.
+
+        :param batch: the executed batch (1, n)
+        :return: the batch of fresh and kept samples (1, n + m n), its advantages (1, n + m n), log pi_old of the
+            fresh samples (1, n) (their behaviour density, kept with them) and statistics
+        """
+        policy, n = self.policy, batch.samples_per_group
+        replay = self._replay_samples(batch.params)
+        contexts = th.cat([batch.contexts, replay.contexts], dim=1)  # (1, n + m n, dc)
+        params = th.cat([batch.params, replay.params], dim=1)
+        returns = th.cat([batch.executed_returns(), replay.returns], dim=1)  # (1, n + m n)
+        with th.no_grad():
+            log_theta = self._expert_log_probs(contexts, params)  # (1, n + m n) log pi_old(theta|c)
+            weights = sample_reuse.reuse_weights(n, log_theta[:, n:], replay.log_b_theta, self.reuse_weight_clip)
+            advantages = returns - policy.critics(contexts)  # R - V(c)
+            if self.normalize_advantages:
+                advantages = sample_reuse.weighted_standardize(advantages, weights)
+            advantages = weights * advantages
+        combined = IterationBatch(contexts=contexts, params=params, returns=returns)
+        return combined, advantages, log_theta[:, :n], self._reuse_stats(weights, n)
 
     def _sample_batch(self) -> tuple[np.ndarray, IterationBatch]:
         """The sampling phase: ``samples_per_iteration`` contexts from the env and one parameter vector each.

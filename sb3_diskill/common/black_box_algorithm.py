@@ -44,6 +44,7 @@ from sb3_diskill.common.paper_settings import (
     paper_hyperparams,
     settings_chosen,
 )
+from sb3_diskill.moe import gaussian, sample_reuse
 from sb3_diskill.moe.policies import predict_contexts
 from sb3_diskill.moe.projections import TrustRegionProjection
 from sb3_diskill.moe.updates import (
@@ -555,6 +556,68 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             self.full_kl_regression,
             getattr(self, "expert_update_backend", "auto"),  # files saved before the option: auto
         )
+
+    # ------------------------------------------------------------------ sample reuse (sb3_diskill.moe.sample_reuse)
+    def _init_sample_reuse(self, reuse_iterations: int, reuse_weight_clip: float) -> None:
+        """Check and store M (``reuse_iterations``) and c_max (``reuse_weight_clip``); see
+        :mod:`sb3_diskill.moe.sample_reuse`."""
+        sample_reuse.check_reuse_arguments(reuse_iterations, reuse_weight_clip)
+        self.reuse_iterations = int(reuse_iterations)
+        self.reuse_weight_clip = float(reuse_weight_clip)
+
+    def _reuses_samples(self) -> bool:
+        """Whether the updates read the kept samples of past iterations (M > 0; files saved before the option: no)."""
+        return getattr(self, "reuse_iterations", 0) > 0
+
+    def _setup_reuse_buffer(self, num_groups: int, samples: int) -> None:
+        """The empty buffer of the last M iterations' samples, (M, K, n, dc + dtheta + 3) (a torch variable).
+
+        :param num_groups: K, the experts
+        :param samples: n, each expert's samples per iteration
+        """
+        context_dim, param_dim = self.observation_space.shape[0], self.action_space.shape[0]
+        self.reuse_buffer = sample_reuse.empty_buffer(
+            getattr(self, "reuse_iterations", 0), num_groups, samples, context_dim, param_dim
+        )
+
+    def _reuse_torch_variables(self) -> list[str]:
+        """``["reuse_buffer"]`` where M > 0, else none (a file without reuse is written as before the option)."""
+        return ["reuse_buffer"] if self._reuses_samples() else []
+
+    def _replay_samples(self, like: th.Tensor) -> sample_reuse.ReplaySamples:
+        """The kept samples of every expert, (K, m n, ...), in the dtype and device of ``like``."""
+        return sample_reuse.replay(self.reuse_buffer, self.observation_space.shape[0], like)
+
+    def _expert_log_probs(self, contexts: th.Tensor, params: th.Tensor) -> th.Tensor:
+        """log pi(theta|c,o) of each expert's samples under its current expert, (K, N).
+
+        :param contexts: (K, N, dc)
+        :param params: (K, N, dtheta)
+        """
+        mean, chol = self.policy.experts(contexts)  # (K, N, dtheta), (K, dtheta, dtheta)
+        return gaussian.log_prob(params, mean, chol[:, None])
+
+    def _push_samples(
+        self, batch: IterationBatch, log_b_theta: th.Tensor, log_b_context: th.Tensor | None = None
+    ) -> None:
+        """Keep the executed batch in the buffer (the oldest iteration falls off).
+
+        :param batch: the executed batch
+        :param log_b_theta: (K, n) log pi_b(theta|c,o) of the policy that drew it
+        :param log_b_context: (K, n) log pi_b(c|o); None: contexts from the env alone (zeros)
+        """
+        returns = batch.executed_returns()
+        log_b_context = th.zeros_like(log_b_theta) if log_b_context is None else log_b_context
+        self.reuse_buffer = sample_reuse.push(
+            self.reuse_buffer, batch.contexts, batch.params, returns, log_b_theta, log_b_context
+        )
+
+    @staticmethod
+    def _reuse_stats(weights: th.Tensor, fresh: int) -> dict[str, float]:
+        """``reuse_samples`` (kept samples per expert) and ``reuse_ess`` (the mean effective sample size
+        (sum w)^2 / sum w^2 per expert, out of n + m n) for the logger."""
+        ess = weights.sum(dim=1).square() / weights.square().sum(dim=1)
+        return {"reuse_samples": float(weights.shape[1] - fresh), "reuse_ess": ess.mean().item()}
 
     def _critic_update(self, batch: IterationBatch) -> dict[str, float]:
         """The critics' regression of the batch's returns on its contexts.

@@ -18,7 +18,7 @@ from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAUL
 from sb3_diskill.common.iteration_batch import IterationBatch
 from sb3_diskill.diskill.context_objective import ContextObjective
 from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
-from sb3_diskill.moe import gaussian
+from sb3_diskill.moe import gaussian, sample_reuse
 from sb3_diskill.moe.energy_backprop import EnergyBackprop, supports_energy_backprop
 from sb3_diskill.moe.mixture import active_experts, log_gating, log_responsibilities
 from sb3_diskill.moe.updates import clip_grad_norm_per_member, normalize_per_expert
@@ -61,6 +61,33 @@ class DiSkilLBatch(IterationBatch):
     log_ctx_old: th.Tensor  # (K, N)
     log_gating_old: th.Tensor  # (K, N)
     log_gating_samples: th.Tensor  # (K, K*n)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ReuseTerms:
+    """An iteration's samples with each expert's kept ones, fixed before the updates (reuse_iterations > 0).
+
+    Each expert's n fresh samples come first, then its m n kept ones (newest iteration first).
+
+    :param batch: (K, n + m n) contexts, parameters and returns of the fresh and kept samples
+    :param kept_contexts: (K, m n, dc) the kept samples' contexts
+    :param weights: (K, n + m n) the self-normalised truncated importance weights (fresh: 1 before normalising)
+    :param advantages: (K, n + m n) the weighted expert rewards of Eq. 7, ``w~ standardise_w(r)``
+    :param log_gating_samples: (K, K (n + m n)) log pi_old(o'|c) of every sample under every expert o' (column
+        o (n + m n) + i is sample i of expert o), normalised over the iteration's env batch
+    :param log_b_theta: (K, n) log pi_old(theta|c,o) of the fresh samples, kept with them as their behaviour
+    :param log_b_context: (K, n) log pi_old(c|o) of the fresh samples (over the env batch), kept with them
+    :param stats: for the logger
+    """
+
+    batch: IterationBatch
+    kept_contexts: th.Tensor
+    weights: th.Tensor
+    advantages: th.Tensor
+    log_gating_samples: th.Tensor
+    log_b_theta: th.Tensor
+    log_b_context: th.Tensor
+    stats: dict[str, float]
 
 
 class DiSkilL(BlackBoxAlgorithm):
@@ -134,6 +161,15 @@ class DiSkilL(BlackBoxAlgorithm):
         with :class:`~sb3_diskill.diskill.context_objective.ContextObjective`: the same update to rounding, about
         0.4x the time), ``"autograd"`` (``loss.backward()``, the reference) or ``"auto"`` (default: fused where the
         energy networks are tanh MLPs, autograd for other activations)
+    :param reuse_iterations: M, the past iterations whose samples each expert keeps and reuses in the expert update
+        (Eq. 7) and the context update (Eq. 8) with truncated, self-normalised importance weights against the
+        current, pre-update policy, inside the same trust regions (:mod:`sb3_diskill.moe.sample_reuse`: the
+        estimator and its derivation); the buffer of M iterations is saved with the model. 0 (default): the
+        paper's algorithm, bit for bit. The critic fits only the iteration's own samples. M > 0 needs the
+        ``"env_batch"`` normalisations and the autograd context update (``"auto"`` picks it)
+    :param reuse_weight_clip: c_max, the truncation of the kept samples' importance weights
+        ``pi_old(c|o) pi_old(theta|c,o) / (b(c|o) b(theta|c,o))`` (Retrace / V-trace); default 1
+        (:data:`~sb3_diskill.moe.sample_reuse.DEFAULT_WEIGHT_CLIP`): a kept sample never weighs more than a fresh one
     :param num_reference_contexts: size of the reference context batch for the gating at inference
     :param stats_window_size: window of the rolling episode statistics
     :param tensorboard_log: TensorBoard log folder (None: no TensorBoard)
@@ -188,6 +224,8 @@ class DiSkilL(BlackBoxAlgorithm):
         gating_normalization: str = "env_batch",
         curriculum: bool = True,
         context_update_backend: str = "auto",
+        reuse_iterations: int = 0,
+        reuse_weight_clip: float = sample_reuse.DEFAULT_WEIGHT_CLIP,
         num_reference_contexts: int = 5000,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -232,6 +270,22 @@ class DiSkilL(BlackBoxAlgorithm):
                 f"context_update_backend must be one of {_CONTEXT_BACKENDS}, got {context_update_backend!r}"
             )
         self.context_update_backend = context_update_backend
+        self._init_sample_reuse(reuse_iterations, reuse_weight_clip)
+        if self.reuse_iterations > 0:
+            if context_update_backend == "fused":
+                raise ValueError(
+                    'context_update_backend="fused" has no per-sample weights: with reuse_iterations > 0 use '
+                    f'context_update_backend="auto" or "autograd" (got reuse_iterations={reuse_iterations})'
+                )
+            for name, value in (
+                ("context_ratio_normalization", context_ratio_normalization),
+                ("gating_normalization", gating_normalization),
+            ):
+                if value != "env_batch":
+                    raise ValueError(
+                        f'reuse_iterations > 0 needs {name}="env_batch" (the kept contexts are not in the '
+                        f"iteration's env batch), got {name}={value!r} with reuse_iterations={reuse_iterations}"
+                    )
         self.baseline_window = int(baseline_window)
         self.context_ratio_normalization = context_ratio_normalization
         self.gating_normalization = gating_normalization
@@ -270,12 +324,13 @@ class DiSkilL(BlackBoxAlgorithm):
         self.return_history = th.full(
             (self.baseline_window, self.num_experts, self.samples_per_expert), float("nan"), dtype=th.float64
         )
+        self._setup_reuse_buffer(self.num_experts, self.samples_per_expert)  # (M, K, n, D) the kept samples
         if self.env is not None and not self._loading():  # a loaded policy's reference batch is in its state dict
             self.policy.set_reference_contexts(self._sample_contexts(self.num_reference_contexts))
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.expert_optimizer", "policy.critic_optimizer", "policy.context_optimizer"]
-        return state_dicts, ["return_history"]
+        return state_dicts, ["return_history", *self._reuse_torch_variables()]
 
     # ------------------------------------------------------------------------------ one iteration
     def _iteration(self, callback: BaseCallback) -> bool:
@@ -291,11 +346,16 @@ class DiSkilL(BlackBoxAlgorithm):
         batch = batch.with_returns(self._as_tensor(returns_np, batch.params))  # (K, n)
 
         # Expert update, Eq. 7: r = (R - V_old(c)) + alpha log pi_old(o|c,theta).
-        advantages = self._expert_advantages(batch)  # (K, n)
+        if self._reuses_samples():  # with the kept samples of the last M iterations (sb3_diskill.moe.sample_reuse)
+            reuse = self._reuse_terms(batch)
+            expert_batch, advantages = reuse.batch, reuse.advantages  # (K, n + m n)
+        else:
+            reuse, expert_batch = None, batch
+            advantages = self._expert_advantages(batch)  # (K, n)
         # Every update is a transaction (BlackBoxAlgorithm._update): one with a non-finite loss, gradient or new
         # parameter (e.g. a return of 1e39 overflows the float32 context update) is undone and skipped.
         with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
-            update.stats = self._trust_region_expert_update(batch, advantages, self.alpha)
+            update.stats = self._trust_region_expert_update(expert_batch, advantages, self.alpha)
         stats = update.stats
         start = self._time("expert_update", start)
         with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
@@ -306,9 +366,12 @@ class DiSkilL(BlackBoxAlgorithm):
         with self._update(
             "context_update", [policy.context_dist], [policy.context_optimizer], attributes=["return_history"]
         ) as update:  # the return window too: a skipped update leaves no return in the baseline
-            update.stats = self._context_update(batch)
+            update.stats = self._context_update(batch) if reuse is None else self._context_update_reuse(batch, reuse)
         stats.update(update.stats)
         self._time("context_update", start)
+        if reuse is not None:
+            stats.update(reuse.stats)
+            self._push_samples(batch, reuse.log_b_theta, reuse.log_b_context)
 
         stats["active_experts"] = self._record_mixture_stats(batch)
         self._train_stats = stats
@@ -531,3 +594,134 @@ class DiSkilL(BlackBoxAlgorithm):
         gating = (probs * objective.gating_term).sum(dim=1)  # (K,)
         loss = -(surrogate + self.beta * entropy + (self.beta - self.alpha) * gating).sum()
         return loss, entropy
+
+    # ------------------------------------------------------------------------------ sample reuse (M > 0)
+    def _kept_log_context_probs(self, env_contexts: th.Tensor, kept: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """log pi(c|o') of the kept contexts under every expert o', normalised over the env batch (Eq. 6).
+
+        :param env_contexts: (N, dc) the iteration's env batch (the normaliser)
+        :param kept: (K, m n, dc) each expert's kept contexts
+        :return: (K', K, m n) under every expert o', in the energy networks' dtype, and (K', 1) the normalisers
+        """
+        context_dist = self.policy.context_dist
+        log_z = th.logsumexp(context_dist.energies(env_contexts), dim=1, keepdim=True)  # (K', 1)
+        energies = context_dist.energies(kept)  # (K', K, m n)
+        return energies - log_z[:, :, None], log_z
+
+    def _reuse_terms(self, batch: DiSkilLBatch) -> ReuseTerms:
+        """The fresh and kept samples of every expert, their weights and the expert update's advantages.
+
+        Computed before any update, so pi_old is the policy that drew the fresh samples. A kept sample j of expert
+        o gets ``min(pi_old(c_j|o) pi_old(theta_j|c_j,o) / (b(c_j|o) b(theta_j|c_j,o)), c_max)``, both pi(c|o)
+        normalised over an env batch (pi_old over this iteration's, b over its own), then the weights of every
+        expert are self-normalised (:func:`~sb3_diskill.moe.sample_reuse.reuse_weights`). The rewards are Eq. 7's,
+        ``(R - V_old(c)) + alpha log pi_old(o|c,theta)``, for the kept samples as for the fresh, standardised
+        with the weighted moments and multiplied by the weights.
+
+        :param batch: the executed batch
+        :return: the terms
+        """
+        policy, n, num_experts = self.policy, batch.samples_per_group, batch.num_groups
+        replay = self._replay_samples(batch.params)
+        kept = replay.contexts.shape[1]  # m n
+        contexts = th.cat([batch.contexts, replay.contexts], dim=1)  # (K, n + m n, dc)
+        params = th.cat([batch.params, replay.params], dim=1)
+        returns = th.cat([batch.executed_returns(), replay.returns], dim=1)  # (K, n + m n)
+        own = th.arange(num_experts, device=contexts.device)
+        with th.no_grad():
+            log_ctx_kept, _ = self._kept_log_context_probs(batch.env_contexts, replay.contexts)
+            log_ctx_kept = log_ctx_kept.to(returns.dtype)  # (K', K, m n)
+            log_gating_kept = log_gating(log_ctx_kept.reshape(num_experts, -1)).reshape(log_ctx_kept.shape)
+            fresh_gating = batch.log_gating_samples.reshape(num_experts, num_experts, n)  # (K', K, n)
+            log_gating_samples = th.cat([fresh_gating, log_gating_kept], dim=2).reshape(num_experts, -1)
+            log_theta = self._expert_log_probs(contexts, params)  # (K, n + m n) log pi_old(theta|c,o)
+            log_target = log_ctx_kept[own, own] + log_theta[:, n:]  # (K, m n)
+            log_behaviour = replay.log_b_context + replay.log_b_theta
+            weights = sample_reuse.reuse_weights(n, log_target, log_behaviour, self.reuse_weight_clip)
+            log_resp_old = self._own_log_responsibilities(contexts, params, log_gating_samples)  # (K, n + m n)
+            advantages = returns - policy.critics(contexts) + self.alpha * log_resp_old
+            if self.normalize_advantages:
+                advantages = sample_reuse.weighted_standardize(advantages, weights)
+            advantages = weights * advantages
+        stats = self._reuse_stats(weights, n)
+        stats["reuse_weight_kept_mean"] = weights[:, n:].mean().item() if kept else 1.0
+        return ReuseTerms(
+            batch=IterationBatch(contexts=contexts, params=params, returns=returns),
+            kept_contexts=replay.contexts,
+            weights=weights,
+            advantages=advantages,
+            log_gating_samples=log_gating_samples,
+            log_b_theta=log_theta[:, :n],
+            log_b_context=batch.log_ctx_old.gather(1, batch.idx),
+            stats=stats,
+        )
+
+    def _reuse_log_probs(self, inputs: th.Tensor, kept: th.Tensor, idx: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """log pi(c|o) over the env batch and at every expert's fresh and kept samples (the kept ones' normaliser
+        is the env batch's too).
+
+        :param inputs: (N, dc) the env batch
+        :param kept: (K, m n, dc) the kept contexts
+        :param idx: (K, n) env-batch indices of the fresh samples
+        :return: (K, N) and (K, n + m n)
+        """
+        context_dist = self.policy.context_dist
+        energies = context_dist.energies(inputs)  # (K, N)
+        log_z = th.logsumexp(energies, dim=1, keepdim=True)  # (K, 1)
+        log_ctx = energies - log_z  # (K, N), Eq. 6
+        own = th.arange(idx.shape[0], device=idx.device)
+        kept_energies = context_dist.energies(kept)[own, own]  # (K, m n) each expert at its own kept contexts
+        return log_ctx, th.cat([log_ctx.gather(1, idx), kept_energies - log_z], dim=1)
+
+    def _context_update_reuse(self, batch: DiSkilLBatch, reuse: ReuseTerms) -> dict[str, float]:
+        """The context update (Eq. 8) with the kept samples: ``mean_i w~_i min(r_i R_i, clip(r_i) R_i)`` (autograd).
+
+        As :meth:`_context_update`, with every expert's kept samples after its fresh ones: their rewards are
+        recomputed with the updated experts, their ratio ``pi(c|o) / pi_old(c|o)`` normalises pi over the env batch,
+        and every sample's surrogate is weighted with :attr:`ReuseTerms.weights`. The entropy and gating terms are
+        those of :meth:`_context_update`; the baseline is the fresh returns' window.
+
+        :param batch: the executed batch
+        :param reuse: the terms fixed before the updates
+        :return: the update's statistics
+        """
+        policy, combined, log_ctx_old = self.policy, reuse.batch, batch.log_ctx_old
+        context_dist, optimizer = policy.context_dist, policy.context_optimizer
+        with th.no_grad():
+            log_resp = self._own_log_responsibilities(combined.contexts, combined.params, reuse.log_gating_samples)
+            expert_entropy = gaussian.entropy(policy.experts.cholesky())  # (K,)
+            baseline = self._context_baseline(batch.executed_returns())  # (K, 1)
+            reward = combined.executed_returns() - baseline + self.alpha * (log_resp + expert_entropy[:, None])
+            ctx_dtype = next(context_dist.parameters()).dtype
+            inputs = batch.env_contexts.to(ctx_dtype)  # (N, dc)
+            kept = reuse.kept_contexts.to(ctx_dtype)  # (K, m n, dc)
+            reward, weights = reward.to(ctx_dtype), reuse.weights.to(ctx_dtype)
+            _, log_p_old = self._reuse_log_probs(inputs, kept, batch.idx)  # (K, n + m n) under pi_old
+            log_gating_old = batch.log_gating_old
+            gating_term = (log_gating_old if self.curriculum else th.zeros_like(log_gating_old)).to(ctx_dtype)
+        clip, parameters = self.context_clip_range, list(context_dist.parameters())
+        loss, entropy = th.zeros(()), th.zeros(())
+        for _ in range(self.context_epochs):
+            log_ctx, log_p = self._reuse_log_probs(inputs, kept, batch.idx)
+            ratio = th.exp(log_p - log_p_old)  # (K, n + m n)
+            clipped = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward)
+            surrogate = (weights * clipped).mean(dim=1)  # (K,)
+            probs = log_ctx.exp()
+            entropy = -(probs * log_ctx).sum(dim=1)  # (K,)
+            gating = (probs * gating_term).sum(dim=1)  # (K,)
+            loss = -(surrogate + self.beta * entropy + (self.beta - self.alpha) * gating).sum()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            clip_grad_norm_per_member(parameters, self.context_max_grad_norm)
+            optimizer.step()
+            loss, entropy = loss.detach(), entropy.detach()
+        with th.no_grad():
+            log_ctx = policy.batch_log_context_probs(batch.env_contexts)
+            kl = (log_ctx_old.exp() * (log_ctx_old - log_ctx)).sum(dim=1).mean().item()
+        return {
+            "context_loss": loss.item(),
+            "context_entropy": entropy.mean().item(),
+            "context_kl": kl,
+            "context_reward_mean": reward.mean().item(),
+            "context_baseline_mean": baseline.mean().item(),
+        }
