@@ -48,6 +48,7 @@ def test_defaults_are_the_update_without_the_arguments_bit_for_bit(name):
     assert_same_state(policy_state(runs[0]), policy_state(runs[1]))
     assert runs[0]._rng.bit_generator.state == runs[1]._rng.bit_generator.state
     assert "reuse_buffer" not in runs[0]._get_torch_save_params()[1]  # files without reuse are written as before
+    assert "reuse_buffer" in runs[0]._excluded_save_params()
     assert not any(key.startswith("reuse") for key in runs[0]._train_stats)
 
 

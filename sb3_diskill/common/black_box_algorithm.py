@@ -1009,6 +1009,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             "_last_returns",
             "_timings",
             "_warned_skipped_update",
+            *([] if self._reuses_samples() else ["reuse_buffer"]),  # M = 0: the empty buffer, rebuilt on load
         ]
 
     @staticmethod
