@@ -212,3 +212,61 @@ def test_an_interrupted_iteration_leaves_the_buffer_as_before(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         model.learn(per_iteration("bbrl"), callback=interrupt, reset_num_timesteps=False)
     assert_same_buffer(model.reuse_buffer, before)
+
+
+# ---------------------------------------------------------------------------------- the weights inside the models
+def _fresh_batch(model):
+    """One sampled batch of the model with made-up returns (nothing executed, nothing updated)."""
+    batch = model._sample_batch()
+    batch = batch[1] if isinstance(batch, tuple) else batch  # BBRL also returns the env's contexts
+    returns = th.randn(batch.contexts.shape[:2], generator=th.Generator().manual_seed(2), dtype=batch.params.dtype)
+    return batch.with_returns(returns)
+
+
+@pytest.mark.parametrize("name", ["diskill", "lindiskill"])
+def test_kept_samples_of_the_current_policy_weigh_one_in_diskill(name):
+    """The iteration's own samples, kept and read back before any update, get weight 1: pi_old(c|o) of a kept
+    context (over the env batch) and pi_old(theta|c,o) match the behaviour densities stored with it."""
+    model = tiny_model(name, reuse_iterations=1)
+    th.manual_seed(0)
+    model.learn(per_iteration(name))
+    batch = _fresh_batch(model)
+    first = model._reuse_terms(batch)  # the behaviour densities of the fresh samples
+    model._push_samples(batch, first.log_b_theta, first.log_b_context)
+    terms = model._reuse_terms(batch)  # the same samples fresh and kept
+    th.testing.assert_close(terms.weights, th.ones_like(terms.weights), rtol=0, atol=1e-5)
+    n = batch.samples_per_group
+    th.testing.assert_close(terms.batch.contexts[:, n:], batch.contexts, rtol=0, atol=0)
+    th.testing.assert_close(
+        terms.log_gating_samples.reshape(3, 3, 2, n)[:, :, 1],
+        batch.log_gating_samples.reshape(3, 3, n),
+        rtol=0,
+        atol=1e-5,
+    )
+
+
+@pytest.mark.parametrize(("clip", "kept_weight"), [(1.0, 1.0), (3.0, 3.0)])
+def test_kept_samples_of_a_distant_policy_are_truncated_in_diskill(clip, kept_weight):
+    model = tiny_model("diskill", reuse_iterations=1, reuse_weight_clip=clip)
+    th.manual_seed(0)
+    model.learn(per_iteration("diskill"))
+    batch = _fresh_batch(model)
+    model.reuse_buffer[..., -2] = -1e3  # log b(theta|c,o): the kept samples were very unlikely under their behaviour
+    terms = model._reuse_terms(batch)
+    n = batch.samples_per_group
+    raw = th.cat([th.ones(3, n), th.full((3, n), kept_weight)], dim=1).to(terms.weights)
+    th.testing.assert_close(terms.weights, raw * (2 * n) / raw.sum(dim=1, keepdim=True), rtol=0, atol=1e-12)
+
+
+def test_kept_samples_of_the_current_policy_weigh_one_in_bbrl():
+    model = tiny_model("bbrl", reuse_iterations=1)
+    th.manual_seed(0)
+    model.learn(per_iteration("bbrl"))
+    batch = _fresh_batch(model)
+    _, _, log_b_theta, _ = model._reuse_terms(batch)
+    model._push_samples(batch, log_b_theta)  # M = 1: replaces the learned iteration's samples
+    combined, advantages, _, stats = model._reuse_terms(batch)
+    n = batch.samples_per_group
+    assert stats["reuse_samples"] == n and stats["reuse_ess"] == pytest.approx(2 * n)  # all weights 1
+    th.testing.assert_close(combined.contexts[:, n:], batch.contexts, rtol=0, atol=0)
+    th.testing.assert_close(advantages[:, :n], advantages[:, n:], rtol=0, atol=1e-12)
