@@ -11,7 +11,12 @@ threads of the env's batched execution too, as ``python -m sb3_diskill.evaluate 
 campaign. Without either, torch and the simulation use every core (their defaults), which is not how a campaign runs:
 execution on 2 threads takes about half the time it takes on the one core a campaign run has.
 
-Run: ``python benchmarks/iteration_cost.py [--iterations 3] [--threads-torch 1] [--ids diskill/Reacher5L-v0 ...]``
+Sample reuse (issue 37): ``--reuse-iterations M`` runs the model with ``reuse_iterations=M`` (the expert and context
+updates on the fresh samples and each expert's kept ones of the last M iterations); the warm-up then runs M
+iterations, so that every timed iteration reads a full buffer.
+
+Run: ``python benchmarks/iteration_cost.py [--iterations 3] [--threads-torch 1] [--reuse-iterations 0]
+[--ids diskill/Reacher5L-v0 ...]``
 """
 
 from __future__ import annotations
@@ -44,6 +49,9 @@ def main() -> None:
         default=None,
         help="simulation threads of the env's execute (default: --threads-torch if given, else every core)",
     )
+    parser.add_argument(
+        "--reuse-iterations", type=int, default=0, help="DiSkilL's reuse_iterations M (default 0: the paper's update)"
+    )
     parser.add_argument("--ids", nargs="*", default=list(DEFAULT_IDS))
     args = parser.parse_args()
     if args.threads_torch is not None:
@@ -55,7 +63,9 @@ def main() -> None:
     sim = sim_threads if sim_threads is not None else f"every core ({os.cpu_count()})"
     threads = f"torch threads {th.get_num_threads()} (expert and critic updates: 1), simulation threads {sim}"
     print(describe_machine())
-    print(f"seconds per iteration (mean of {args.iterations}, after one warm-up); {threads}")
+    warm_up = max(1, args.reuse_iterations)
+    reuse = f"; reuse_iterations {args.reuse_iterations}" if args.reuse_iterations else ""
+    print(f"seconds per iteration (mean of {args.iterations}, after {warm_up} warm-up); {threads}{reuse}")
     print("| task | K x n | " + " | ".join(PHASES) + " | iteration | updates share | whole run (h) |")
     print("|---" * (len(PHASES) + 5) + "|")
     for env_id in args.ids:
@@ -64,9 +74,10 @@ def main() -> None:
             continue
         cfg = {k: v for k, v in table[env_id].items() if k not in ("n_timesteps", "policy")}
         env = gym.make(env_id) if sim_threads is None else make_env(env_id, {}, sim_threads)
+        cfg["reuse_iterations"] = args.reuse_iterations
         model = DiSkilL(table[env_id]["policy"], env, seed=0, num_reference_contexts=cfg["context_batch_size"], **cfg)
         per_it = cfg["num_experts"] * cfg["samples_per_expert"]
-        model.learn(per_it)  # warm-up (thread pools, caches)
+        model.learn(warm_up * per_it)  # warm-up (thread pools, caches; with reuse: a full buffer)
         rows = []
         for _ in range(args.iterations):
             model.learn(per_it, reset_num_timesteps=False)
