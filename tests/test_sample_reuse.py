@@ -12,6 +12,7 @@ import pytest
 import torch as th
 
 from sb3_diskill import BBRL, DiSkilL
+from sb3_diskill.diskill.context_objective import ContextObjective
 from sb3_diskill.evaluate.checkpoints import read_checkpoint, write_checkpoint
 from sb3_diskill.moe import gaussian, sample_reuse
 from sb3_diskill.moe.updates import normalize_per_expert
@@ -161,7 +162,6 @@ def test_bad_arguments_are_refused_by_name(cls, kwargs, named):
 @pytest.mark.parametrize(
     "kwargs",
     [
-        {"context_update_backend": "fused"},
         {"gating_normalization": "expert_samples"},
         {"context_ratio_normalization": "expert_samples"},
     ],
@@ -270,3 +270,74 @@ def test_kept_samples_of_the_current_policy_weigh_one_in_bbrl():
     assert stats["reuse_samples"] == n and stats["reuse_ess"] == pytest.approx(2 * n)  # all weights 1
     th.testing.assert_close(combined.contexts[:, n:], batch.contexts, rtol=0, atol=0)
     th.testing.assert_close(advantages[:, :n], advantages[:, n:], rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------- the weighted context objective
+def _objective(weights, idx, num_batch, generator):
+    k, n = idx.shape
+    return ContextObjective(
+        idx,
+        th.randn(k, n, generator=generator, dtype=th.float64),
+        -th.rand(k, n, generator=generator, dtype=th.float64) - 3.0,
+        th.randn(k, num_batch, generator=generator, dtype=th.float64).log_softmax(dim=0),
+        0.01,
+        0.5,
+        0.2,
+        "env_batch",
+        weights=weights,
+    )
+
+
+def test_the_weighted_context_objective_with_unit_weights_is_the_papers():
+    generator = th.Generator().manual_seed(0)
+    idx = th.randint(0, 20, (3, 6), generator=generator)
+    plain = _objective(None, idx, 20, generator)
+    weighted = ContextObjective(**{**plain.__dict__, "weights": th.ones(3, 6, dtype=th.float64)})
+    energies = th.randn(3, 20, generator=generator, dtype=th.float64)
+    for a, b in zip(plain.loss_and_grad(energies), weighted.loss_and_grad(energies), strict=True):
+        th.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_the_weighted_context_gradient_is_the_autograd_one_with_kept_columns():
+    generator = th.Generator().manual_seed(1)
+    num_batch, kept = 20, 4
+    fresh = th.randint(0, num_batch, (3, 5), generator=generator)
+    columns = num_batch + th.arange(3 * kept).reshape(3, kept)
+    idx = th.cat([fresh, columns], dim=1)
+    weights = sample_reuse.self_normalize(th.rand(3, 9, generator=generator, dtype=th.float64) + 0.1)
+    objective = _objective(weights, idx, num_batch, generator)
+    energies = th.randn(3, num_batch + 3 * kept, generator=generator, dtype=th.float64, requires_grad=True)
+    loss, grad, entropy = objective.loss_and_grad(energies.detach())
+    # the reference, written out: Eq. 8 with the normaliser over the batch's columns and weighted samples
+    log_z = th.logsumexp(energies[:, :num_batch], dim=1, keepdim=True)
+    log_ctx = energies[:, :num_batch] - log_z
+    ratio = th.exp(energies.gather(1, idx) - log_z - objective.log_p_old)
+    reward = objective.reward
+    surrogate = (weights * th.min(ratio * reward, ratio.clamp(0.8, 1.2) * reward)).mean(dim=1)
+    probs = log_ctx.exp()
+    reference_entropy = -(probs * log_ctx).sum(dim=1)
+    gating = (probs * objective.gating_term).sum(dim=1)
+    reference = -(surrogate + 0.5 * reference_entropy + (0.5 - 0.01) * gating).sum()
+    reference.backward()
+    th.testing.assert_close(loss, reference.detach(), rtol=1e-12, atol=1e-12)
+    th.testing.assert_close(grad, energies.grad, rtol=1e-10, atol=1e-12)
+    th.testing.assert_close(entropy, reference_entropy.detach(), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="env_batch"):
+        ContextObjective(**{**objective.__dict__, "ratio_normalization": "expert_samples"})
+
+
+def test_diskill_with_reuse_fused_and_autograd_context_updates_agree():
+    """Whole runs: the experts and critics, and pi(c|o) over a batch (the energies' output bias is compared through
+    it: its gradient is exactly zero, where autograd leaves rounding noise that Adam makes into steps,
+    tests/test_energy_backprop.py)."""
+    states, log_probs = [], []
+    contexts = th.as_tensor(np.random.default_rng(0).uniform(-1, 1, size=(64, 2)))
+    for backend in ("fused", "autograd"):
+        model = tiny_model("diskill", reuse_iterations=2, context_update_backend=backend)
+        th.manual_seed(0)
+        model.learn(3 * per_iteration("diskill"))
+        states.append({k: v for k, v in policy_state(model).items() if not k.startswith("context_dist")})
+        log_probs.append(model.policy.batch_log_context_probs(contexts).detach())
+    for key in states[0]:
+        th.testing.assert_close(states[0][key], states[1][key], rtol=1e-4, atol=1e-6, msg=key)
+    th.testing.assert_close(log_probs[0], log_probs[1], rtol=1e-4, atol=1e-4)

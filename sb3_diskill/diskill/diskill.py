@@ -166,7 +166,7 @@ class DiSkilL(BlackBoxAlgorithm):
         current, pre-update policy, inside the same trust regions (:mod:`sb3_diskill.moe.sample_reuse`: the
         estimator and its derivation); the buffer of M iterations is saved with the model. 0 (default): the
         paper's algorithm, bit for bit. The critic fits only the iteration's own samples. M > 0 needs the
-        ``"env_batch"`` normalisations and the autograd context update (``"auto"`` picks it)
+        ``"env_batch"`` normalisations; both backends of both updates take the weights
     :param reuse_weight_clip: c_max, the truncation of the kept samples' importance weights
         ``pi_old(c|o) pi_old(theta|c,o) / (b(c|o) b(theta|c,o))`` (Retrace / V-trace); default 1
         (:data:`~sb3_diskill.moe.sample_reuse.DEFAULT_WEIGHT_CLIP`): a kept sample never weighs more than a fresh one
@@ -272,11 +272,6 @@ class DiSkilL(BlackBoxAlgorithm):
         self.context_update_backend = context_update_backend
         self._init_sample_reuse(reuse_iterations, reuse_weight_clip)
         if self.reuse_iterations > 0:
-            if context_update_backend == "fused":
-                raise ValueError(
-                    'context_update_backend="fused" has no per-sample weights: with reuse_iterations > 0 use '
-                    f'context_update_backend="auto" or "autograd" (got reuse_iterations={reuse_iterations})'
-                )
             for name, value in (
                 ("context_ratio_normalization", context_ratio_normalization),
                 ("gating_normalization", gating_normalization),
@@ -548,7 +543,7 @@ class DiSkilL(BlackBoxAlgorithm):
         The gradients come from the closed-form backward (:class:`EnergyBackprop`, the default for tanh networks) or
         from ``loss.backward()`` (the reference), as :meth:`_fused_context_update` decides.
 
-        :param inputs: (N, dc) the env batch
+        :param inputs: (N, dc) the env batch (with sample reuse: (N + E, dc), the kept contexts after it)
         :param objective: the fixed terms of Eq. 8
         :return: the last epoch's loss () and entropies (K,)
         """
@@ -564,9 +559,10 @@ class DiSkilL(BlackBoxAlgorithm):
                 return loss, entropy
 
         else:
+            autograd_loss = self._context_loss_autograd if objective.weights is None else self._weighted_context_loss
 
             def gradients() -> tuple[th.Tensor, th.Tensor]:
-                loss, entropy = self._context_loss_autograd(inputs, objective)
+                loss, entropy = autograd_loss(inputs, objective)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 return loss.detach(), entropy.detach()
@@ -656,65 +652,50 @@ class DiSkilL(BlackBoxAlgorithm):
             stats=stats,
         )
 
-    def _reuse_log_probs(self, inputs: th.Tensor, kept: th.Tensor, idx: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """log pi(c|o) over the env batch and at every expert's fresh and kept samples (the kept ones' normaliser
-        is the env batch's too).
-
-        :param inputs: (N, dc) the env batch
-        :param kept: (K, m n, dc) the kept contexts
-        :param idx: (K, n) env-batch indices of the fresh samples
-        :return: (K, N) and (K, n + m n)
-        """
-        context_dist = self.policy.context_dist
-        energies = context_dist.energies(inputs)  # (K, N)
-        log_z = th.logsumexp(energies, dim=1, keepdim=True)  # (K, 1)
-        log_ctx = energies - log_z  # (K, N), Eq. 6
-        own = th.arange(idx.shape[0], device=idx.device)
-        kept_energies = context_dist.energies(kept)[own, own]  # (K, m n) each expert at its own kept contexts
-        return log_ctx, th.cat([log_ctx.gather(1, idx), kept_energies - log_z], dim=1)
-
     def _context_update_reuse(self, batch: DiSkilLBatch, reuse: ReuseTerms) -> dict[str, float]:
-        """The context update (Eq. 8) with the kept samples: ``mean_i w~_i min(r_i R_i, clip(r_i) R_i)`` (autograd).
+        """The context update (Eq. 8) with the kept samples: ``mean_i w~_i min(r_i R_i, clip(r_i) R_i)``.
 
         As :meth:`_context_update`, with every expert's kept samples after its fresh ones: their rewards are
-        recomputed with the updated experts, their ratio ``pi(c|o) / pi_old(c|o)`` normalises pi over the env batch,
-        and every sample's surrogate is weighted with :attr:`ReuseTerms.weights`. The entropy and gating terms are
-        those of :meth:`_context_update`; the baseline is the fresh returns' window.
+        recomputed with the updated experts as the fresh samples' are, their pi(c|o) is normalised over the env batch
+        (the kept contexts are evaluated as columns after it, :class:`ContextObjective` with ``weights``), and every
+        sample's surrogate is weighted with :attr:`ReuseTerms.weights`. The entropy and gating terms are those of
+        :meth:`_context_update`, over the env batch; the baseline is the fresh returns' window.
 
         :param batch: the executed batch
         :param reuse: the terms fixed before the updates
         :return: the update's statistics
         """
         policy, combined, log_ctx_old = self.policy, reuse.batch, batch.log_ctx_old
-        context_dist, optimizer = policy.context_dist, policy.context_optimizer
+        num_experts, num_batch = batch.num_groups, batch.env_contexts.shape[0]
         with th.no_grad():
             log_resp = self._own_log_responsibilities(combined.contexts, combined.params, reuse.log_gating_samples)
             expert_entropy = gaussian.entropy(policy.experts.cholesky())  # (K,)
             baseline = self._context_baseline(batch.executed_returns())  # (K, 1)
             reward = combined.executed_returns() - baseline + self.alpha * (log_resp + expert_entropy[:, None])
-            ctx_dtype = next(context_dist.parameters()).dtype
-            inputs = batch.env_contexts.to(ctx_dtype)  # (N, dc)
-            kept = reuse.kept_contexts.to(ctx_dtype)  # (K, m n, dc)
-            reward, weights = reward.to(ctx_dtype), reuse.weights.to(ctx_dtype)
-            _, log_p_old = self._reuse_log_probs(inputs, kept, batch.idx)  # (K, n + m n) under pi_old
+            ctx_dtype = next(policy.context_dist.parameters()).dtype
+            kept = reuse.kept_contexts  # (K, m n, dc)
+            inputs = th.cat([batch.env_contexts, kept.reshape(-1, kept.shape[-1])]).to(ctx_dtype)  # (N + K m n, dc)
+            columns = th.arange(num_experts * kept.shape[1], device=kept.device).reshape(num_experts, -1) + num_batch
+            idx = th.cat([batch.idx, columns], dim=1)  # (K, n + m n): expert o's kept samples after the batch
+            energies = policy.context_dist.energies(inputs)  # (K, N + K m n) under pi_old
+            log_p_old = energies.gather(1, idx) - th.logsumexp(energies[:, :num_batch], dim=1, keepdim=True)
             log_gating_old = batch.log_gating_old
             gating_term = (log_gating_old if self.curriculum else th.zeros_like(log_gating_old)).to(ctx_dtype)
-        clip, parameters = self.context_clip_range, list(context_dist.parameters())
+            weights = reuse.weights.to(ctx_dtype)
+        objective = ContextObjective(
+            idx,
+            reward.to(ctx_dtype),
+            log_p_old,
+            gating_term,
+            self.alpha,
+            self.beta,
+            self.context_clip_range,
+            "env_batch",
+            weights=weights,
+        )
         loss, entropy = th.zeros(()), th.zeros(())
-        for _ in range(self.context_epochs):
-            log_ctx, log_p = self._reuse_log_probs(inputs, kept, batch.idx)
-            ratio = th.exp(log_p - log_p_old)  # (K, n + m n)
-            clipped = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward)
-            surrogate = (weights * clipped).mean(dim=1)  # (K,)
-            probs = log_ctx.exp()
-            entropy = -(probs * log_ctx).sum(dim=1)  # (K,)
-            gating = (probs * gating_term).sum(dim=1)  # (K,)
-            loss = -(surrogate + self.beta * entropy + (self.beta - self.alpha) * gating).sum()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            clip_grad_norm_per_member(parameters, self.context_max_grad_norm)
-            optimizer.step()
-            loss, entropy = loss.detach(), entropy.detach()
+        if self.context_epochs:
+            loss, entropy = self._context_epochs(inputs, objective)
         with th.no_grad():
             log_ctx = policy.batch_log_context_probs(batch.env_contexts)
             kl = (log_ctx_old.exp() * (log_ctx_old - log_ctx)).sum(dim=1).mean().item()
@@ -725,3 +706,26 @@ class DiSkilL(BlackBoxAlgorithm):
             "context_reward_mean": reward.mean().item(),
             "context_baseline_mean": baseline.mean().item(),
         }
+
+    def _weighted_context_loss(self, inputs: th.Tensor, objective: ContextObjective) -> tuple[th.Tensor, th.Tensor]:
+        """Eq. 8's loss with importance weights and kept contexts (sample reuse), with the autograd graph: the
+        reference of :meth:`ContextObjective.loss_and_grad` with ``weights``.
+
+        :param inputs: (N + E, dc) the env batch, then the kept contexts
+        :param objective: the fixed terms, with ``weights``
+        :return: the loss () and the entropies H(pi(.|o)) over the env batch (K,)
+        """
+        assert objective.weights is not None
+        num_batch, clip, reward = objective.gating_term.shape[1], objective.clip_range, objective.reward
+        energies = self.policy.context_dist.energies(inputs)  # (K, N + E)
+        log_z = th.logsumexp(energies[:, :num_batch], dim=1, keepdim=True)
+        log_ctx = energies[:, :num_batch] - log_z  # (K, N), Eq. 6
+        log_p = energies.gather(1, objective.idx) - log_z  # (K, n')
+        ratio = th.exp(log_p - objective.log_p_old)
+        clipped = th.min(ratio * reward, th.clamp(ratio, 1 - clip, 1 + clip) * reward)
+        surrogate = (objective.weights * clipped).mean(dim=1)  # (K,)
+        probs = log_ctx.exp()
+        entropy = -(probs * log_ctx).sum(dim=1)
+        gating = (probs * objective.gating_term).sum(dim=1)
+        loss = -(surrogate + self.beta * entropy + (self.beta - self.alpha) * gating).sum()
+        return loss, entropy
