@@ -592,17 +592,16 @@ class DiSkilL(BlackBoxAlgorithm):
         return loss, entropy
 
     # ------------------------------------------------------------------------------ sample reuse (M > 0)
-    def _kept_log_context_probs(self, env_contexts: th.Tensor, kept: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def _kept_log_context_probs(self, env_contexts: th.Tensor, kept: th.Tensor) -> th.Tensor:
         """log pi(c|o') of the kept contexts under every expert o', normalised over the env batch (Eq. 6).
 
         :param env_contexts: (N, dc) the iteration's env batch (the normaliser)
         :param kept: (K, m n, dc) each expert's kept contexts
-        :return: (K', K, m n) under every expert o', in the energy networks' dtype, and (K', 1) the normalisers
+        :return: (K', K, m n) under every expert o', in the energy networks' dtype
         """
         context_dist = self.policy.context_dist
         log_z = th.logsumexp(context_dist.energies(env_contexts), dim=1, keepdim=True)  # (K', 1)
-        energies = context_dist.energies(kept)  # (K', K, m n)
-        return energies - log_z[:, :, None], log_z
+        return context_dist.energies(kept) - log_z[:, :, None]  # (K', K, m n)
 
     def _reuse_terms(self, batch: DiSkilLBatch) -> ReuseTerms:
         """The fresh and kept samples of every expert, their weights and the expert update's advantages.
@@ -625,8 +624,7 @@ class DiSkilL(BlackBoxAlgorithm):
         returns = th.cat([batch.executed_returns(), replay.returns], dim=1)  # (K, n + m n)
         own = th.arange(num_experts, device=contexts.device)
         with th.no_grad():
-            log_ctx_kept, _ = self._kept_log_context_probs(batch.env_contexts, replay.contexts)
-            log_ctx_kept = log_ctx_kept.to(returns.dtype)  # (K', K, m n)
+            log_ctx_kept = self._kept_log_context_probs(batch.env_contexts, replay.contexts).to(returns.dtype)
             log_gating_kept = log_gating(log_ctx_kept.reshape(num_experts, -1)).reshape(log_ctx_kept.shape)
             fresh_gating = batch.log_gating_samples.reshape(num_experts, num_experts, n)  # (K', K, n)
             log_gating_samples = th.cat([fresh_gating, log_gating_kept], dim=2).reshape(num_experts, -1)

@@ -45,7 +45,10 @@ denominator), are the paper's with ``mean_i`` replaced by ``mean_i w~_i (...)``:
   (:func:`weighted_standardize`; with all weights 1 it is :func:`~sb3_diskill.moe.updates.normalize_per_expert`).
 - Eq. 8: ``mean_i[w~_i min(r_i R_i, clip(r_i, 1 - eps, 1 + eps) R_i)]`` with ``r_i = pi(c_i|o) / pi_old(c_i|o)``:
   the PPO trust region around pi_old is kept, the kept samples' rewards are recomputed with the updated experts as
-  the fresh samples' are, the entropy and gating terms stay closed forms over the env batch.
+  the fresh samples' are, the entropy and gating terms stay closed forms over the env batch. The kept contexts are
+  evaluated as further columns after the env batch's N, normalised by the env batch's logsumexp, so that the fused
+  closed-form gradient (:class:`~sb3_diskill.diskill.context_objective.ContextObjective` with ``weights``) and
+  autograd both apply.
 
 The critic fits only this iteration's samples: it is a baseline (a function of c alone, so a biased V adds no bias
 to either gradient), the old returns are those of older experts (biased targets for V of the current ones), and
