@@ -341,3 +341,20 @@ def test_diskill_with_reuse_fused_and_autograd_context_updates_agree():
     for key in states[0]:
         th.testing.assert_close(states[0][key], states[1][key], rtol=1e-4, atol=1e-6, msg=key)
     th.testing.assert_close(log_probs[0], log_probs[1], rtol=1e-4, atol=1e-4)
+
+
+def test_a_changed_m_resizes_the_buffer_keeping_the_newest_iterations(tmp_path):
+    model = tiny_model("bbrl", reuse_iterations=3)
+    model.learn(3 * per_iteration("bbrl"))
+    model.save(tmp_path / "model.zip")
+    loaded = BBRL.load(tmp_path / "model.zip", env=gym.make(BANDIT), reuse_iterations=1)
+    newest = model.reuse_buffer[:1].clone()
+    assert_same_buffer(sample_reuse.resize(loaded.reuse_buffer, 1), newest)
+    loaded.learn(per_iteration("bbrl"), reset_num_timesteps=False)
+    assert loaded.reuse_buffer.shape[0] == 1 and loaded._train_stats["reuse_samples"] == per_iteration("bbrl")
+    grown = sample_reuse.resize(newest, 3)
+    assert grown.shape[0] == 3 and sample_reuse.filled_iterations(grown) == 1
+    model = tiny_model("bbrl")  # M = 0, then switched on
+    model.reuse_iterations = 2
+    model.learn(2 * per_iteration("bbrl"))
+    assert sample_reuse.filled_iterations(model.reuse_buffer) == 2

@@ -585,7 +585,12 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         return ["reuse_buffer"] if self._reuses_samples() else []
 
     def _replay_samples(self, like: th.Tensor) -> sample_reuse.ReplaySamples:
-        """The kept samples of every expert, (K, m n, ...), in the dtype and device of ``like``."""
+        """The kept samples of every expert, (K, m n, ...), in the dtype and device of ``like``.
+
+        First fits the buffer to ``reuse_iterations`` (:func:`~sb3_diskill.moe.sample_reuse.resize`), in case M
+        changed after it was built (a file loaded with another ``reuse_iterations``).
+        """
+        self.reuse_buffer = sample_reuse.resize(self.reuse_buffer, self.reuse_iterations)
         return sample_reuse.replay(self.reuse_buffer, self.observation_space.shape[0], like)
 
     def _expert_log_probs(self, contexts: th.Tensor, params: th.Tensor) -> th.Tensor:

@@ -70,6 +70,7 @@ __all__ = [
     "filled_iterations",
     "push",
     "replay",
+    "resize",
     "reuse_weights",
     "self_normalize",
     "truncated_weights",
@@ -149,6 +150,25 @@ def push(
     if row.shape != buffer.shape[1:]:
         raise ValueError(f"the samples pack to shape {tuple(row.shape)}, the buffer holds {tuple(buffer.shape[1:])}")
     return th.cat([row[None], buffer[:-1]])
+
+
+def resize(buffer: th.Tensor, iterations: int) -> th.Tensor:
+    """The buffer for M = ``iterations``: its newest ``iterations`` rows, NaN rows added where it held fewer.
+
+    For a model whose M changed after its buffer was built (e.g. ``load(path, reuse_iterations=...)`` of a file
+    written with another M).
+
+    :param buffer: (M', K, n, D)
+    :param iterations: M
+    :return: (M, K, n, D); ``buffer`` itself when M = M'
+    """
+    held = buffer.shape[0]
+    if held == iterations:
+        return buffer
+    if held > iterations:
+        return buffer[:iterations].clone()
+    padding = th.full((iterations - held, *buffer.shape[1:]), float("nan"), dtype=buffer.dtype, device=buffer.device)
+    return th.cat([buffer, padding])
 
 
 def filled_iterations(buffer: th.Tensor) -> int:
