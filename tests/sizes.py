@@ -100,3 +100,15 @@ def assert_reproducible_by_seed(rollout: Callable[[int], tuple[Any, Any]], seed:
     np.testing.assert_array_equal(obs_a, obs_b)
     assert ret_a == ret_b
     assert not np.array_equal(obs_a, obs_c)
+
+
+def policy_state(model: Any) -> dict[str, th.Tensor]:
+    """A copy of every tensor of the policy (networks, or SVSL's closed-form parameters)."""
+    return {key: value.detach().clone() for key, value in model.policy.state_dict().items()}
+
+
+def assert_same_state(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> None:
+    """Two :func:`policy_state` copies hold the same tensors, bit for bit."""
+    assert a.keys() == b.keys()
+    for key in a:
+        th.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)

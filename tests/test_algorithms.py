@@ -20,7 +20,16 @@ from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_diskill import BBRL, SVSL, DiSkilL
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
-from tests.sizes import ALGORITHMS, BANDIT, REACHER, algorithm_class, per_iteration, tiny_model
+from tests.sizes import (
+    ALGORITHMS,
+    BANDIT,
+    REACHER,
+    algorithm_class,
+    assert_same_state,
+    per_iteration,
+    policy_state,
+    tiny_model,
+)
 
 NAMES = list(ALGORITHMS)
 
@@ -34,17 +43,6 @@ def name(request: pytest.FixtureRequest) -> str:
 def contexts(num: int = 10, seed: int = 1) -> np.ndarray:
     """(num, 2) contexts inside the bandit's context Box [-1, 1]^2."""
     return np.random.default_rng(seed).uniform(-1, 1, size=(num, 2))
-
-
-def policy_state(model) -> dict[str, th.Tensor]:
-    """A copy of every tensor of the policy (networks, or SVSL's closed-form parameters)."""
-    return {key: value.detach().clone() for key, value in model.policy.state_dict().items()}
-
-
-def assert_same_state(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> None:
-    assert a.keys() == b.keys()
-    for key in a:
-        th.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
 
 
 def optimizers(model) -> dict[str, th.optim.Optimizer]:

@@ -16,21 +16,11 @@ from sb3_diskill.diskill.context_objective import ContextObjective
 from sb3_diskill.evaluate.checkpoints import read_checkpoint, write_checkpoint
 from sb3_diskill.moe import gaussian, sample_reuse
 from sb3_diskill.moe.updates import normalize_per_expert
-from tests.sizes import BANDIT, per_iteration, tiny_model
+from tests.sizes import BANDIT, assert_same_state, per_iteration, policy_state, tiny_model
 
 pytestmark = pytest.mark.filterwarnings("ignore::sb3_diskill.common.black_box_algorithm.PaperSettingsWarning")
 
 REUSING = ("diskill", "lindiskill", "bbrl")
-
-
-def policy_state(model) -> dict[str, th.Tensor]:
-    return {key: value.detach().clone() for key, value in model.policy.state_dict().items()}
-
-
-def assert_same_state(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> None:
-    assert a.keys() == b.keys()
-    for key in a:
-        th.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
 
 
 def assert_same_buffer(a: th.Tensor, b: th.Tensor) -> None:

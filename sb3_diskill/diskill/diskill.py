@@ -512,11 +512,32 @@ class DiSkilL(BlackBoxAlgorithm):
         objective = ContextObjective(
             batch.idx, reward, log_p_old, gating_term, self.alpha, self.beta, self.context_clip_range, ratio_norm
         )
+        return self._run_context_epochs(inputs, objective, batch.env_contexts, log_ctx_old, reward, baseline)
+
+    def _run_context_epochs(
+        self,
+        inputs: th.Tensor,
+        objective: ContextObjective,
+        env_contexts: th.Tensor,
+        log_ctx_old: th.Tensor,
+        reward: th.Tensor,
+        baseline: th.Tensor,
+    ) -> dict[str, float]:
+        """The context epochs of Eq. 8 on a built objective, and their statistics.
+
+        :param inputs: the contexts the energies are evaluated at ((N, dc), or (N + E, dc) with sample reuse)
+        :param objective: Eq. 8's terms
+        :param env_contexts: (N, dc) the iteration's env batch
+        :param log_ctx_old: (K, N) log pi_old(c|o) over the env batch
+        :param reward: the context rewards
+        :param baseline: their baselines
+        :return: loss, entropy, KL(pi_old || pi) over the env batch, reward and baseline means
+        """
         loss, entropy = th.zeros(()), th.zeros(())
         if self.context_epochs:
             loss, entropy = self._context_epochs(inputs, objective)
         with th.no_grad():
-            log_ctx = policy.batch_log_context_probs(batch.env_contexts)
+            log_ctx = self.policy.batch_log_context_probs(env_contexts)
             kl = (log_ctx_old.exp() * (log_ctx_old - log_ctx)).sum(dim=1).mean().item()
         return {
             "context_loss": loss.item(),
@@ -691,19 +712,7 @@ class DiSkilL(BlackBoxAlgorithm):
             "env_batch",
             weights=weights,
         )
-        loss, entropy = th.zeros(()), th.zeros(())
-        if self.context_epochs:
-            loss, entropy = self._context_epochs(inputs, objective)
-        with th.no_grad():
-            log_ctx = policy.batch_log_context_probs(batch.env_contexts)
-            kl = (log_ctx_old.exp() * (log_ctx_old - log_ctx)).sum(dim=1).mean().item()
-        return {
-            "context_loss": loss.item(),
-            "context_entropy": entropy.mean().item(),
-            "context_kl": kl,
-            "context_reward_mean": reward.mean().item(),
-            "context_baseline_mean": baseline.mean().item(),
-        }
+        return self._run_context_epochs(inputs, objective, batch.env_contexts, log_ctx_old, reward, baseline)
 
     def _weighted_context_loss(self, inputs: th.Tensor, objective: ContextObjective) -> tuple[th.Tensor, th.Tensor]:
         """Eq. 8's loss with importance weights and kept contexts (sample reuse), with the autograd graph: the
