@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sb3_diskill import evaluate as cli
-from sb3_diskill.evaluate.aggregate import permutation_test
+from sb3_diskill.evaluate.aggregate import budget_marks, permutation_test
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME, FINAL_STATE_NAME, continuation_seed
 from sb3_diskill.evaluate.runs import clear_outputs, extendable_budget, resume_mismatch, run_one
 from sb3_diskill.evaluate.specs import load_algo_class
@@ -205,6 +205,8 @@ def test_cli_extend_and_aggregate_an_extended_and_an_extending_run(tmp_path):
         assert _evaluations(run)["timesteps"].tolist() == [0, 48, 96, 144, 192]
         assert (run / "summary_96.json").is_file() and not (run / CHECKPOINT_NAME).exists()
     assert cli.main([*larger, "--extend"]) == 0  # done at 192: skipped
+    # the learning curves mark where the runs were first finished, and a quarter of the larger budget
+    assert budget_marks(out) == {BANDIT: [(48.0, "a quarter of the budget"), (96.0, "earlier verdict (96)")]}
     assert cli.main([*argv, "--aggregate-only", "--finished-only"]) == 0
     final = [row for row in csv.DictReader(open(out / "results.csv")) if row["algo"] == "diskill"][-1]
     assert final["seeds"] == "2" and final["episodes"] == "192"

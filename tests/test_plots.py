@@ -352,6 +352,22 @@ def test_learning_curves_plot(tmp_path):
         plots.plot_learning_curves({})
 
 
+def test_learning_curves_marks_each_tasks_budgets_once_in_the_legend():
+    t = np.arange(5) * 100
+    curve = {"timesteps": t, "return": np.stack([t, t - 10, t + 10]), "success": np.full((3, 5), 0.5)}
+    curves = {"diskill/Reacher5L-v0": {"diskill": curve}, BANDIT: {"diskill": curve}}
+    marks = {"diskill/Reacher5L-v0": [(100.0, "a quarter of the budget"), (200.0, "earlier verdict (200)")]}
+    fig = plots.plot_learning_curves(curves, marks=marks)
+    axes = np.array(fig.axes).reshape(2, 2)
+    for row in range(2):  # both metrics of the marked task, none of the other
+        vertical = [line for line in axes[row, 0].lines if line.get_label() != "diskill"]
+        assert [line.get_xdata()[0] for line in vertical] == [100.0, 200.0]
+        assert [line.get_linestyle() for line in vertical] == [":", "--"]
+        assert [line.get_label() for line in axes[row, 1].lines] == ["diskill"]
+    legend = [text.get_text() for text in fig.legends[0].get_texts()]
+    assert legend == ["diskill", "a quarter of the budget", "earlier verdict (200)"]
+
+
 TRAJECTORY_TAGS = ("eval/trajectories_solved", "eval/trajectories_unsolved")
 
 

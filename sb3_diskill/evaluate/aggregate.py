@@ -6,6 +6,7 @@ import csv
 import itertools
 import json
 import math
+import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -107,6 +108,41 @@ def run_budgets(out: Path, finished_only: bool = False) -> dict[tuple[str, str],
         if data.get("budget") is not None:
             budgets.setdefault((data["algo"], data["env_id"]), set()).add(int(data["budget"]))
     return budgets
+
+
+def budget_marks(out: Path, finished_only: bool = False) -> dict[str, list[tuple[float, str]]]:
+    """Episode counts to mark in each task's learning curves: a quarter of the largest budget, and the budgets
+    at which runs were finished before an extension (their ``summary_<episodes>.json``, kept by ``--extend``).
+
+    A campaign that extends a quarter- or half-budget verdict to the full budget thus shows where the earlier
+    verdict was taken. A quarter mark within 1% of an earlier budget is drawn once, as the earlier budget.
+
+    :param out: the results folder
+    :param finished_only: only runs with a ``summary.json`` (as :func:`collect_runs`)
+    :return: env id -> [(episodes, label)] sorted by episodes (tasks without a budget are left out)
+    """
+    largest: dict[str, int] = {}
+    for (_, env_id), budgets in run_budgets(out, finished_only).items():
+        largest[env_id] = max(largest.get(env_id, 0), *budgets)
+    earlier: dict[str, set[int]] = {}
+    for config in sorted(out.rglob("config.json")):
+        run_dir = config.parent
+        if finished_only and not (run_dir / "summary.json").is_file():
+            continue
+        env_id = json.loads(config.read_text()).get("env_id")
+        for summary in run_dir.glob("summary_*.json"):
+            match = re.fullmatch(r"summary_(\d+)\.json", summary.name)
+            if match and env_id is not None:
+                earlier.setdefault(env_id, set()).add(int(match.group(1)))
+    marks: dict[str, list[tuple[float, str]]] = {}
+    for env_id, budget in largest.items():
+        found = sorted(earlier.get(env_id, set()))
+        env_marks = [(float(n), f"earlier verdict ({n:,})") for n in found]
+        quarter = budget / 4
+        if not any(abs(n - quarter) <= 0.01 * quarter for n in found):
+            env_marks.append((quarter, "a quarter of the budget"))
+        marks[env_id] = sorted(env_marks)
+    return marks
 
 
 def budget_notes(finals: dict[str, dict[str, int]], budgets: dict[tuple[str, str], set[int]]) -> list[str]:
@@ -342,6 +378,7 @@ def aggregate(
         metrics=(("return", "IQM return"), ("success", "IQM success rate")),
         path=out / "learning_curves.png",
         title=f"IQM over seeds, {100 * confidence:g}% stratified bootstrap CI",
+        marks=budget_marks(out, finished_only),
     )
     files = ", ".join(str(out / name) for name in ("results.md", "results.csv", "learning_curves.png"))
     log(f"aggregated {len(runs)} (algo, task) pairs ({backend} bootstrap, {reps} reps): {files}")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -11,6 +11,8 @@ from matplotlib.figure import Figure
 
 #: Colours of the algorithms in the learning curves (others get the next colours of the cycle).
 ALGO_COLORS = {"diskill": "C0", "bbrl": "C1", "lindiskill": "C2", "svsl": "C3", "ppo": "C4"}
+#: Line styles of a task's marks (:func:`plot_learning_curves`'s ``marks``), in order.
+MARK_STYLES = (":", "--", "-.")
 
 
 def _rate_limits(ax: Axes) -> tuple[float, float]:
@@ -28,6 +30,7 @@ def plot_learning_curves(
     metrics: Sequence[tuple[str, str]] = (("return", "IQM return"), ("success", "IQM success rate")),
     path: str | os.PathLike | None = None,
     title: str | None = None,
+    marks: Mapping[str, Sequence[tuple[float, str]]] | None = None,
 ) -> Figure:
     """Learning curves as in the paper's Figures 3 and 4: IQM line with a shaded CI, x = episodes.
 
@@ -37,6 +40,8 @@ def plot_learning_curves(
     :param metrics: (key in the curve dicts, y label) per row
     :param path: save the figure here (PNG by extension) if given
     :param title: figure title
+    :param marks: env id -> [(episodes, label)]: vertical lines drawn in that task's panels (e.g. a quarter of the
+        budget, or the budget of an earlier verdict), labelled in the legend
     :return: the figure
     """
     envs = list(curves)
@@ -66,9 +71,20 @@ def plot_learning_curves(
                 ax.set_title(env_id)
             if key == "success":
                 ax.set_ylim(*_rate_limits(ax))
-    handles, labels = axes[0, 0].get_legend_handles_labels()
+            for (x_mark, text), style in zip((marks or {}).get(env_id, ()), MARK_STYLES, strict=False):
+                ax.axvline(x_mark, color="0.35", lw=1.0, ls=style, label=text)
+    # every panel's labels once (the marks differ between tasks)
+    by_label = {
+        label: handle for ax in axes.flat for handle, label in zip(*ax.get_legend_handles_labels(), strict=True)
+    }
+    handles, labels = list(by_label.values()), list(by_label)
     if handles:
-        fig.legend(handles, labels, loc="outside lower center", ncols=len(labels))
+        fig.legend(
+            handles,
+            labels,
+            loc="outside lower center",
+            ncols=len(labels) if len(labels) <= 3 else (len(labels) + 1) // 2,
+        )
     if title:
         fig.suptitle(title, fontweight="bold")  # set apart from the panels' titles (the env ids) below it
     if path is not None:
