@@ -56,6 +56,8 @@ from sb3_diskill.common.paper_settings import (
 
 __all__ = [
     "ABLATIONS",
+    "SAMPLE_REUSE",
+    "VARIANTS",
     "ALGORITHMS",
     "BLACK_BOX_ALGORITHMS",
     "ENV_PACKAGE",
@@ -100,6 +102,18 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # the same with 260 samples per expert and iteration
     "diskill_v3": {"curriculum": False, "beta": 2000, "samples_per_expert": 260},
 }
+
+#: Sample reuse (issue 37; ``sb3_diskill/moe/sample_reuse.py``): the algorithm's own entry with these settings on
+#: top. M = 2 kept iterations, fixed before the evidence runs: with the trust regions bounding each iteration's KL
+#: step, samples of the last two iterations come from policies at most two steps from pi_old, so their truncated
+#: weights stay informative, while older ones would mostly be truncated. c_max = 1: a kept sample never weighs
+#: more than a fresh one (V-trace's rho-bar = 1).
+SAMPLE_REUSE: dict[str, dict[str, Any]] = {
+    "diskill_reuse": {"reuse_iterations": 2, "reuse_weight_clip": 1.0},
+    "bbrl_reuse": {"reuse_iterations": 2, "reuse_weight_clip": 1.0},
+}
+#: Every named variant of an algorithm's YAML entry: the TT ablations and the sample-reuse variants.
+VARIANTS: dict[str, dict[str, Any]] = {**ABLATIONS, **SAMPLE_REUSE}
 
 
 class LazyAlgorithm:

@@ -317,3 +317,20 @@ def test_ablation_algorithms_read_diskill_yaml_and_apply_the_ablation():
             k: v for k, v in base.items() if k not in ABLATIONS[algo]
         }
     assert specs["diskill_v3"].hyperparams["samples_per_expert"] == 260 and base["samples_per_expert"] == 50
+
+
+def test_sample_reuse_variants_read_their_algorithms_yaml_and_only_add_the_reuse_settings():
+    """diskill_reuse / bbrl_reuse (issue 37's evidence): the plain entry with M and c_max on top, same budget."""
+    from sb3_diskill.zoo import SAMPLE_REUSE
+
+    args = cli.parse_args(
+        ["--algos", "diskill", "diskill_reuse", "bbrl", "bbrl_reuse", "--envs", "diskill/Reacher5L-v0"]
+        + ["--seeds", "1", "--out", "/tmp/unused"]
+    )
+    specs = {spec.algo: spec for spec in cli.build_specs(args, lambda message: None)}
+    for plain in ("diskill", "bbrl"):
+        spec, base = specs[f"{plain}_reuse"], specs[plain]
+        assert SAMPLE_REUSE[spec.algo] == {"reuse_iterations": 2, "reuse_weight_clip": 1.0}
+        assert spec.hyperparams == {**base.hyperparams, **SAMPLE_REUSE[spec.algo]}
+        assert (spec.budget, spec.policy) == (base.budget, base.policy)
+        assert base.hyperparams.get("reuse_iterations", 0) == 0  # the plain runs are the paper's algorithm

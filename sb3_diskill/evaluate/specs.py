@@ -17,7 +17,7 @@ import yaml
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.evaluate.paths import resolve_inside
 from sb3_diskill.evaluate.step_based import STEP_BASED_ALGOS, VEC_ENV_KEYS, horizon_of, step_twin
-from sb3_diskill.zoo import ABLATIONS
+from sb3_diskill.zoo import VARIANTS
 
 #: algorithm name -> (class "module:Name", policy; None: the YAML's or the class's first alias)
 ALGOS: dict[str, tuple[str, str | None]] = {
@@ -28,6 +28,9 @@ ALGOS: dict[str, tuple[str, str | None]] = {
     # the TT ablations of the paper's "ACL Benefits" (sb3_diskill.zoo.ABLATIONS): Di-SkilL's YAML entry, then these
     "diskill_v2": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
     "diskill_v3": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
+    # sample reuse (issue 37, sb3_diskill.zoo.SAMPLE_REUSE): the algorithm's YAML entry, then these
+    "diskill_reuse": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
+    "bbrl_reuse": ("sb3_diskill.bbrl.bbrl:BBRL", "MPPolicy"),
     # step-based, on the task's step-based twin (sb3_diskill.evaluate.step_based): hyperparams/ppo.yml's entry of it
     **STEP_BASED_ALGOS,
 }
@@ -36,6 +39,8 @@ HYPERPARAM_FILES: dict[str, tuple[str, ...]] = {
     "lindiskill": ("lindiskill", "diskill"),
     "diskill_v2": ("diskill",),
     "diskill_v3": ("diskill",),
+    "diskill_reuse": ("diskill",),
+    "bbrl_reuse": ("bbrl",),
 }
 #: rl-zoo3 keys that are not constructor arguments (a black-box algorithm runs on one env, unwrapped)
 ZOO_ONLY_KEYS = frozenset(
@@ -311,9 +316,9 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                 log(f"{algo} on {env_id}: ignoring rl-zoo3-only keys {dropped}")
             for key in dropped:
                 hyperparams.pop(key)
-            if algo in ABLATIONS:
-                log(f"{algo} on {env_id}: the ablation's settings {ABLATIONS[algo]} (same episode budget)")
-                hyperparams.update(ABLATIONS[algo])
+            if algo in VARIANTS:
+                log(f"{algo} on {env_id}: the variant's settings {VARIANTS[algo]} (same episode budget)")
+                hyperparams.update(VARIANTS[algo])
             hyperparams.update({k: v for k, v in unscoped.items() if k in valid or k in SPECIAL_KEYS})
             hyperparams.update(overrides.get(algo, {}))
             vec_env = {key: hyperparams.pop(key) for key in sorted(VEC_ENV_KEYS & set(hyperparams)) if step_based}
