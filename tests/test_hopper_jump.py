@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from importlib import resources
 
 import gymnasium as gym
@@ -263,13 +262,7 @@ def test_registered_id():
     env.close()
 
 
-def test_render_initial_state():
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        renderer = mujoco.Renderer(load_asset("hopper_jump.xml"), 64, 64)
-        renderer.close()
-    except Exception as exc:  # noqa: BLE001  (any GL failure means no offscreen rendering here)
-        pytest.skip(f"offscreen GL unavailable: {exc}")
+def test_render_initial_state(offscreen_gl):
     env = HopperJumpEnv(render_mode="rgb_array", width=96, height=96)
     env.reset(options={"context": JUMP_CONTEXT})
     frame = env.render()

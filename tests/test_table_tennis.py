@@ -592,11 +592,7 @@ def test_ball_paths_for_analysis_plots(tt):
 
 
 # ------------------------------------------------------------------------------------------- rendering
-def test_render_frame():
-    try:
-        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
-    except Exception as exc:  # noqa: BLE001
-        pytest.skip(f"offscreen GL unavailable: {exc}")
+def test_render_frame(offscreen_gl):
     env = gym.make(TTH, render_mode="rgb_array", width=160, height=120).unwrapped
     env.reset(seed=0)
     frame = env.render()
