@@ -2,8 +2,9 @@
 
 Black-box ids (``diskill/<Task>-v0``): observation = context, action = motion-primitive parameters,
 one ``step`` = one whole episode; ``env.unwrapped.sample_contexts(n, rng)`` and
-``env.unwrapped.execute(contexts, params)`` batch episodes. Step-based ids (``...Step-v0``) expose
-the same dynamics and return with torque actions, for step-based RL.
+``env.unwrapped.execute(contexts, params)`` batch episodes; the MuJoCo ones replan with
+``gym.make(id, replan=ReplanSchedule(every, max_plans))`` (:mod:`sb3_diskill_envs.mp.replanning`). Step-based
+ids (``...Step-v0``) expose the same dynamics and return with torque actions, for step-based RL.
 """
 
 from gymnasium.envs.registration import register, registry
@@ -12,6 +13,7 @@ __all__ = ["BLACK_BOX_IDS", "STEP_BASED_IDS"]
 
 BLACK_BOX_IDS = {
     "diskill/Reacher5L-v0": "sb3_diskill_envs.tasks.reacher:Reacher5LEnv",
+    "diskill/Reacher5LGoalSwitch-v0": "sb3_diskill_envs.tasks.reacher_goal_switch:Reacher5LGoalSwitchEnv",
     "diskill/MultimodalBandit-v0": "sb3_diskill_envs.tasks.bandit:MultimodalBanditEnv",
     "diskill/HopperJump-v0": "sb3_diskill_envs.tasks.hopper_jump:HopperJumpEnv",
     "diskill/BoxPushingObstacle-v0": "sb3_diskill_envs.tasks.box_pushing:BoxPushingObstacleEnv",

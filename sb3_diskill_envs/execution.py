@@ -174,16 +174,30 @@ class BatchRollout:
             # nthread=0 runs on the calling thread (no pool) when one thread is asked for.
             self._pool = mj_rollout.Rollout(nthread=self.num_threads if self.num_threads > 1 else 0)
 
-    def run(self, initial_state: np.ndarray, control: np.ndarray) -> np.ndarray:
-        """Simulate a batch and record its sensors only.
+    def run(
+        self,
+        initial_state: np.ndarray,
+        control: np.ndarray,
+        with_states: bool = False,
+        initial_warmstart: np.ndarray | None = None,
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Simulate a batch and record its sensors (and, if asked, its states).
 
         The rewards are computed from sensors, so the state trajectory (B, nstep, nstate) that
         ``mujoco.rollout`` records by default is not asked for (it was most of an episode's memory):
         the rollout runs on its unchecked path with no state output, after the shapes are checked here.
+        The segments of a replanned episode ask for it (``with_states``): the next segment starts from the
+        last state.
+
+        Each episode starts with MuJoCo's reset of the solver's warm start (``qacc_warmstart = 0``) unless
+        ``initial_warmstart`` is given; the state output (``mjSTATE_FULLPHYSICS``) does not hold it.
 
         :param initial_state: full physics states, (B, nstate) (``mjSTATE_FULLPHYSICS``)
         :param control: controls for every physics step, (B, nstep, nu)
-        :return: sensordata, (B, nstep, nsensordata); row j is evaluated at the state before step j
+        :param with_states: also return the state after every physics step, (B, nstep, nstate)
+        :param initial_warmstart: the constraint solver's warm start of the first step, (B, nv), or ``None``
+        :return: sensordata, (B, nstep, nsensordata); row j is evaluated at the state before step j; with
+            ``with_states`` also the states, row j the state after step j
         """
         initial_state = np.ascontiguousarray(initial_state, dtype=np.float64)
         control = np.ascontiguousarray(control, dtype=np.float64)
@@ -193,10 +207,17 @@ class BatchRollout:
             raise ValueError(f"initial_state must have shape (B, {nstate}), got {initial_state.shape}")
         if control.ndim != 3 or control.shape[0] != batch or control.shape[2] != self.model.nu:
             raise ValueError(f"control must have shape ({batch}, nstep, {self.model.nu}), got {control.shape}")
+        if initial_warmstart is not None:
+            initial_warmstart = np.ascontiguousarray(initial_warmstart, dtype=np.float64)
+            if initial_warmstart.shape != (batch, self.model.nv):
+                raise ValueError(
+                    f"initial_warmstart must have shape ({batch}, {self.model.nv}), got {initial_warmstart.shape}"
+                )
         nstep = control.shape[1]
         sensordata = np.empty((batch, nstep, self.model.nsensordata))
+        states = np.empty((batch, nstep, nstate)) if with_states else None
         if batch == 0 or nstep == 0:
-            return sensordata
+            return (sensordata, states) if with_states else sensordata
         self._ensure_pool()
         assert self._pool is not None and self._datas is not None
         datas = self._datas if self.num_threads > 1 else self._datas[:1]
@@ -208,12 +229,12 @@ class BatchRollout:
             control_spec=mujoco.mjtState.mjSTATE_CTRL.value,
             skip_checks=True,  # shapes checked above; the unchecked path also takes ``state=None``
             nstep=nstep,
-            initial_warmstart=None,
-            state=None,
+            initial_warmstart=initial_warmstart,
+            state=states,
             sensordata=sensordata,
             chunk_size=None,
         )
-        return sensordata
+        return (sensordata, states) if with_states else sensordata
 
     def close(self) -> None:
         if self._pool is not None:

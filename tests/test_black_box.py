@@ -112,10 +112,13 @@ def test_other_bad_inputs_name_the_argument(env):
     # integer and float32 inputs are real numbers: accepted and executed as float64
     contexts = env.sample_contexts(1, np.random.default_rng(0)).astype(np.float32)
     params = _box_centre(env)[None].astype(np.float32)
+    env.reset(seed=0)  # the same per-episode randomness (a goal switch) for each call
     r32, _ = env.execute(contexts, params)
+    env.reset(seed=0)
     r64, _ = env.execute(contexts.astype(np.float64), params.astype(np.float64))
     np.testing.assert_array_equal(r32, r64)
     if np.all(params == np.round(params)):  # integer parameters (e.g. the all-zero centre) are real too
+        env.reset(seed=0)
         np.testing.assert_array_equal(env.execute(contexts, params.astype(np.int64))[0], r64)
 
 
@@ -203,8 +206,10 @@ def test_chunked_execution_is_bit_identical(mujoco_env):
     params = _box_centre(env) + rng.normal(size=(7, env.action_space.shape[0])) * scale
     chunk_size = env.chunk_size
     try:
+        env.reset(seed=0)  # the same per-episode randomness (a goal switch) for both
         whole = env.execute(contexts, params)
         env.chunk_size = 2
+        env.reset(seed=0)
         chunked = env.execute(contexts, params)
     finally:
         env.chunk_size = chunk_size

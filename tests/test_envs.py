@@ -84,10 +84,12 @@ def test_batched_equals_single(env_id):
     assert contexts.shape == (6, env.observation_space.shape[0])
     assert np.all(env.contexts_valid(contexts))
     params = rng.normal(size=(6, env.action_space.shape[0])) * 0.5
+    env.np_random = np.random.default_rng(1)  # the per-episode randomness of a task that has some (a goal switch)
     returns, infos = env.execute(contexts, params)
     assert returns.shape == (6,)
     for key in ("success", "trajectory_length", "executed"):
         assert infos[key].shape[0] == 6
+    env.np_random = np.random.default_rng(1)  # ... drawn episode by episode in the same order
     for i in range(6):
         env.reset(options={"context": contexts[i]})
         _, ret, terminated, truncated, info = env.step(params[i])

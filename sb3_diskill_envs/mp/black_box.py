@@ -110,7 +110,7 @@ def _validated_sampler(sample: Callable[..., np.ndarray]) -> Callable[..., np.nd
             rng = self.np_random
         elif not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator or None, got {type(rng).__name__}")
-        dc = self.observation_space.shape[0]
+        dc = self.context_space.shape[0]
         if n == 0:
             return np.empty((0, dc))
         contexts = sample(self, n, rng)
@@ -129,6 +129,9 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
     parameter space, a finite Box) in ``__init__`` and implement :meth:`sample_contexts` and
     :meth:`_execute`; they may narrow :meth:`contexts_valid` when the valid set is smaller than the
     Box (e.g. a disk). Inputs are validated here, once, for ``reset``, ``step`` and ``execute``.
+    The contexts are checked against :attr:`context_space`, which is ``observation_space`` here; a task
+    whose observations are not the contexts (a replanning task, :mod:`sb3_diskill_envs.mp.replanning`)
+    keeps the context Box there.
 
     Parameters outside ``action_space`` are executed as they are (nothing is clipped): the Box is
     the region the parameterisation is meant for, and a task's validity check decides what happens
@@ -161,6 +164,11 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
     def __init__(self) -> None:
         self._context: np.ndarray | None = None
 
+    @property
+    def context_space(self) -> spaces.Box:
+        """The Box of the contexts (``observation_space``, unless a subclass observes something else)."""
+        return self.observation_space
+
     # ----------------------------------------------------------------------------------- contexts
     def sample_contexts(self, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
         """Sample ``n`` valid contexts from the task's context distribution p(c), without simulating.
@@ -177,11 +185,11 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
         :param contexts: (B, dc)
         :return: (B,) bool
         """
-        return in_box(contexts, self.observation_space)
+        return in_box(contexts, self.context_space)
 
     def context_set_description(self) -> str:
         """Human-readable valid context set, used in error messages."""
-        return f"the Box [{self.observation_space.low}, {self.observation_space.high}]"
+        return f"the Box [{self.context_space.low}, {self.context_space.high}]"
 
     # ---------------------------------------------------------------------------------- execution
     def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -208,12 +216,19 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
             # so that the empty arrays carry the same keys, dtypes and trailing shapes as any other batch.
             space = self.action_space
             placeholder = self.sample_contexts(1, np.random.default_rng(0)), ((space.low + space.high) / 2)[None]
-            returns, infos = self._execute(*placeholder)
+            returns, infos = self._execute_placeholder(*placeholder)
             return returns[:0], {key: value[:0] for key, value in infos.items()}
         return self._execute(contexts, params)
 
+    def _execute_placeholder(
+        self, contexts: np.ndarray, params: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The placeholder episode of an empty batch (:meth:`execute`): :meth:`_execute`, unless a task that draws
+        per-episode randomness must not draw it for an empty batch."""
+        return self._execute(contexts, params)
+
     def _check_contexts(self, contexts: Any, name: str) -> np.ndarray:
-        dc = self.observation_space.shape[0]
+        dc = self.context_space.shape[0]
         return check_contexts(contexts, name, dc, self.contexts_valid, self.context_set_description)
 
     def _check_params(self, params: Any, name: str, batch: int) -> np.ndarray:
@@ -233,6 +248,11 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
         :param options: ``{"context": c}`` with ``c`` of shape (dc,) in the valid context set
         :return: the context and an empty info dict
         """
+        self._context = self._reset_context(seed, options)
+        return self._context.copy(), {}
+
+    def _reset_context(self, seed: int | None, options: dict[str, Any] | None) -> np.ndarray:
+        """The checked or sampled context of :meth:`reset` (after seeding), in the context space's dtype."""
         super().reset(seed=seed)
         options = {} if options is None else options
         if not isinstance(options, Mapping):
@@ -244,14 +264,13 @@ class ContextualBlackBoxEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         if "context" in options:
             context = as_real_array(options["context"], "options['context']")
-            dc = self.observation_space.shape[0]
+            dc = self.context_space.shape[0]
             if context.shape != (dc,):
                 raise ValueError(f"options['context'] must have shape ({dc},), got {context.shape}")
             context = self._check_contexts(context[None], "options['context']")[0]
         else:
             context = self.sample_contexts(1, self.np_random)[0]
-        self._context = context.astype(self.observation_space.dtype)
-        return self._context.copy(), {}
+        return context.astype(self.context_space.dtype)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Execute one whole episode with the parameters ``action`` in the current context.

@@ -7,9 +7,11 @@ recorded episodes, and (optionally) the penalty of rejected trajectories.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from importlib import resources
 from typing import Any
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
@@ -24,8 +26,17 @@ from sb3_diskill_envs.execution import (
     pd_controls,
     sensor_slices,
 )
-from sb3_diskill_envs.mp.black_box import ContextualBlackBoxEnv
+from sb3_diskill_envs.mp.black_box import ContextualBlackBoxEnv, as_real_array
 from sb3_diskill_envs.mp.prodmp import ProDMPConfig, prodmp_trajectory
+from sb3_diskill_envs.mp.replanning import (
+    PlansInFlight,
+    ReplanSchedule,
+    as_schedule,
+    plan_observation_space,
+    plan_observations,
+    plan_trajectory,
+    returns_on_last_plan,
+)
 
 
 def load_asset(file_name: str) -> mujoco.MjModel:
@@ -105,6 +116,23 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     and records only the sensors, so its peak memory does not grow with the batch; the chunking does not
     change any result.
 
+    Replanning (``replan=ReplanSchedule(every, max_plans, start)`` or a dict of its fields; off by default, and
+    then nothing changes): an episode runs m = :attr:`num_plans` plans, each given at a plan observation, see
+    :mod:`sb3_diskill_envs.mp.replanning`. ``observation_space`` is then the plan observation Box
+    (:attr:`plan_observation_space`) and :attr:`context_space` the start contexts' Box; ``execute`` is refused
+    (an open-loop batch has no plan observations): :meth:`start_plans`, :meth:`execute_plan` and
+    :meth:`plan_results` run a batch plan by plan (through SB3's ``VecEnv.env_method``), :meth:`execute_plans`
+    with a policy in-process, and ``reset``/``step`` one episode (one ``step`` per plan). With ``start="desired"``
+    nothing a plan observes depends on the simulation: a batch keeps its servo targets (B x T x nu) and is
+    simulated in :meth:`plan_results`, chunk by chunk, exactly as ``execute`` simulates the same controls. With
+    ``start="actual"`` each segment is simulated when its plan is given (one rollout per segment and chunk), and
+    the batch holds its whole sensor record until :meth:`plan_results` (B x (T x frame_skip + 1) x nsensordata
+    floats), as every row's next observation is needed before the next segment.
+
+    Per-task hooks of the segmented pipeline (defaults: nothing changes mid-episode): :attr:`event_steps`,
+    :meth:`draw_episodes`, :meth:`plan_contexts`, :meth:`boundary_states`, :meth:`episode_infos`,
+    :meth:`segment_returns`; :meth:`_rejection_results` rewrites the returns of rejected trajectories.
+
     :param mp_config: the ProDMP configuration (its ``num_dof`` must equal the number of actuators)
     :param param_bound: the parameter Box is ``[-param_bound, param_bound]^P`` (learned tau/delay
         use their own bounds); parameters outside it are executed as they are
@@ -114,9 +142,21 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     :param width: width of rendered frames (pixels)
     :param height: height of rendered frames (pixels)
     :param camera: name of the MJCF camera to render from (``None``: the task's ``render_camera``)
+    :param replan: ``None`` (default: one plan per episode, open loop), a
+        :class:`~sb3_diskill_envs.mp.replanning.ReplanSchedule` or a dict of its fields
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+    #: Control steps at which the task changes something mid-episode (e.g. a goal switch): the segmented pipeline
+    #: splits its simulation there and applies :meth:`boundary_states`; a task with events runs ``execute`` through
+    #: the segmented pipeline too (one plan). Empty for the tasks whose episodes are fixed by their context.
+    event_steps: tuple[int, ...] = ()
+    #: Nominal bound of an unlimited joint's position in the plan observation Box (rad; limited joints: their range).
+    plan_position_bound: float = 2 * np.pi
+    #: Nominal bound of the joint velocities in the plan observation Box (joint units per second).
+    plan_velocity_bound: float = 10.0
+    #: Whether the replanning pipeline keeps the executed desired trajectory of a batch (:meth:`planned_trajectories`).
+    record_desired: bool = False
     render_camera: str | None = None
     model_file: str
     frame_skip: int
@@ -135,8 +175,19 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         width: int = 480,
         height: int = 480,
         camera: str | None = None,
+        replan: ReplanSchedule | dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
+        self.replan = as_schedule(replan)
+        if self.replan is not None:
+            self.replan.check_horizon(self.horizon, type(self).__name__)
+        #: m, the plans of an episode (1 without replanning)
+        self.num_plans = 1 if self.replan is None else self.replan.num_plans(self.horizon)
+        self._plan_starts = (
+            np.zeros(1, dtype=np.int64) if self.replan is None else self.replan.plan_starts(self.horizon)
+        )
+        self._plans: PlansInFlight | None = None
+        self._plan_result: tuple[np.ndarray, dict[str, np.ndarray]] | None = None
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -170,6 +221,36 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         self._times = torch.arange(1, self.horizon + 1, dtype=torch.float64) * self.dt  # (T,)
         low, high = self._param_box(param_bound)
         self.action_space = spaces.Box(low=low, high=high, dtype=np.float64)
+        # Plan observation bounds of the joints (nominal, see plan_observation_space): the model's range where it
+        # limits a joint, else +-plan_position_bound
+        model_limited = self.model.jnt_limited[jnt].astype(bool)
+        self._plan_position_low = np.where(model_limited, self.model.jnt_range[jnt, 0], -self.plan_position_bound)
+        self._plan_position_high = np.where(model_limited, self.model.jnt_range[jnt, 1], self.plan_position_bound)
+
+    # ------------------------------------------------------------------------------------- spaces
+    @property
+    def observation_space(self) -> spaces.Box:  # type: ignore[override]
+        """The context Box, or with replanning the plan observation Box (:attr:`plan_observation_space`)."""
+        return self._context_space if self.replan is None else self._plan_space
+
+    @observation_space.setter
+    def observation_space(self, space: spaces.Box) -> None:
+        # A task sets its context Box here (after the base's __init__); the plan observation Box follows it.
+        self._context_space = space
+        self._plan_space = plan_observation_space(
+            space, self._plan_position_low, self._plan_position_high, self.plan_velocity_bound
+        )
+
+    @property
+    def context_space(self) -> spaces.Box:
+        """The Box of the (start) contexts, whether or not the task replans."""
+        return self._context_space
+
+    @property
+    def plan_observation_space(self) -> spaces.Box:
+        """The Box of the plan observations ``[c, t / T, q, qd]`` (dc + 1 + 2D,) with nominal joint bounds
+        (:func:`~sb3_diskill_envs.mp.replanning.plan_observation_space`), also without replanning (one plan)."""
+        return self._plan_space
 
     def _param_box(self, bound: float) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.mp_config
@@ -238,14 +319,67 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         return violation
 
     def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        if self.event_steps:  # the episode changes mid-way (e.g. a goal switch): the segmented pipeline, one plan
+            return self._execute_segmented(contexts, params, self.draw_episodes(contexts.shape[0], self.np_random))
         # Chunk by chunk (``chunk_size`` episodes): every episode is computed on its own, so the returns do
         # not depend on the chunking, and a batch's memory is bounded by one chunk's.
         batch, size = contexts.shape[0], self.chunk_size
         if batch <= size:
-            return self._execute_chunk(contexts, params)
-        return _merge_chunks(
-            [self._execute_chunk(contexts[i : i + size], params[i : i + size]) for i in range(0, batch, size)]
+            returns, infos = self._execute_chunk(contexts, params)
+        else:
+            returns, infos = _merge_chunks(
+                [self._execute_chunk(contexts[i : i + size], params[i : i + size]) for i in range(0, batch, size)]
+            )
+        return self._rejection_results(params, returns, infos)
+
+    def _execute_placeholder(
+        self, contexts: np.ndarray, params: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        if self.event_steps:  # an empty batch draws no episode randomness from np_random
+            return self._execute_segmented(contexts, params, self.draw_episodes(1, np.random.default_rng(0)))
+        return self._execute(contexts, params)
+
+    def _rejection_results(
+        self, params: np.ndarray, returns: np.ndarray, infos: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Task hook: rewrite the returns and infos of the rejected rows (``~infos["executed"]``) of a whole batch,
+        after :meth:`invalid_returns` gave ``-trajectory_violation`` (default: nothing to rewrite).
+
+        :param params: (B, P) the parameters that were checked (for a replanned row rejected at plan j: plan j's)
+        :param returns: (B,) returns, changed in place or replaced
+        :param infos: the batch's infos, changed in place
+        :return: the returns and infos
+        """
+        return returns, infos
+
+    def _generation_params(self, params: np.ndarray) -> np.ndarray:
+        """``params`` with a learned tau / delay (the leading entries) clipped into their bounds: trajectories with an
+        out-of-bound duration are rejected, their (never executed) desired trajectory is generated with these."""
+        n_time = int(self.mp_config.learn_tau) + int(self.mp_config.learn_delay)
+        gen_params = params.copy()
+        gen_params[:, :n_time] = np.clip(
+            params[:, :n_time], self.action_space.low[:n_time], self.action_space.high[:n_time]
         )
+        return gen_params
+
+    def _checked_servo(
+        self, desired_pos: np.ndarray, desired_vel: np.ndarray, params: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Servo controls of desired trajectories and their violation (the validity test of :meth:`_execute`).
+
+        :param desired_pos: (B, T', D)
+        :param desired_vel: (B, T', D)
+        :param params: (B, P) the parameters (their learned duration is checked against its bounds)
+        :return: servo controls (B, T', nu) and the violation (B,) in [0, MAX_VIOLATION] (0: executed)
+        """
+        servo = pd_controls(self.model, desired_pos, desired_vel, self.p_gains, self.d_gains)  # (B, T', nu)
+        with np.errstate(over="ignore", invalid="ignore"):
+            violation = (
+                joint_limit_violation(desired_pos, self.joint_low, self.joint_high)
+                + self._duration_violation(params)
+                + control_bound_violation(servo, self.model.actuator_gear[:, 0])
+            )  # (B,)
+        return servo, np.minimum(np.nan_to_num(violation, nan=MAX_VIOLATION), MAX_VIOLATION)
 
     def _servo_controls(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Servo controls of the desired trajectories and their violation (the validity test of :meth:`_execute`).
@@ -254,22 +388,16 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         :param params: (B, P)
         :return: servo controls (B, T, nu) and the violation (B,) in [0, MAX_VIOLATION] (0: executed)
         """
-        # Trajectories with an out-of-bound duration are rejected; their (never executed) desired
-        # trajectory is generated with tau/delay (the leading entries) clipped into their bounds.
-        n_time = int(self.mp_config.learn_tau) + int(self.mp_config.learn_delay)
-        gen_params = params.copy()
-        gen_params[:, :n_time] = np.clip(
-            params[:, :n_time], self.action_space.low[:n_time], self.action_space.high[:n_time]
-        )
-        desired_pos, desired_vel = self.desired_trajectories(contexts, gen_params)  # (B, T, D)
-        servo = pd_controls(self.model, desired_pos, desired_vel, self.p_gains, self.d_gains)  # (B, T, nu)
-        with np.errstate(over="ignore", invalid="ignore"):
-            violation = (
-                joint_limit_violation(desired_pos, self.joint_low, self.joint_high)
-                + self._duration_violation(params)
-                + control_bound_violation(servo, self.model.actuator_gear[:, 0])
-            )  # (B,)
-        return servo, np.minimum(np.nan_to_num(violation, nan=MAX_VIOLATION), MAX_VIOLATION)
+        servo, violation, _, _ = self._desired_and_servo(contexts, params)
+        return servo, violation
+
+    def _desired_and_servo(
+        self, contexts: np.ndarray, params: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_servo_controls` and the desired positions and velocities (B, T, D) it checked."""
+        desired_pos, desired_vel = self.desired_trajectories(contexts, self._generation_params(params))  # (B, T, D)
+        servo, violation = self._checked_servo(desired_pos, desired_vel, params)
+        return servo, violation, desired_pos, desired_vel
 
     def _execute_chunk(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The pipeline of :meth:`_execute` on one chunk: desired trajectory, validity, rollout, returns.
@@ -361,6 +489,456 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         control = np.repeat(control, self.frame_skip, axis=1)  # (B, T * frame_skip, nu)
         return np.concatenate([control, control[:, -1:]], axis=1)
 
+    # ------------------------------------------------------------------------------ replanning hooks
+    def draw_episodes(self, n: int, rng: np.random.Generator) -> np.ndarray | None:
+        """Task hook: the randomness of n episodes that their contexts do not fix (e.g. whether the goal switches),
+        an array with one row per episode, drawn when the episodes start (``execute``, :meth:`start_plans`).
+
+        :param n: number of episodes
+        :param rng: the generator to draw from (the env's ``np_random``)
+        :return: (n, ...) array, or ``None`` (default: no such randomness, and nothing is drawn from ``rng``)
+        """
+        return None
+
+    def plan_contexts(self, contexts: np.ndarray, episodes: np.ndarray | None, step: int) -> np.ndarray:
+        """Task hook: the task contexts in effect at control step ``step``: the context part of a plan observation
+        there, and at ``step = horizon`` the contexts the return is computed with (default: the start contexts).
+
+        :param contexts: (B, dc) start contexts
+        :param episodes: the episodes' randomness (:meth:`draw_episodes`), its rows matching ``contexts``
+        :param step: control step in [0, horizon]
+        :return: (B, dc)
+        """
+        return contexts
+
+    def boundary_states(self, states: np.ndarray, contexts: np.ndarray) -> np.ndarray:
+        """Task hook: the simulator states a segment starts from, given the task contexts in effect there
+        (:meth:`plan_contexts`), e.g. a goal marker moved to a new goal (default: unchanged).
+
+        :param states: (B, nstate) full physics states, may be changed in place
+        :param contexts: (B, dc) the contexts in effect at the segment's start
+        :return: (B, nstate)
+        """
+        return states
+
+    def episode_infos(self, episodes: np.ndarray | None, batch: int) -> dict[str, np.ndarray]:
+        """Task hook: infos (name -> (B, ...) array) of the episodes' randomness, e.g. which goals switched (default:
+        none)."""
+        return {}
+
+    def segment_returns(self, returns: np.ndarray, plans_executed: np.ndarray, plan_starts: np.ndarray) -> np.ndarray:
+        """Task hook: the returns split over the plans (their rows sum to the returns). Default: the whole return on
+        each row's last plan, the one that ended its episode or was rejected
+        (:func:`~sb3_diskill_envs.mp.replanning.returns_on_last_plan`).
+
+        :param returns: (B,)
+        :param plans_executed: (B,) the plans each row ran, a rejected one included
+        :param plan_starts: (m,) the control steps of the plan starts
+        :return: (B, m)
+        """
+        return returns_on_last_plan(returns, plans_executed, plan_starts.shape[0])
+
+    # -------------------------------------------------------------------------------- replanning API
+    def execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Execute a batch of open-loop episodes, one per (context, parameter) row (refused with replanning).
+
+        :param contexts: (B, dc) contexts in the valid context set
+        :param params: (B, P) motion-primitive parameters
+        :return: returns (B,) and infos: name -> (B, ...) array
+        :raises ValueError: the env replans (see :meth:`execute_plans`)
+        """
+        if self.replan is not None:
+            raise ValueError(
+                f"{type(self).__name__} replans (replan={self.replan}): execute runs open-loop episodes, which have "
+                "no plan observations; use execute_plans(contexts, policy), or start_plans(contexts), "
+                "execute_plan(params) per plan and plan_results()"
+            )
+        return super().execute(contexts, params)
+
+    def start_plans(self, contexts: np.ndarray) -> np.ndarray:
+        """Start a batch of replanned episodes (discarding any batch in flight): draw their randomness
+        (:meth:`draw_episodes`, from ``np_random``) and return the observations of plan 0.
+
+        :param contexts: (B, dc) start contexts in the valid context set
+        :return: plan observations (B, d_obs) ``[c, 0, q_0, qd_0]``
+        """
+        contexts = self._check_contexts(contexts, "contexts")
+        episodes = self.draw_episodes(contexts.shape[0], self.np_random)
+        self._plans = self._begin_plans(contexts, episodes, self._plan_starts)
+        self._plan_result = None
+        return self._plans.observation.copy()
+
+    def execute_plan(self, params: np.ndarray) -> np.ndarray | None:
+        """Run the current plan of every row of the batch of :meth:`start_plans` until the next plan starts.
+
+        :param params: (B, P) the current plan's parameters of every row; those of rows that ended (a rejected
+            plan) are ignored and may be anything real, the others must be finite
+        :return: the observations (B, d_obs) of the next plan (rows that ended: their last one), or ``None``
+            after the last plan
+        :raises RuntimeError: no batch started, or every plan of it given already
+        """
+        plans = self._plans
+        if plans is None:
+            raise RuntimeError("call start_plans(contexts) before execute_plan(params)")
+        if plans.done:
+            raise RuntimeError(
+                f"all {plans.num_plans} plans of the batch have been given: call plan_results(), or start_plans() "
+                "for a new batch"
+            )
+        self._advance_plans(plans, self._check_plan_params(params, plans))
+        return None if plans.done else plans.observation.copy()
+
+    def plan_results(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Returns and infos of the batch of :meth:`start_plans`, after its last plan.
+
+        :return: returns (B,) and infos: every key of ``execute``'s, plus ``segment_returns`` (B, m) (the returns
+            split over the plans, :meth:`segment_returns`) and ``plans_executed`` (B,) int64 (the plans each row
+            ran, the rejected one included: m, or j + 1 for a row whose plan j was rejected). A row rejected at
+            plan j has ``executed=False``, the rejection return of plan j and ``trajectory_length`` the physics
+            steps of the episode before plan j's start.
+        :raises RuntimeError: no batch started, or plans left to give
+        """
+        if self._plan_result is None:
+            plans = self._plans
+            if plans is None:
+                raise RuntimeError(
+                    "call start_plans(contexts), then execute_plan(params) per plan, then plan_results()"
+                )
+            if not plans.done:
+                raise RuntimeError(
+                    f"plan_results() comes after the last plan: {plans.next_plan} of {plans.num_plans} plans given"
+                )
+            self._finish_plans()
+        assert self._plan_result is not None
+        returns, infos = self._plan_result
+        return returns.copy(), {key: value.copy() for key, value in infos.items()}
+
+    def execute_plans(
+        self, contexts: np.ndarray, policy: Callable[[np.ndarray, int], np.ndarray]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Run a batch of replanned episodes with a policy (in-process: the policy is called here).
+
+        :param contexts: (B, dc) start contexts
+        :param policy: ``policy(z, j) -> params``: the parameters (B, P) of plan j at the plan observations z
+            (B, d_obs)
+        :return: :meth:`plan_results`, with the infos ``plan_observations`` (B, m, d_obs) and ``plan_params``
+            (B, m, P) (rows that ended early: their last observation, and the parameters given, ignored)
+        """
+        observation = self.start_plans(contexts)
+        observations, params = [], []
+        for j in range(self.num_plans):
+            theta = as_real_array(policy(observation.copy(), j), "policy(z, j)")
+            observations.append(observation)
+            params.append(theta)
+            following = self.execute_plan(theta)
+            if following is not None:
+                observation = following
+        returns, infos = self.plan_results()
+        infos["plan_observations"] = np.stack(observations, axis=1)
+        infos["plan_params"] = np.stack(params, axis=1).astype(np.float64)
+        return returns, infos
+
+    def planned_trajectories(self) -> dict[str, np.ndarray]:
+        """The executed desired trajectory of the latest batch, with ``record_desired = True`` set before its
+        :meth:`start_plans` (analysis, tests).
+
+        :return: ``desired_pos`` and ``desired_vel`` (B, T, D): the target of every control step (rows rejected at
+            plan j: their targets before t_j, zeros after)
+        """
+        plans = self._plans
+        if plans is None or plans.desired_pos is None:
+            raise RuntimeError("set record_desired = True, then run a batch (start_plans ...)")
+        return {"desired_pos": plans.desired_pos.copy(), "desired_vel": plans.desired_vel.copy()}
+
+    # -------------------------------------------------------------------------- replanning pipeline
+    def _check_plan_params(self, params: Any, plans: PlansInFlight) -> np.ndarray:
+        """``params`` as (B, P) float64: finite on the rows still running, anything real (set to 0) elsewhere."""
+        batch, p = plans.contexts.shape[0], self.action_space.shape[0]
+        params = as_real_array(params, "params")
+        if params.shape != (batch, p):
+            raise ValueError(f"params must have shape ({batch}, {p}), got {params.shape}")
+        if not np.all(np.isfinite(params[plans.active])):
+            raise ValueError("params must be finite on the rows still running, got NaN or inf")
+        return np.where(plans.active[:, None], params, 0.0)
+
+    def _begin_plans(
+        self, contexts: np.ndarray, episodes: np.ndarray | None, starts: np.ndarray, keep_states: bool = False
+    ) -> PlansInFlight:
+        """A batch of episodes before its first plan (:meth:`start_plans`; ``keep_states`` for rendering)."""
+        batch, num_dof = contexts.shape[0], len(self._qpos_adr)
+        rows = self.horizon * self.frame_skip + 1
+        stepwise = self.replan is not None and self.replan.start == "actual" and starts.shape[0] > 1
+        states = self.initial_states(contexts)  # (B, nstate)
+        position, velocity = states[:, self._qpos_adr], states[:, self._qvel_adr]  # (B, D) each, copies
+        first = plan_observations(self.plan_contexts(contexts, episodes, 0), 0, self.horizon, position, velocity)
+        return PlansInFlight(
+            contexts=contexts,
+            episodes=episodes,
+            starts=starts,
+            stepwise=stepwise,
+            states=states,
+            init_pos=position,
+            init_vel=velocity,
+            anchor=position.copy(),
+            observation=first,
+            servo=np.zeros((batch, self.horizon, self.model.nu)),
+            sensordata=np.empty((batch, rows, self.model.nsensordata)) if stepwise else None,
+            state_record=np.empty((batch, rows, states.shape[1])) if keep_states else None,
+            active=np.ones(batch, dtype=bool),
+            returns=np.zeros(batch),
+            violation=np.zeros(batch),
+            plans_run=np.zeros(batch, dtype=np.int64),
+            trajectory_length=np.zeros(batch, dtype=np.int64),
+            rejection_params=np.zeros((batch, self.action_space.shape[0])),
+            desired_pos=np.zeros((batch, self.horizon, num_dof)) if self.record_desired else None,
+            desired_vel=np.zeros((batch, self.horizon, num_dof)) if self.record_desired else None,
+        )
+
+    def _advance_plans(self, plans: PlansInFlight, params: np.ndarray) -> None:
+        """Plan ``plans.next_plan`` of every running row, chunk by chunk: generate and check it, simulate it to the
+        next plan's start (stepwise), and set the next plan's initial conditions and observations."""
+        j = plans.next_plan
+        plans.plan_observations.append(plans.observation.copy())
+        plans.plan_params.append(params.copy())
+        rows = np.flatnonzero(plans.active)
+        size = self.chunk_size
+        for i in range(0, rows.size, size):
+            self._advance_chunk(plans, rows[i : i + size], params[rows[i : i + size]], j)
+        plans.next_plan += 1
+
+    def _advance_chunk(self, plans: PlansInFlight, rows: np.ndarray, params: np.ndarray, j: int) -> None:
+        cfg, horizon, fs = self.mp_config, self.horizon, self.frame_skip
+        t0 = int(plans.starts[j])
+        t1 = int(plans.starts[j + 1]) if j + 1 < plans.num_plans else horizon
+        delay_index, tau_index = cfg.param_layout().delay_index, cfg.param_layout().tau_index
+        params = params.copy()  # the effective parameters: a learned delay is plan 0's
+        if delay_index is not None:
+            if j == 0:
+                if plans.delay is None:
+                    plans.delay = np.zeros(plans.contexts.shape[0])
+                plans.delay[rows] = params[:, delay_index]
+            else:
+                params[:, delay_index] = plans.delay[rows]
+        gen = torch.as_tensor(self._generation_params(params))
+        init_pos, init_vel = plans.init_pos[rows], plans.init_vel[rows]
+        bad = ~(np.all(np.isfinite(init_pos), axis=1) & np.all(np.isfinite(init_vel), axis=1))
+        previous = None
+        if j > 0:
+            init_pos, init_vel = np.where(bad[:, None], 0.0, init_pos), np.where(bad[:, None], 0.0, init_vel)
+            assert plans.coef is not None
+            continuing = torch.full((rows.size,), not plans.stepwise)  # from the previous plan's desired state
+            if tau_index is not None:
+                assert plans.tau is not None
+                continuing &= gen[:, tau_index] == plans.tau[rows]  # ... in the same phase
+            previous = (plans.coef[rows], continuing)
+        with torch.no_grad():
+            pos, vel, coef = plan_trajectory(
+                cfg,
+                gen,
+                torch.as_tensor(init_pos),
+                torch.as_tensor(init_vel),
+                self._times,
+                0.0 if j == 0 else float(self._times[t0 - 1]),
+                torch.as_tensor(plans.anchor[rows]),
+                previous,
+            )
+        if plans.coef is None:
+            plans.coef = torch.zeros((plans.contexts.shape[0], *coef.shape[1:]), dtype=coef.dtype)
+            plans.tau = None if tau_index is None else torch.zeros(plans.contexts.shape[0], dtype=coef.dtype)
+        plans.coef[rows] = coef
+        if tau_index is not None:
+            plans.tau[rows] = gen[:, tau_index]
+        pos, vel = pos.numpy()[:, t0:], vel.numpy()[:, t0:]  # (R, T - t0, D): the targets of control steps t0 ..
+        servo, violation = self._checked_servo(pos, vel, params)  # the plan as if it ran to the horizon
+        violation[bad] = MAX_VIOLATION
+        valid = violation <= 0.0
+        plans.plans_run[rows] = j + 1
+        rejected = rows[~valid]
+        if rejected.size:
+            plans.active[rejected] = False
+            plans.violation[rejected] = violation[~valid]
+            plans.returns[rejected] = self.invalid_returns(violation[~valid])
+            plans.rejection_params[rejected] = params[~valid]
+            plans.trajectory_length[rejected] = t0 * fs
+        ok = rows[valid]
+        if ok.size == 0:
+            return
+        pos, vel = pos[valid], vel[valid]
+        plans.servo[ok, t0:t1] = servo[valid, : t1 - t0]
+        if plans.desired_pos is not None and plans.desired_vel is not None:
+            plans.desired_pos[ok, t0:t1] = pos[:, : t1 - t0]
+            plans.desired_vel[ok, t0:t1] = vel[:, : t1 - t0]
+        if plans.stepwise:
+            assert plans.sensordata is not None
+            plans.sensordata[ok, t0 * fs : t1 * fs + int(t1 == horizon)] = self._simulate(plans, ok, t0, t1)
+        if j + 1 == plans.num_plans:
+            return
+        # the next plan's initial condition: the desired state at its start (the target of control step t1 - 1,
+        # i.e. the MP at t1 dt), or the simulated one
+        if plans.stepwise:
+            plans.init_pos[ok] = plans.states[ok][:, self._qpos_adr]
+            plans.init_vel[ok] = plans.states[ok][:, self._qvel_adr]
+        else:
+            plans.init_pos[ok], plans.init_vel[ok] = pos[:, t1 - 1 - t0], vel[:, t1 - 1 - t0]
+        if plans.delay is not None:  # a plan that starts before the delay holds its start position at rest
+            plans.init_vel[ok[float(self._times[t1 - 1]) < plans.delay[ok]]] = 0.0
+        episodes = None if plans.episodes is None else plans.episodes[ok]
+        plans.observation[ok] = plan_observations(
+            self.plan_contexts(plans.contexts[ok], episodes, t1), t1, horizon, plans.init_pos[ok], plans.init_vel[ok]
+        )
+
+    def _simulate(self, plans: PlansInFlight, rows: np.ndarray, a: int, b: int) -> np.ndarray:
+        """Simulate control steps [a, b) of ``rows`` (at most a chunk) from their states at a, with the stored servo
+        controls: one rollout per segment between the task's event steps, :meth:`boundary_states` at each start.
+        The states at b are stored (b < T), and with a state record every physics step's state.
+
+        :return: the sensors of the physics steps (R, (b - a) frame_skip (+ 1 if b = T), nsensordata)
+        """
+        fs, horizon = self.frame_skip, self.horizon
+        bounds = [a, *(e for e in self.event_steps if a < e < b), b]
+        episodes = None if plans.episodes is None else plans.episodes[rows]
+        states, keep, parts = plans.states[rows], plans.state_record is not None, []
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=False):
+            last = hi == horizon
+            control = np.repeat(plans.servo[rows, lo:hi], fs, axis=1)  # each target held for its physics steps
+            if last:  # one extra step lets the last sensor row read the final state (as execute)
+                control = np.concatenate([control, control[:, -1:]], axis=1)
+            states = self.boundary_states(states, self.plan_contexts(plans.contexts[rows], episodes, lo))
+            if keep or not last:
+                sensordata, trajectory = self._rollout.run(states, control, with_states=True)
+            else:
+                sensordata, trajectory = self._rollout.run(states, control), None
+            parts.append(sensordata)
+            if keep:
+                assert plans.state_record is not None and trajectory is not None
+                plans.state_record[rows, lo * fs] = states
+                plans.state_record[rows, lo * fs + 1 : hi * fs + 1] = trajectory[:, : (hi - lo) * fs]
+            if not last:
+                states = trajectory[:, -1]
+        if b < horizon:
+            plans.states[rows] = states
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+
+    def _finish_plans(self) -> None:
+        """Compute the results of the batch in flight (also before its last plan, when every row has ended)."""
+        plans = self._plans
+        assert plans is not None
+        if plans.contexts.shape[0] == 0:
+            self._plan_result = self._empty_plan_results(plans.starts)
+        else:
+            self._plan_result = self._plan_batch_results(plans)
+        plans.sensordata = None  # the record is not needed any more
+
+    def _plan_batch_results(
+        self, plans: PlansInFlight, plan_keys: bool = True
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Returns and infos of a batch whose rows all ended, from each episode's sensor record (simulated now,
+        chunk by chunk, unless stepwise): the same keys, dtypes and values as ``execute``'s for the same controls
+        (``plan_keys``: plus ``segment_returns`` and ``plans_executed``)."""
+        batch, size, fs = plans.contexts.shape[0], self.chunk_size, self.frame_skip
+        executed = plans.active.copy()  # the rows that ran every plan
+        returns = plans.returns.copy()
+        infos: dict[str, np.ndarray] = {
+            "executed": executed.copy(),
+            "success": np.zeros(batch, dtype=bool),
+            "trajectory_length": plans.trajectory_length.copy(),
+            "trajectory_violation": plans.violation.copy(),
+        }
+        infos.update({term: np.zeros(batch) for term in self.reward_terms})
+        if self.mode_names:
+            infos["mode"] = np.full(batch, -1, dtype=np.int64)
+        rows = np.flatnonzero(executed)
+        if rows.size:
+            final_contexts = self.plan_contexts(plans.contexts, plans.episodes, self.horizon)  # (B, dc)
+            parts = []
+            for i in range(0, rows.size, size):  # chunk by chunk, as execute
+                chunk = rows[i : i + size]
+                if plans.sensordata is not None:
+                    sensordata = plans.sensordata[chunk]
+                else:
+                    sensordata = self._simulate(plans, chunk, 0, self.horizon)
+                record = EpisodeRecord(sensordata, self._sensors, fs)
+                parts.append(self.episode_returns(final_contexts[chunk], record))
+            ret, terms = parts[0] if len(parts) == 1 else _merge_chunks(parts)
+            returns[rows] = ret
+            infos["trajectory_length"][rows] = self.horizon * fs  # unless the task ends it earlier
+            for key, value in terms.items():
+                if key not in infos:
+                    infos[key] = np.zeros((batch, *np.shape(value)[1:]), dtype=np.asarray(value).dtype)
+                infos[key][rows] = value
+        returns, infos = self._rejection_results(plans.rejection_params, returns, infos)
+        infos.update(self.episode_infos(plans.episodes, batch))
+        if plan_keys:
+            infos["segment_returns"] = self.segment_returns(returns, plans.plans_run, plans.starts)
+            infos["plans_executed"] = plans.plans_run.copy()
+        return returns, infos
+
+    def _empty_plan_results(self, starts: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The results of an empty batch: those of one placeholder episode (a fixed context, the parameter Box's
+        centre in every plan, fixed randomness), cut to 0 rows, so that the keys and shapes are a batch's."""
+        contexts = self.sample_contexts(1, np.random.default_rng(0))
+        plans = self._begin_plans(contexts, self.draw_episodes(1, np.random.default_rng(0)), starts)
+        centre = ((self.action_space.low + self.action_space.high) / 2)[None]
+        while not plans.done:
+            self._advance_plans(plans, centre)
+        returns, infos = self._plan_batch_results(plans)
+        return returns[:0], {key: value[:0] for key, value in infos.items()}
+
+    def _execute_segmented(
+        self, contexts: np.ndarray, params: np.ndarray, episodes: np.ndarray | None
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """``execute`` of a task with :attr:`event_steps`: one plan through the segmented pipeline, chunk by chunk
+        (so that the memory of a batch stays one chunk's)."""
+        parts, size, starts = [], self.chunk_size, np.zeros(1, dtype=np.int64)
+        for i in range(0, contexts.shape[0], size):
+            chunk_episodes = None if episodes is None else episodes[i : i + size]
+            plans = self._begin_plans(contexts[i : i + size], chunk_episodes, starts)
+            self._advance_plans(plans, params[i : i + size])
+            parts.append(self._plan_batch_results(plans, plan_keys=False))
+        return parts[0] if len(parts) == 1 else _merge_chunks(parts)
+
+    # ------------------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """Start an episode (see :meth:`ContextualBlackBoxEnv.reset`); with replanning, a batch of one episode of
+        :meth:`start_plans`, and the observation is that of plan 0."""
+        if self.replan is None:
+            return super().reset(seed=seed, options=options)
+        context = self._reset_context(seed, options)
+        observation = self.start_plans(context[None])[0]
+        self._context = context
+        return observation, {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """Without replanning one whole episode (:meth:`ContextualBlackBoxEnv.step`). With replanning one plan:
+
+        :param action: the current plan's parameters, (P,)
+        :return: (the next plan's observation, reward, terminated, False, info): reward 0 and ``info = {"plan":
+            j}`` until the episode ends, then (the last plan's observation, the episode's return, True, False, the
+            episode's infos with ``is_success`` and ``plan``); it ends after the last plan or at a rejected one. The
+            rewards sum to the return (the default split of :meth:`segment_returns`).
+        """
+        if self.replan is None:
+            return super().step(action)
+        plans = self._plans
+        if self._context is None or plans is None or plans.contexts.shape[0] != 1 or plans.done or not plans.active[0]:
+            raise gym.error.ResetNeeded("Call reset() before step(): the episode has ended (or none was started).")
+        p = self.action_space.shape[0]
+        action = as_real_array(action, "action")
+        if action.shape != (p,):
+            raise ValueError(f"action must have shape ({p},), got {action.shape}")
+        params = self._check_params(action[None], "action", batch=1)
+        j = plans.next_plan
+        following = self.execute_plan(params)
+        if following is not None and plans.active[0]:
+            return following[0], 0.0, False, False, {"plan": j}
+        self._finish_plans()
+        assert self._plan_result is not None
+        returns, infos = self._plan_result
+        info = {k: (v[0].item() if np.ndim(v[0]) == 0 else v[0].copy()) for k, v in infos.items()}
+        info["is_success"] = bool(info["success"])  # the key SB3's EvalCallback and rl-zoo3 read
+        info["plan"] = j
+        return plans.observation[0].copy(), float(returns[0]), True, False, info
+
     # --------------------------------------------------------------------------------- rendering
     def _frame(self, state: np.ndarray) -> np.ndarray:
         if self._renderer is None:
@@ -391,16 +969,23 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         """Physics steps between two frames of :meth:`render_episode` by default: about ``render_fps`` per second."""
         return max(1, round(1.0 / (self.metadata["render_fps"] * self.model.opt.timestep)))
 
-    def render_episode(self, context: np.ndarray, params: np.ndarray, every: int | None = None) -> np.ndarray:
+    def render_episode(
+        self, context: np.ndarray, params: np.ndarray, every: int | None = None, episode: Any = None
+    ) -> np.ndarray:
         """Frames of one episode, replayed with the same controls as ``execute`` (for videos; not a hot path).
 
         :param context: (dc,)
-        :param params: (P,)
+        :param params: (P,) one plan, or with replanning (m, P) the parameters of every plan
         :param every: physics steps between frames (default: about ``render_fps`` frames per second)
+        :param episode: the episode's randomness (a row of :meth:`draw_episodes`, e.g. whether the goal
+            switches), ``None``: drawn from ``np_random`` (tasks without such randomness ignore it)
         :return: frames (F, H, W, 3) uint8; a single frame if the trajectory is rejected before simulation
         """
         contexts = self._check_contexts(np.asarray(context, dtype=np.float64)[None], "context")
-        params = self._check_params(np.asarray(params, dtype=np.float64)[None], "params", batch=1)
+        params = as_real_array(params, "params")
+        if params.ndim == 2 or self.event_steps:  # through the segmented pipeline, with its states
+            return self._render_plans(contexts, params, every, episode)
+        params = self._check_params(params[None], "params", batch=1)
         state = self.initial_states(contexts)[0]
         _, infos = self._execute(contexts, params)
         if not infos["executed"][0]:
@@ -418,6 +1003,48 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
                 frames.append(self._frame(state))
         return np.stack(frames)
 
+    def episode_states(self, context: np.ndarray, params: np.ndarray, episode: Any = None) -> np.ndarray:
+        """The simulator state at every physics step of one episode, as the segmented pipeline runs it (with the
+        task's changes at its boundaries, e.g. a moved goal marker): what :meth:`render_episode` shows.
+
+        :param context: (dc,)
+        :param params: (P,) one plan, or with replanning (m, P) every plan's parameters
+        :param episode: the episode's randomness, see :meth:`render_episode`
+        :return: (n + 1, nstate): the states after 0 .. n physics steps, n the steps simulated (0 when plan 0 is
+            rejected; j's start for a plan j > 0 rejected)
+        """
+        contexts = self._check_contexts(np.asarray(context, dtype=np.float64)[None], "context")
+        return self._episode_states(contexts, as_real_array(params, "params"), episode)
+
+    def _episode_states(self, contexts: np.ndarray, params: np.ndarray, episode: Any) -> np.ndarray:
+        if params.ndim == 2:
+            if self.replan is None or params.shape[0] != self.num_plans:
+                raise ValueError(
+                    f"params must have shape ({self.action_space.shape[0]},), or with replanning "
+                    f"({self.num_plans}, {self.action_space.shape[0]}), got {params.shape}"
+                )
+            starts = self._plan_starts
+        else:
+            params, starts = params[None], np.zeros(1, dtype=np.int64)
+        params = self._check_params(params, "params", batch=params.shape[0])
+        episodes = self.draw_episodes(1, self.np_random) if episode is None else np.asarray(episode)[None]
+        plans = self._begin_plans(contexts, episodes, starts, keep_states=True)
+        for theta in params:
+            self._advance_plans(plans, theta[None])
+        steps = self.horizon * self.frame_skip if plans.active[0] else int(plans.trajectory_length[0])
+        if steps == 0:
+            return self.boundary_states(plans.states[:1], self.plan_contexts(contexts, episodes, 0))
+        if not plans.stepwise:  # the physics runs after the plans: the steps up to the end (or the rejection)
+            self._simulate(plans, np.zeros(1, dtype=np.int64), 0, steps // self.frame_skip)
+        assert plans.state_record is not None
+        return plans.state_record[0, : steps + 1]
+
+    def _render_plans(self, contexts: np.ndarray, params: np.ndarray, every: int | None, episode: Any) -> np.ndarray:
+        states = self._episode_states(contexts, params, episode)  # (n + 1, nstate)
+        every = every or self.render_every
+        last = states.shape[0] - 1
+        return np.stack([self._frame(states[i]) for i in range(last + 1) if i % every == 0 or i == last])
+
     def close(self) -> None:
         self._rollout.close()
         if self._renderer is not None:
@@ -428,4 +1055,5 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_renderer"], state["_render_data"] = None, None  # GL contexts do not pickle
+        state["_plans"], state["_plan_result"] = None, None  # a batch in flight is not part of the env
         return state

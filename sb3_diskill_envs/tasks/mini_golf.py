@@ -338,11 +338,12 @@ class MiniGolfEnv(PandaBlackBoxEnv, EzPickle):
         return states
 
     def _duration_violation(self, params: np.ndarray) -> np.ndarray:
-        # |r_dur|: weighted by 3, so the base's violation is the summed joint excess + |r_dur| (see _execute)
+        # |r_dur|: weighted by 3, so the base's violation is the summed joint excess + |r_dur| (see _rejection_results)
         return DURATION_WEIGHT * super()._duration_violation(params)
 
-    def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        returns, infos = super()._execute(contexts, params)
+    def _rejection_results(
+        self, params: np.ndarray, returns: np.ndarray, infos: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         rejected = ~infos["executed"]
         if np.any(rejected):
             # The base's trajectory_violation is the trajectory's excess summed over its (time, joint) entries

@@ -287,7 +287,7 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Uniform contexts on the valid set: draws from the Box, keeps the valid ones, draws again for the
         missing ones (batched rejection, as the release resamples its invalid serves)."""
-        low, high = self.observation_space.low, self.observation_space.high
+        low, high = self.context_space.low, self.context_space.high
         chunks, have = [], 0
         while have < n:
             size = int(np.ceil(1.2 * (n - have) / self._acceptance)) + 16
@@ -381,8 +381,9 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
         }
 
     # --------------------------------------------------------------------------------------- returns
-    def _execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        returns, infos = super()._execute(contexts, params)
+    def _rejection_results(
+        self, params: np.ndarray, returns: np.ndarray, infos: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         rejected = ~infos["executed"]
         if np.any(rejected):
             # the base's trajectory_violation is the summed joint excess plus the tau / delay excess
@@ -390,7 +391,7 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
             joint = np.maximum(infos["trajectory_violation"][rejected] - duration, 0.0)
             returns[rejected] = rejection_return(joint, duration, self.horizon * self.model.nu, self.variant)
         for key, dtype in DIAGNOSTICS.items():  # the same keys whether or not any trajectory was executed
-            infos.setdefault(key, np.zeros(contexts.shape[0], dtype=dtype))
+            infos.setdefault(key, np.zeros(returns.shape[0], dtype=dtype))
         return returns, infos
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
