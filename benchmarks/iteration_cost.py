@@ -15,8 +15,14 @@ Sample reuse (issue 37): ``--reuse-iterations M`` runs the model with ``reuse_it
 updates on the fresh samples and each expert's kept ones of the last M iterations); the warm-up then runs M
 iterations, so that every timed iteration reads a full buffer.
 
+Replanning (issue 38): ``--replan-every S`` makes the env with ``replan={"every": S, "max_plans": M}``
+(``--max-plans M``, default: as many as fit in the horizon), so that an iteration runs m plans per episode (m + 2
+batched env calls; the expert and critic updates on K n m plan samples). ``--max-plans`` may list several values
+(``--max-plans 1 2 4``): one row per m, the same ``every``. ``execute`` then includes drawing every plan's
+parameters (the plan loop runs them between the env calls).
+
 Run: ``python benchmarks/iteration_cost.py [--iterations 3] [--threads-torch 1] [--reuse-iterations 0]
-[--ids diskill/Reacher5L-v0 ...]``
+[--replan-every 50 --max-plans 1 2 4] [--ids diskill/Reacher5L-v0 ...]``
 """
 
 from __future__ import annotations
@@ -52,8 +58,23 @@ def main() -> None:
     parser.add_argument(
         "--reuse-iterations", type=int, default=0, help="DiSkilL's reuse_iterations M (default 0: the paper's update)"
     )
+    parser.add_argument(
+        "--replan-every", type=int, default=None, help="replan every this many control steps (default: no replanning)"
+    )
+    parser.add_argument(
+        "--max-plans",
+        type=int,
+        nargs="*",
+        default=None,
+        help="with --replan-every: the most plans per episode, one row per value (default: as many as fit)",
+    )
     parser.add_argument("--ids", nargs="*", default=list(DEFAULT_IDS))
     args = parser.parse_args()
+    if args.max_plans is not None and args.replan_every is None:
+        parser.error("--max-plans needs --replan-every")
+    schedules: list[dict | None] = [None]
+    if args.replan_every is not None:
+        schedules = [{"every": args.replan_every, "max_plans": m} for m in (args.max_plans or [None])]
     if args.threads_torch is not None:
         th.set_num_threads(args.threads_torch)
     sim_threads = args.sim_threads if args.sim_threads is not None else args.threads_torch
@@ -66,14 +87,16 @@ def main() -> None:
     warm_up = max(1, args.reuse_iterations)
     reuse = f"; reuse_iterations {args.reuse_iterations}" if args.reuse_iterations else ""
     print(f"seconds per iteration (mean of {args.iterations}, after {warm_up} warm-up); {threads}{reuse}")
-    print("| task | K x n | " + " | ".join(PHASES) + " | iteration | updates share | whole run (h) |")
-    print("|---" * (len(PHASES) + 5) + "|")
-    for env_id in args.ids:
+    print("| task | K x n | plans | " + " | ".join(PHASES) + " | iteration | updates share | whole run (h) |")
+    print("|---" * (len(PHASES) + 6) + "|")
+    for env_id, replan in [(env_id, replan) for env_id in args.ids for replan in schedules]:
         if env_id not in gym.registry:
             print(f"| {env_id} | (not registered: skipped) |")
             continue
         cfg = {k: v for k, v in table[env_id].items() if k not in ("n_timesteps", "policy")}
-        env = gym.make(env_id) if sim_threads is None else make_env(env_id, {}, sim_threads)
+        env_kwargs = {} if replan is None else {"replan": replan}
+        env = gym.make(env_id, **env_kwargs) if sim_threads is None else make_env(env_id, env_kwargs, sim_threads)
+        plans = env.unwrapped.num_plans if replan is not None else 1
         cfg["reuse_iterations"] = args.reuse_iterations
         model = DiSkilL(table[env_id]["policy"], env, seed=0, num_reference_contexts=cfg["context_batch_size"], **cfg)
         per_it = cfg["num_experts"] * cfg["samples_per_expert"]
@@ -86,7 +109,7 @@ def main() -> None:
         share = sum(mean[2:5]) / mean[-1]
         hours = mean[-1] * table[env_id]["n_timesteps"] / per_it / 3600
         print(
-            f"| {env_id} | {cfg['num_experts']} x {cfg['samples_per_expert']} | "
+            f"| {env_id} | {cfg['num_experts']} x {cfg['samples_per_expert']} | {plans if replan else 'off'} | "
             + " | ".join(f"{v:.3f}" for v in mean)
             + f" | {share:.0%} | {hours:.1f} |"
         )

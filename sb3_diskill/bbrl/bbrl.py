@@ -29,6 +29,11 @@ class BBRL(BlackBoxAlgorithm):
     layers as DiSkilL, without entropy or responsibility terms: advantage = R - V(c)) and the
     critic regression. ``num_timesteps`` counts episodes.
 
+    On a replanning env (made with ``replan=...``) the expert and the critic take the plan observations z_j and
+    every plan is a sample of the update with the advantage G_j - V(z_j), G_j the return-to-go
+    (:mod:`sb3_diskill.moe.replanning`, with one expert: no gating, no responsibilities). Sample reuse is refused
+    there.
+
     :param policy: ``"MPPolicy"`` or a policy class
     :param env: a black-box env (``diskill/...`` id or instance)
     :param samples_per_iteration: episodes per iteration (the paper's "number samples per component")
@@ -75,6 +80,7 @@ class BBRL(BlackBoxAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPPolicy": BBRLPolicy}
+    supports_replanning: ClassVar[bool] = True  # sb3_diskill.moe.replanning
     paper_algos: ClassVar[dict[str, str]] = {"MPPolicy": "bbrl"}
     policy: BBRLPolicy
 
@@ -141,6 +147,8 @@ class BBRL(BlackBoxAlgorithm):
         return ["policy", "policy.expert_optimizer", "policy.critic_optimizer"], self._reuse_torch_variables()
 
     def _iteration(self, callback: BaseCallback) -> bool:
+        if self._replans():
+            return self._replanning_iteration(callback)
         policy = self.policy
         self._update_learning_rate(policy.expert_optimizer)
         start = time.perf_counter()
@@ -170,6 +178,40 @@ class BBRL(BlackBoxAlgorithm):
         self._time("critic_update", start)
         if self._reuses_samples():
             self._push_samples(batch, log_b_theta)  # contexts from the env's fixed p(c): log b(c) = 0
+        self._train_stats = stats
+        return continue_training
+
+    def _replanning_iteration(self, callback: BaseCallback) -> bool:
+        """One iteration on a replanning env: contexts from the env, the plans of all n episodes batched (m + 2 env
+        calls), then the trust-region update on the plan samples with A_j = G_j - V(z_j) and the critic on the
+        returns-to-go (:mod:`sb3_diskill.moe.replanning`, points 4-5)."""
+        self._check_no_reuse(self.reuse_iterations)
+        policy = self.policy
+        self._update_learning_rate(policy.expert_optimizer)
+        like = policy.experts.cholesky.raw
+        start = time.perf_counter()
+        contexts_np = self._sample_contexts(self.samples_per_iteration)  # (n, dc) start contexts from p(c)
+        start = self._time("sample_contexts", start)
+
+        def plan_params(_: int, observations: np.ndarray) -> th.Tensor:
+            """theta_j ~ pi_old(theta | z_j) for every row at once: (n, d_obs) -> (n, dtheta)."""
+            z = self._as_tensor(observations, like)[None]  # (1, n, d_obs)
+            with th.no_grad():
+                mean, chol = policy.experts(z)  # (1, n, dtheta), (1, dtheta, dtheta)
+                return gaussian.sample(mean, chol[:, None])[0]
+
+        returns_np, infos, plans = self._execute_plans(contexts_np, plan_params, like)  # plans (1, n, m, ...)
+        start = self._time("execute", start)
+        continue_training = self._on_episodes(callback, returns_np, infos)
+        samples, advantages = self._plan_expert_advantages(plans)  # (1, n m) w (G_j - V(z_j))
+        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
+            update.stats = self._trust_region_expert_update(samples, advantages, 0.0)  # no entropy terms
+        stats = update.stats
+        start = self._time("expert_update", start)
+        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
+            update.stats = self._plan_critic_update(plans)
+        stats.update(update.stats)
+        self._time("critic_update", start)
         self._train_stats = stats
         return continue_training
 

@@ -30,6 +30,8 @@ class BBRLPolicy(ExpertsPolicy):
     :param min_std: floor of the Cholesky diagonal
     :param critic_learning_rate: Adam learning rate of the critic
     :param dtype: floating-point type of the networks
+    :param context_space: the start contexts' Box of a replanning task (None: no replanning); then
+        ``observation_space`` is the plan observation space, which the expert and the critic take
     """
 
     learns_context_distributions: ClassVar[bool] = False  # its one expert takes every context of p(c)
@@ -47,6 +49,7 @@ class BBRLPolicy(ExpertsPolicy):
         min_std: float = 1e-5,
         critic_learning_rate: float = 3e-4,
         dtype: th.dtype = th.float64,
+        context_space: spaces.Box | None = None,
     ) -> None:
         super().__init__(
             observation_space,
@@ -61,6 +64,7 @@ class BBRLPolicy(ExpertsPolicy):
             min_std,
             critic_learning_rate,
             dtype,
+            context_space,
         )
         self._constructor_kwargs.pop("num_experts")
 

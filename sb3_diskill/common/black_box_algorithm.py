@@ -33,7 +33,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from sb3_diskill.common.iteration_batch import IterationBatch
+from sb3_diskill.common.iteration_batch import IterationBatch, PlanBatch
 from sb3_diskill.common.loading import read_model_data, safe_custom_objects, saved_class
 from sb3_diskill.common.monitor_rows import episode_monitor, record_monitor_rows
 from sb3_diskill.common.paper_settings import (
@@ -47,6 +47,7 @@ from sb3_diskill.common.paper_settings import (
 from sb3_diskill.moe import gaussian, sample_reuse
 from sb3_diskill.moe.policies import predict_contexts
 from sb3_diskill.moe.projections import TrustRegionProjection
+from sb3_diskill.moe.replanning import episode_experts, plan_advantages, plan_critic_update, plan_mask
 from sb3_diskill.moe.updates import (
     StateSnapshot,
     UpdateResult,
@@ -137,6 +138,13 @@ class BlackBoxAlgorithm(BaseAlgorithm):
 
     #: methods the env must offer (on ``env.unwrapped``); checked at construction
     required_env_methods: ClassVar[tuple[str, ...]] = ("sample_contexts", "execute")
+    #: methods a replanning env must offer besides (:meth:`_execute_plans`)
+    replanning_env_methods: ClassVar[tuple[str, ...]] = ("start_plans", "execute_plan", "plan_results")
+    #: keys every ``infos`` of a replanning env's ``plan_results`` holds besides :attr:`required_info_keys`
+    required_plan_info_keys: ClassVar[tuple[str, ...]] = ("segment_returns", "plans_executed")
+    #: whether the algorithm runs on replanning tasks (``env.unwrapped.replan`` set; :mod:`sb3_diskill.moe.replanning`);
+    #: a class without refuses such an env with a ValueError
+    supports_replanning: ClassVar[bool] = False
     #: keys every ``infos`` of the env's ``execute`` must hold, each a (B,) array; checked by :meth:`_execute`
     required_info_keys: ClassVar[tuple[str, ...]] = ("success", "executed")
     #: policy class name -> default TensorBoard run name (:meth:`default_tb_log_name`)
@@ -174,8 +182,12 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self._algorithm_class = f"{type(self).__module__}:{type(self).__qualname__}"
         if isinstance(env, str):
             env = gym.make(env)
+        #: the start contexts' Box of a replanning env (then ``observation_space`` is its plan observation space),
+        #: None without replanning; saved with the model
+        self.context_space: spaces.Box | None = None
         if env is not None:
             self._check_black_box_env(env)
+            self.context_space = self._replanning_context_space(env)
         super().__init__(
             policy,
             env,
@@ -310,6 +322,70 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         )
 
     @staticmethod
+    def _env_attribute(env: GymEnv, name: str) -> Any:
+        """The attribute ``name`` of the (first) black-box env behind ``env``, None where it has none."""
+        if isinstance(env, VecEnv):
+            return env.get_attr(name, indices=[0])[0] if env.has_attr(name) else None
+        return getattr(env.unwrapped, name, None)
+
+    @classmethod
+    def _replanning_context_space(cls, env: GymEnv) -> spaces.Box | None:
+        """The start contexts' Box of a replanning env (``env.unwrapped.replan`` set), None for any other env.
+
+        :param env: a black-box env or a VecEnv of them
+        :raises ValueError: the env replans and the class does not (:attr:`supports_replanning`)
+        :raises TypeError: the env replans without :attr:`replanning_env_methods` or a Box ``context_space``
+        """
+        if cls._env_attribute(env, "replan") is None:
+            return None
+        env_id = cls._env_name(env)
+        if not cls.supports_replanning:
+            raise ValueError(
+                f"{cls.__name__} does not replan, and {env_id} replans (its replan schedule is set): make the env "
+                f"without replan=..., or use DiSkilL or BBRL, which replan (sb3_diskill.moe.replanning)"
+            )
+        if isinstance(env, VecEnv):
+            missing = [name for name in cls.replanning_env_methods if not env.has_attr(name)]
+        else:
+            missing = [name for name in cls.replanning_env_methods if not callable(getattr(env.unwrapped, name, None))]
+        context_space = cls._env_attribute(env, "context_space")
+        if missing or not isinstance(context_space, spaces.Box):
+            raise TypeError(
+                f"{env_id} replans but lacks {', '.join(missing) or 'a Box context_space'}: a replanning env needs "
+                f"{'/'.join(cls.replanning_env_methods)} and context_space (sb3_diskill_envs.mp.replanning)"
+            )
+        return context_space
+
+    def _replans(self) -> bool:
+        """Whether the model runs on a replanning task (files saved before replanning existed: no)."""
+        return getattr(self, "context_space", None) is not None
+
+    def _context_box(self) -> spaces.Box:
+        """The Box of the start contexts: ``context_space`` with replanning, else ``observation_space``."""
+        return self.context_space if self._replans() else self.observation_space
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``, after checking that the env replans exactly when the model does (with the same start
+        context Box): a replanning model's experts take plan observations, any other's contexts.
+
+        :param env: the new env
+        :param force_reset: reset it before training
+        :raises ValueError: the env replans and the model does not, or the other way round
+        """
+        context_space = self._replanning_context_space(env)
+        mine = getattr(self, "context_space", None)
+        if (context_space is None) != (mine is None) or (mine is not None and context_space != mine):
+            model = (
+                f"a replanning model (start contexts {mine})" if mine is not None else "a model that does not replan"
+            )
+            other = f"replans (start contexts {context_space})" if context_space is not None else "does not replan"
+            raise ValueError(
+                f"{type(self).__name__}.set_env: {model} cannot run on {self._env_name(env)}, which {other}: make the "
+                f"env with the replan setting the model was trained with"
+            )
+        super().set_env(env, force_reset)
+
+    @staticmethod
     def _env_name(env: GymEnv) -> str:
         """The env's id (``spec.id``), else the class name of the (first) env, for error messages.
 
@@ -376,15 +452,115 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :raises TypeError: ``infos`` is not a dict (a mapping)
         """
         returns, infos = self._black_box("execute", contexts, params)
-        returns = np.asarray(returns, dtype=np.float64)
-        if returns.shape != (len(contexts),) or not np.all(np.isfinite(returns)):
-            bad = int(np.sum(~np.isfinite(returns))) if returns.shape == (len(contexts),) else "?"
-            raise ValueError(
-                f"the env's execute returned returns of shape {returns.shape} with {bad} non-finite values for "
-                f"{len(contexts)} episodes; returns must be finite (the env should return its rejection penalty)"
-            )
+        returns = self._check_returns(returns, len(contexts))
         self._check_infos(infos, len(contexts))
         return returns, infos
+
+    def _execute_plans(
+        self, contexts: np.ndarray, plan_params: Callable[[int, np.ndarray], th.Tensor], like: th.Tensor
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], PlanBatch]:
+        """Run a batch of B episodes on a replanning env, plan by plan (:mod:`sb3_diskill.moe.replanning`).
+
+        One ``start_plans`` over the whole batch (the env's ``np_random`` seeded from the model's generator first: the
+        task's episode randomness is then the model's, as its contexts are), then for each of the m plans
+        ``plan_params`` draws the parameters of every row at once and one ``execute_plan`` runs them, then one
+        ``plan_results``: m + 2 env calls per batch, whatever its size (fewer where ``execute_plan`` ends the batch
+        early, every row having ended). The results are checked as :meth:`_execute` checks ``execute``'s, and besides
+        (:attr:`required_plan_info_keys`) ``segment_returns`` (B, m) must sum to the returns and ``plans_executed``
+        (B,) (the plans each row ran, a rejected one included) lie in [1, plans given].
+
+        :param contexts: (B, dc) the start contexts
+        :param plan_params: ``(j, z) -> theta``: the parameters (B, dtheta) of plan j at the plan observations z
+            (B, d_obs), a tensor
+        :param like: a tensor of the dtype and device of the plan batch's tensors
+        :return: returns (B,) float64, the env's infos, and the plans (with a leading group axis of 1: (1, B, m, ...))
+        :raises ValueError: results of another shape, non-finite, or inconsistent
+        :raises RuntimeError: the env goes on after its ``num_plans`` plans
+        """
+        env_id = self._env_name(self.env)
+        num_plans = check_count(self._env_attribute(self.env, "num_plans"), f"{env_id}'s num_plans", minimum=1)
+        batch = len(contexts)
+        # The task's episode randomness (e.g. a goal switch) comes from the env's np_random in start_plans: seeded
+        # from the model's generator, as the contexts are (_sample_contexts), so that a run is a function of its
+        # seed and a loaded model goes on as the uninterrupted run (the env's own generator is not saved with it)
+        assert self.env is not None
+        self.env.set_attr("np_random", np.random.default_rng(self._rng.integers(2**63)), indices=[0])
+        observations = self._check_plan_observations(self._black_box("start_plans", contexts), batch, "start_plans")
+        plan_obs, params = [], []
+        for j in range(num_plans):
+            z = self._as_tensor(observations, like)  # (B, d_obs)
+            theta = plan_params(j, observations)  # (B, dtheta)
+            plan_obs.append(z)
+            params.append(theta)
+            following = self._black_box("execute_plan", theta.detach().cpu().numpy())
+            if following is None:
+                break  # after the last plan, or earlier where every row has ended (checked with plans_executed)
+            if j == num_plans - 1:
+                raise RuntimeError(f"the execute_plan of {env_id} went on after its num_plans = {num_plans} plans")
+            observations = self._check_plan_observations(following, batch, "execute_plan")
+        given = len(plan_obs)
+        # plans after every row ended: no samples (plans_executed <= given), padded with the last observation
+        plan_obs += [plan_obs[-1]] * (num_plans - given)
+        params += [params[-1]] * (num_plans - given)
+        returns, infos = self._black_box("plan_results")
+        returns = self._check_returns(returns, batch, "plan_results")
+        self._check_infos(infos, batch)
+        missing = [key for key in self.required_plan_info_keys if key not in infos]
+        if missing:
+            raise ValueError(
+                f"the plan_results of {env_id} returned infos without the keys {missing}; {type(self).__name__} "
+                f"needs {list(self.required_plan_info_keys)} (the returns split over the plans, the plans each row ran)"
+            )
+        segment_returns = np.asarray(infos["segment_returns"], dtype=np.float64)
+        plans_executed = np.asarray(infos["plans_executed"])
+        if segment_returns.shape != (batch, num_plans) or plans_executed.shape != (batch,):
+            raise ValueError(
+                f"the plan_results of {env_id} must hold segment_returns of shape ({batch}, {num_plans}) and "
+                f"plans_executed of shape ({batch},), got {segment_returns.shape} and {plans_executed.shape}"
+            )
+        if not np.all(np.isfinite(segment_returns)) or not np.allclose(
+            segment_returns.sum(axis=1), returns, rtol=1e-9, atol=1e-9
+        ):
+            raise ValueError(f"the segment_returns of {env_id}'s plan_results must be finite and sum to the returns")
+        if plans_executed.dtype.kind not in "iu" or np.any((plans_executed < 1) | (plans_executed > given)):
+            raise ValueError(
+                f"the plans_executed of {env_id}'s plan_results must be integers in [1, {given}] (the plans given "
+                f"before execute_plan ended the batch; num_plans {num_plans})"
+            )
+        plans = PlanBatch(
+            observations=th.stack(plan_obs, dim=1)[None],  # (1, B, m, d_obs)
+            params=th.stack(params, dim=1)[None],  # (1, B, m, dtheta)
+            segment_returns=self._as_tensor(segment_returns, like)[None],  # (1, B, m)
+            mask=plan_mask(self._as_tensor(self._plans_run(infos), like).long(), num_plans)[None],  # (1, B, m)
+        )
+        return returns, infos, plans
+
+    @staticmethod
+    def _plans_run(infos: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The plans each row ran, a rejected one included (it is a sample of its expert): (B,) int64."""
+        return np.asarray(infos["plans_executed"], dtype=np.int64)
+
+    def _check_plan_observations(self, observations: Any, batch: int, method: str) -> np.ndarray:
+        """``observations`` of the env's ``method`` as (B, d_obs) float64, or a ValueError naming what is wrong."""
+        obs = np.asarray(observations, dtype=np.float64)
+        expected = (batch, self.observation_space.shape[0])
+        if obs.shape != expected or not np.all(np.isfinite(obs)):
+            raise ValueError(
+                f"the {method} of {self._env_name(self.env)} returned plan observations of shape {obs.shape}; "
+                f"expected finite values of shape {expected}"
+            )
+        return obs
+
+    def _check_returns(self, returns: Any, batch: int, method: str = "execute") -> np.ndarray:
+        """``returns`` as (B,) float64, or a ValueError: they must be finite, one per episode."""
+        returns = np.asarray(returns, dtype=np.float64)
+        if returns.shape != (batch,) or not np.all(np.isfinite(returns)):
+            bad = int(np.sum(~np.isfinite(returns))) if returns.shape == (batch,) else "?"
+            raise ValueError(
+                f"the env's {method} returned returns of shape {returns.shape} with {bad} non-finite values for "
+                f"{batch} episodes; returns must be finite (the env should return its rejection penalty)"
+            )
+        return returns
 
     def _check_infos(self, infos: Any, batch: int) -> None:
         """Raise unless ``infos`` is a dict with :attr:`required_info_keys`, each of shape (``batch``,).
@@ -528,6 +704,8 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.projection = TrustRegionProjection(self.projection_type, self.mean_bound, self.cov_bound)
+        if self._replans():  # the experts take plan observations, the gating the start contexts
+            policy_kwargs = {**policy_kwargs, "context_space": self.context_space}
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         self.policy = self.policy.to(self.device)
 
@@ -560,10 +738,56 @@ class BlackBoxAlgorithm(BaseAlgorithm):
     # ------------------------------------------------------------------ sample reuse (sb3_diskill.moe.sample_reuse)
     def _init_sample_reuse(self, reuse_iterations: int, reuse_weight_clip: float) -> None:
         """Check and store M (``reuse_iterations``) and c_max (``reuse_weight_clip``); see
-        :mod:`sb3_diskill.moe.sample_reuse`."""
+        :mod:`sb3_diskill.moe.sample_reuse`. Refused on a replanning env (:meth:`_check_no_reuse`)."""
         sample_reuse.check_reuse_arguments(reuse_iterations, reuse_weight_clip)
+        self._check_no_reuse(int(reuse_iterations))
         self.reuse_iterations = int(reuse_iterations)
         self.reuse_weight_clip = float(reuse_weight_clip)
+
+    def _check_no_reuse(self, reuse_iterations: int) -> None:
+        """Raise a ValueError for sample reuse on a replanning env: the estimator of :mod:`sb3_diskill.moe.sample_reuse`
+        weights one (c, theta) per episode, not the plan sequences of :mod:`sb3_diskill.moe.replanning` (point 7)."""
+        if reuse_iterations > 0 and self._replans():
+            raise ValueError(
+                f"reuse_iterations={reuse_iterations}: sample reuse is not designed for replanning (its importance "
+                f"weights are those of one (c, theta) per episode, not of a plan sequence); use reuse_iterations=0 on "
+                f"a replanning env"
+            )
+
+    def _plan_expert_advantages(
+        self, plans: PlanBatch, alpha: float = 0.0, log_resp: th.Tensor | None = None
+    ) -> tuple[IterationBatch, th.Tensor]:
+        """The plan samples of the expert update and their weighted advantages ``w (G~_j - V_o(z_j))``, standardised
+        per expert over the executed plans where ``normalize_advantages`` (:mod:`sb3_diskill.moe.replanning`, 4-5).
+
+        :param plans: the executed plans (K, n, m)
+        :param alpha: entropy scale of the responsibility terms (0: BBRL)
+        :param log_resp: (K, n, m) log q_j under the old experts (None: BBRL)
+        :return: the samples (K, n m) and their advantages (K, n m)
+        """
+        with th.no_grad():
+            samples, weights = plans.samples(alpha, log_resp)
+            values = self.policy.critics(samples.contexts)  # (K, n m) V_o(z_j)
+            advantages = plan_advantages(samples.executed_returns(), values, weights, self.normalize_advantages)
+        return samples, advantages
+
+    def _plan_critic_update(self, plans: PlanBatch) -> dict[str, float]:
+        """The critics' regression of the return-to-go G_j on the plan observations z_j of the executed plans
+        (:func:`~sb3_diskill.moe.replanning.plan_critic_update`).
+
+        :param plans: the executed plans (K, n, m)
+        :return: the update's statistics
+        """
+        samples, weights = plans.samples()  # raw returns-to-go: the critic's targets
+        policy = self.policy
+        return plan_critic_update(
+            policy.critics,
+            policy.critic_optimizer,
+            samples.contexts,
+            samples.executed_returns(),
+            weights,
+            self.critic_epochs,
+        )
 
     def _reuses_samples(self) -> bool:
         """Whether the updates read the kept samples of past iterations (M > 0; files saved before the option: no)."""
@@ -742,23 +966,51 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         (its ``contexts_valid``, e.g. the reacher's disk; without an env, e.g. a model loaded with
         ``env=None``, the context Box ``observation_space``), each a ``ValueError`` naming ``observation``.
 
-        :param observation: context(s)
-        :param state: unused (no recurrent state)
-        :param episode_start: unused
+        With replanning (the env's ``replan`` set) the observations are plan observations z and the state follows
+        SB3's recurrent convention (:meth:`_predict_plans`).
+
+        :param observation: context(s); replanning: plan observation(s)
+        :param state: unused (no recurrent state); replanning: None or the state the previous call returned
+        :param episode_start: unused; replanning: (M,) bool, the rows that start an episode
         :param deterministic: the chosen expert's mean if True, else a sample
         :param extrapolate: also answer for finite contexts outside the context set (the networks'
             extrapolation, which no training episode covered); type, shape and finiteness are still checked
-        :return: parameters (dtheta,) or (M, dtheta), and None
+        :return: parameters (dtheta,) or (M, dtheta), and None (replanning: the state ``(experts,)``)
         """
+        if self._replans():
+            return self._predict_plans(observation, state, episode_start, deterministic, extrapolate)
         if not extrapolate:
             contexts_valid, description = self._context_set()
             predict_contexts(observation, self.observation_space.shape[0], contexts_valid, description)
         return self.policy.predict(observation, state, episode_start, deterministic)
 
+    def _predict_plans(
+        self,
+        observation: Any,
+        state: tuple[np.ndarray, ...] | None,
+        episode_start: np.ndarray | None,
+        deterministic: bool,
+        extrapolate: bool,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """:meth:`predict` of a replanning model: plan observations z (d_obs,) or (M, d_obs), and SB3's recurrent
+        state, ``(experts,)``: the expert each row keeps for its episode, drawn from the gating at the start context
+        ``z[:dc]`` where ``episode_start`` is True or no state is given (:mod:`sb3_diskill.moe.replanning`, point 8).
+        A loop over ``reset``/``step`` passes the state back (as SB3's ``evaluate_policy`` does). Without
+        ``extrapolate`` the start contexts of the starting rows must lie in the env's context set."""
+        obs, _ = predict_contexts(observation, self.observation_space.shape[0], what="the plan observations")
+        _, starts = episode_experts(state, episode_start, obs.shape[0], self.policy.num_experts)
+        if not extrapolate and starts.any():
+            contexts_valid, description = self._context_set()
+            dc = self._context_box().shape[0]
+            name = "observation[:dc] (the start contexts of the rows that start an episode)"
+            predict_contexts(obs[starts, :dc], dc, contexts_valid, description, name=name)
+        return self.policy.predict(observation, state, episode_start, deterministic)
+
     def _context_set(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[], str]]:
         """The valid context set that :meth:`predict` checks: the env's ``contexts_valid`` and
-        ``context_set_description`` where it has them, else the context Box."""
-        space = self.observation_space
+        ``context_set_description`` where it has them, else the context Box (the start contexts' Box with
+        replanning)."""
+        space = self._context_box()
 
         def in_space(contexts: np.ndarray) -> np.ndarray:
             return in_box(contexts, space)
@@ -813,6 +1065,9 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             if callback is not None and not isinstance(callback, (list, BaseCallback)):
                 callback = ConvertCallback(callback)  # a plain function
             callbacks = callback if isinstance(callback, list) else [] if callback is None else [callback]
+            # Replanning too: the context maps are over the start contexts (the env's context_space), the trajectory
+            # plots run replanned episodes, or are skipped with one logged line where the task has no plan path
+            # extractor (sb3_diskill.plots.trajectories)
             callback = [*callbacks, TensorBoardAnalysisCallback(plot_freq=freq)]
         return super()._init_callback(callback, progress_bar)
 
@@ -852,6 +1107,8 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self.logger.record("rollout/ep_rew_max", float(np.max(returns)))
         self.logger.record("rollout/success_rate", float(np.mean(infos["success"])))
         self.logger.record("rollout/executed_rate", float(np.mean(infos["executed"])))
+        if self._replans():  # the plans an episode ran, on average
+            self.logger.record("rollout/plans_mean", float(np.mean(self._plans_run(infos))))
         self.logger.record("rollout/ep_rew_mean_window", safe_mean([ep["r"] for ep in self.ep_info_buffer]))
         for key, value in self._train_stats.items():
             self.logger.record(f"train/{key}", value)
@@ -1015,6 +1272,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             "_timings",
             "_warned_skipped_update",
             *([] if self._reuses_samples() else ["reuse_buffer"]),  # M = 0: the empty buffer, rebuilt on load
+            *([] if self._replans() else ["context_space"]),  # no replanning: a file as before replanning existed
         ]
 
     @staticmethod

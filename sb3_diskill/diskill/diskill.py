@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
@@ -21,6 +22,7 @@ from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
 from sb3_diskill.moe import gaussian, sample_reuse
 from sb3_diskill.moe.energy_backprop import EnergyBackprop, supports_energy_backprop
 from sb3_diskill.moe.mixture import active_experts, log_gating, log_responsibilities
+from sb3_diskill.moe.replanning import context_rewards, own_plan_log_responsibilities
 from sb3_diskill.moe.updates import clip_grad_norm_per_member, normalize_per_expert
 
 SelfDiSkilL = TypeVar("SelfDiSkilL", bound="DiSkilL")
@@ -109,6 +111,13 @@ class DiSkilL(BlackBoxAlgorithm):
     Equation numbers follow the compiled paper: Eq. 2 the MoE by Bayes, Eq. 3 the objective, Eq. 6 the
     energy-based pi(c|o), Eq. 7 the trust-region expert update, Eq. 8 the context update.
 
+    On a replanning env (made with ``replan=...``: m plans per episode) the expert drawn at the start is kept for the
+    whole episode, the experts and critics take the plan observations z_j, and every plan is a sample of Eq. 7 with
+    the return-to-go and its own responsibility; pi(c|o) and the gating stay on the start contexts, Eq. 8 on the
+    whole episode (:mod:`sb3_diskill.moe.replanning`: the design and its derivation). Per iteration the env is
+    called m + 2 times (``start_plans``, ``execute_plan`` per plan, ``plan_results``); ``num_timesteps`` still counts
+    episodes. Sample reuse is refused there.
+
     :param policy: ``"MPPolicy"`` (neural experts) or ``"LinearMPPolicy"`` (LinDi-SkilL), or a class
     :param env: a black-box env (``diskill/...`` id or instance) with ``sample_contexts``/``execute``
     :param num_experts: K, the number of experts (fixed; the prior pi(o) = 1/K)
@@ -184,6 +193,7 @@ class DiSkilL(BlackBoxAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPPolicy": MPPolicy, "LinearMPPolicy": LinearMPPolicy}
+    supports_replanning: ClassVar[bool] = True  # sb3_diskill.moe.replanning
     tb_log_names: ClassVar[dict[str, str]] = {"LinearMPPolicy": "LinDiSkilL"}  # LinDi-SkilL runs apart in TensorBoard
     paper_algos: ClassVar[dict[str, str]] = {"MPPolicy": "diskill", "LinearMPPolicy": "lindiskill"}
     policy: MPPolicy
@@ -329,6 +339,8 @@ class DiSkilL(BlackBoxAlgorithm):
 
     # ------------------------------------------------------------------------------ one iteration
     def _iteration(self, callback: BaseCallback) -> bool:
+        if self._replans():
+            return self._replanning_iteration(callback)
         policy = self.policy
         self._update_learning_rate(policy.expert_optimizer)
         start = time.perf_counter()
@@ -372,10 +384,63 @@ class DiSkilL(BlackBoxAlgorithm):
         self._train_stats = stats
         return continue_training
 
-    def _sample_batch(self) -> DiSkilLBatch:
-        """The sampling phase: an env context batch, pi_old(c|o) over it, each expert's n contexts and parameters.
+    def _replanning_iteration(self, callback: BaseCallback) -> bool:
+        """One iteration on a replanning env (:mod:`sb3_diskill.moe.replanning`): the start contexts as always, the
+        plans of all K n episodes batched (m + 2 env calls), then Eq. 7 on the plan samples, the critics on the
+        returns-to-go, and Eq. 8 on the start contexts with the whole episodes."""
+        self._check_no_reuse(self.reuse_iterations)
+        policy = self.policy
+        self._update_learning_rate(policy.expert_optimizer)
+        start = time.perf_counter()
+        start_batch = self._sample_start_contexts()  # c ~ pi_old(c|o) (Eq. 6) from an env batch of start contexts
+        num_experts, n = start_batch["contexts"].shape[:2]
+        start = self._time("sample_contexts", start)
 
-        :return: the iteration's batch, without returns
+        def plan_params(_: int, observations: np.ndarray) -> th.Tensor:
+            """theta_j ~ pi_old(theta | z_j, o) for every row at once: (K n, d_obs) -> (K n, dtheta)."""
+            z = self._as_tensor(observations, policy.reference_contexts).reshape(num_experts, n, -1)
+            with th.no_grad():
+                mean, chol = policy.experts(z)  # (K, n, dtheta), (K, dtheta, dtheta)
+                return gaussian.sample(mean, chol[:, None]).reshape(num_experts * n, -1)
+
+        contexts_np = start_batch["contexts"].reshape(num_experts * n, -1).cpu().numpy()
+        returns_np, infos, plans = self._execute_plans(contexts_np, plan_params, policy.reference_contexts)
+        plans = plans.grouped(num_experts)  # (K, n, m, ...)
+        start = self._time("execute", start)
+        continue_training = self._on_episodes(callback, returns_np, infos)
+        batch = DiSkilLBatch(params=plans.params[:, :, 0], plans=plans, **start_batch)
+        batch = batch.with_returns(self._as_tensor(returns_np, plans.params))  # (K, n) the episodes' returns
+
+        # Eq. 7 per plan: A_j = G_j + alpha sum_{i>=j} log q_i - V_o(z_j) (points 3-5)
+        with th.no_grad():
+            log_resp_old = own_plan_log_responsibilities(
+                policy.experts, plans.observations, plans.params, batch.log_gating_samples
+            )  # (K, n, m)
+        samples, advantages = self._plan_expert_advantages(plans, self.alpha, log_resp_old)  # (K, n m)
+        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
+            update.stats = self._trust_region_expert_update(samples, advantages, self.alpha)
+        stats = update.stats
+        start = self._time("expert_update", start)
+        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
+            update.stats = self._plan_critic_update(plans)  # V(z_j) regresses G_j
+        stats.update(update.stats)
+        start = self._time("critic_update", start)
+        with self._update(
+            "context_update", [policy.context_dist], [policy.context_optimizer], attributes=["return_history"]
+        ) as update:  # Eq. 8 on the start contexts, with the experts already updated (point 6)
+            update.stats = self._context_update(batch)
+        stats.update(update.stats)
+        self._time("context_update", start)
+        stats["active_experts"] = self._record_mixture_stats(batch)
+        self._train_stats = stats
+        return continue_training
+
+    def _sample_start_contexts(self) -> dict[str, th.Tensor]:
+        """The context part of the sampling phase: an env context batch, pi_old(c|o) over it and each expert's n
+        contexts (start contexts on a replanning env).
+
+        :return: the :class:`DiSkilLBatch` fields ``contexts``, ``env_contexts``, ``idx``, ``log_ctx_old``,
+            ``log_gating_old`` and ``log_gating_samples``
         """
         policy, n = self.policy, self.samples_per_expert
         env_contexts_np = self._sample_contexts(self.context_batch_size)
@@ -385,18 +450,26 @@ class DiSkilL(BlackBoxAlgorithm):
             log_gating_old = log_gating(log_ctx_old)  # (K, N) pi_old(o|c), Eq. 2
             idx = policy.context_dist.sample(log_ctx_old, n)  # (K, n) with replacement
             contexts = env_contexts[idx]  # (K, n, dc)
-            mean, chol = policy.experts(contexts)  # (K, n, dtheta), (K, dtheta, dtheta)
-            params = gaussian.sample(mean, chol[:, None])  # (K, n, dtheta)
             log_gating_samples = self._sample_log_gating(log_ctx_old, log_gating_old, idx)  # (K, K*n)
-        return DiSkilLBatch(
+        return dict(
             contexts=contexts,
-            params=params,
             env_contexts=env_contexts,
             idx=idx,
             log_ctx_old=log_ctx_old,
             log_gating_old=log_gating_old,
             log_gating_samples=log_gating_samples,
         )
+
+    def _sample_batch(self) -> DiSkilLBatch:
+        """The sampling phase: an env context batch, pi_old(c|o) over it, each expert's n contexts and parameters.
+
+        :return: the iteration's batch, without returns
+        """
+        start_batch = self._sample_start_contexts()
+        with th.no_grad():
+            mean, chol = self.policy.experts(start_batch["contexts"])  # (K, n, dtheta), (K, dtheta, dtheta)
+            params = gaussian.sample(mean, chol[:, None])  # (K, n, dtheta)
+        return DiSkilLBatch(params=params, **start_batch)
 
     def _expert_advantages(self, batch: DiSkilLBatch) -> th.Tensor:
         """The experts' reward of Eq. 7, (R - V_old(c)) + alpha log pi_old(o|c,theta), standardised per expert.
@@ -487,7 +560,9 @@ class DiSkilL(BlackBoxAlgorithm):
         """PPO update of the energy-based pi(c|o) (paper Eq. 8).
 
         Reward of a sampled context: L_c = (R - b_o) + alpha log pi(o|c,theta) + alpha H[pi(theta|c,o)], with
-        the experts already updated and b_o expert o's own recent mean return (:meth:`_context_baseline`).
+        the experts already updated and b_o expert o's own recent mean return (:meth:`_context_baseline`). On a
+        replanning env the start context's reward sums the responsibilities and entropies of the episode's plans
+        (:func:`~sb3_diskill.moe.replanning.context_rewards`).
         Loss: -PPO-clip surrogate on the sampled contexts - beta H(pi(.|o)) - (beta - alpha) sum_c pi(c|o)
         log pi_old(o|c), the last two in closed form over the env batch. The ratio's pi(c|o) is normalised over
         the env batch or the expert's own samples (``context_ratio_normalization``).
@@ -495,12 +570,22 @@ class DiSkilL(BlackBoxAlgorithm):
         :param batch: the executed batch; its old log-probabilities are those of the sampling phase
         :return: the update's statistics
         """
-        policy, returns, log_ctx_old = self.policy, batch.executed_returns(), batch.log_ctx_old
+        policy, returns, log_ctx_old, plans = self.policy, batch.executed_returns(), batch.log_ctx_old, batch.plans
         with th.no_grad():
-            log_resp = self._own_log_responsibilities(batch.contexts, batch.params, batch.log_gating_samples)  # (K, n)
+            if plans is None:
+                log_resp = self._own_log_responsibilities(batch.contexts, batch.params, batch.log_gating_samples)
+            else:  # replanning: every plan's responsibility (K, n, m) (sb3_diskill.moe.replanning, point 6)
+                log_resp = own_plan_log_responsibilities(
+                    policy.experts, plans.observations, plans.params, batch.log_gating_samples
+                )
             expert_entropy = gaussian.entropy(policy.experts.cholesky())  # (K,)
             baseline = self._context_baseline(returns)  # (K, 1)
-            reward = returns - baseline + self.alpha * (log_resp + expert_entropy[:, None])  # (K, n)
+            if plans is None:
+                reward = returns - baseline + self.alpha * (log_resp + expert_entropy[:, None])  # (K, n)
+            else:  # (G_0 - b_o) + alpha (sum_j log q_j + m_e H_o)
+                reward = context_rewards(
+                    returns, baseline, log_resp, plans.executed_mask(), expert_entropy, self.alpha
+                )  # (K, n)
             # the loop runs in the energy networks' dtype (float32 by default: half the memory traffic on (K, N))
             ctx_dtype = next(policy.context_dist.parameters()).dtype
             inputs = batch.env_contexts.to(ctx_dtype)  # (N, dc)

@@ -28,7 +28,7 @@ class MPPolicy(ExpertsPolicy):
     ``predict(c, deterministic=True)`` takes the most probable expert's mean; ``deterministic=False``
     samples the expert from the gating and the parameters from that expert.
 
-    :param observation_space: the context space
+    :param observation_space: the context space (replanning: the plan observation space)
     :param action_space: the motion-primitive parameter space
     :param lr_schedule: learning-rate schedule of the experts (SB3 convention)
     :param num_experts: K
@@ -49,6 +49,9 @@ class MPPolicy(ExpertsPolicy):
     :param context_dtype: floating-point type of the energy networks. float32 by default: they are evaluated
         on the whole env batch (K x 5000 contexts) in every context epoch, where float32 is about 3x faster;
         their log-probabilities are returned in ``dtype``
+    :param context_space: the start contexts' Box of a replanning task (None: no replanning). Then
+        ``observation_space`` is the plan observation space, which the experts and critics take; the energy networks,
+        the reference batch and the gating stay on the start contexts (:mod:`sb3_diskill.moe.replanning`)
     """
 
     def __init__(
@@ -71,6 +74,7 @@ class MPPolicy(ExpertsPolicy):
         num_reference_contexts: int = 5000,
         dtype: th.dtype = th.float64,
         context_dtype: th.dtype = th.float32,
+        context_space: spaces.Box | None = None,
     ) -> None:
         super().__init__(
             observation_space,
@@ -85,6 +89,7 @@ class MPPolicy(ExpertsPolicy):
             min_std,
             critic_learning_rate,
             dtype,
+            context_space,
         )
         self._constructor_kwargs.update(
             context_hidden_sizes=list(context_hidden_sizes),
@@ -94,7 +99,8 @@ class MPPolicy(ExpertsPolicy):
             num_reference_contexts=num_reference_contexts,
             context_dtype=context_dtype,
         )
-        low, high = observation_space.low, observation_space.high
+        contexts = observation_space if context_space is None else context_space  # the gating's space
+        low, high = contexts.low, contexts.high
         self.context_dist = EnergyContextDistribution(
             num_experts,
             self.context_dim,

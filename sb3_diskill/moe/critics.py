@@ -1,7 +1,8 @@
 """Per-expert value functions ``V_o(c)`` used as the experts' baselines.
 
 In the expert update (paper Eq. 7) the return enters as the advantage ``R - V_o(c)`` (as in the authors' release,
-ALRhub/di-skill: one critic per expert, input = context only, target = the raw return ``R``, MSE).
+ALRhub/di-skill: one critic per expert, input = context only, target = the raw return ``R``, MSE). With replanning
+(:mod:`sb3_diskill.moe.replanning`) the input is the plan observation z_j and the target the return-to-go G_j.
 """
 
 from __future__ import annotations
@@ -82,19 +83,31 @@ class ExpertCritics(nn.Module):
             )
         return self.value_net(self.normalizer(contexts)).squeeze(-1)  # (K, n)
 
-    def loss(self, contexts: th.Tensor | np.ndarray, returns: th.Tensor | np.ndarray) -> th.Tensor:
+    def loss(
+        self,
+        contexts: th.Tensor | np.ndarray,
+        returns: th.Tensor | np.ndarray,
+        weights: th.Tensor | np.ndarray | None = None,
+    ) -> th.Tensor:
         """
         Mean squared error of the values to the raw returns, averaged over experts and samples.
 
-        :param contexts: Contexts of shape ``(K, n, dc)``.
+        :param contexts: Contexts of shape ``(K, n, dc)`` (with replanning: plan observations, ``(K, n, d_obs)``).
         :param returns: Returns ``R`` of shape ``(K, n)`` (sample ``[o, i]`` was collected by expert ``o``).
-        :return: Scalar loss.
+        :param weights: Per-sample weights of shape ``(K, n)``, or ``None`` (all one: the plain mean). Replanning
+            weights its plans with :func:`~sb3_diskill.moe.replanning.plan_weights` (0: a plan not executed).
+        :return: Scalar loss, ``mean(w (V - R)^2)``.
         """
         values = self(contexts)  # (K, n)
         returns = th.as_tensor(returns, dtype=values.dtype, device=values.device)
         if returns.shape != values.shape:
             raise ValueError(f"returns must have shape {tuple(values.shape)} (K, n), got {tuple(returns.shape)}")
-        return F.mse_loss(values, returns)
+        if weights is None:
+            return F.mse_loss(values, returns)
+        weights = th.as_tensor(weights, dtype=values.dtype, device=values.device)
+        if weights.shape != values.shape:
+            raise ValueError(f"weights must have shape {tuple(values.shape)} (K, n), got {tuple(weights.shape)}")
+        return (weights * (values - returns).square()).mean()
 
     def extra_repr(self) -> str:
         return f"num_experts={self.num_experts}, context_dim={self.context_dim}"

@@ -149,6 +149,9 @@ class SVSL(BlackBoxAlgorithm):
         "_newest_start",
     )
     required_env_methods: ClassVar[tuple[str, ...]] = ("sample_contexts", "execute", "contexts_valid")
+    #: SVSL's closed-form updates take one (c, theta) per episode: a replanning env (``replan=...``) is refused with a
+    #: ValueError at construction (sb3_diskill.moe.replanning, point 7)
+    supports_replanning: ClassVar[bool] = False
     policy: SVSLPolicy
 
     def __init__(
