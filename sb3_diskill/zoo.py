@@ -56,6 +56,7 @@ from sb3_diskill.common.paper_settings import (
 
 __all__ = [
     "ABLATIONS",
+    "REPLANNING",
     "SAMPLE_REUSE",
     "VARIANTS",
     "ALGORITHMS",
@@ -112,8 +113,16 @@ SAMPLE_REUSE: dict[str, dict[str, Any]] = {
     "diskill_reuse": {"reuse_iterations": 2, "reuse_weight_clip": 1.0},
     "bbrl_reuse": {"reuse_iterations": 2, "reuse_weight_clip": 1.0},
 }
-#: Every named variant of an algorithm's YAML entry: the TT ablations and the sample-reuse variants.
-VARIANTS: dict[str, dict[str, Any]] = {**ABLATIONS, **SAMPLE_REUSE}
+#: Replanning (issue 38; ``sb3_diskill/moe/replanning.py``, docs/REPLANNING.md): the algorithm's own entry on the
+#: task with a replan schedule, ``env_kwargs`` merged into the entry's (its other env keyword arguments kept). A new
+#: plan every 50 control steps, at most 4: the 5LR's 200 steps in 4 plans, the first replanning point at the
+#: goal-switch reacher's switch (step 50), so a plan sees the switched goal as soon as it is in effect.
+REPLANNING: dict[str, dict[str, Any]] = {
+    "diskill_replan": {"env_kwargs": {"replan": {"every": 50, "max_plans": 4}}},
+    "bbrl_replan": {"env_kwargs": {"replan": {"every": 50, "max_plans": 4}}},
+}
+#: Every named variant of an algorithm's YAML entry: the TT ablations, the sample-reuse and the replanning variants.
+VARIANTS: dict[str, dict[str, Any]] = {**ABLATIONS, **SAMPLE_REUSE, **REPLANNING}
 
 
 class LazyAlgorithm:

@@ -22,6 +22,16 @@ Averaged over the contexts: :attr:`DiversityResult.active_experts`, :attr:`~Dive
 No random number is drawn (the gating is evaluated, not sampled; the means are executed), so computing these
 during training leaves every random stream of a run as it was. All active (context, expert) pairs are executed
 in one batched ``execute``.
+
+On a replanning task (the env's ``replan`` set; :mod:`sb3_diskill.moe.replanning`) an expert's episode in c is
+the closed loop of its means: the expert kept for the episode, its mean at every plan's observation
+(:func:`~sb3_diskill.analysis.protocol.execute_episodes`, all active pairs batched plan by plan: m + 2 env calls).
+The gating and the activity test are those of the start context c. The randomness of such episodes that the
+context does not fix (e.g. whether a goal switches) is drawn per pair, from a generator of ``episode_seed``, and
+the env's own generator is put back afterwards (:func:`~sb3_diskill.analysis.envs.episode_randomness`), so that
+the counts are reproducible and the run's random streams stay as they were. Each pair has its own draw (the env
+draws per row of a batch): a context's count is over its experts' episodes, not over one shared episode, which
+would need a batch per expert over every context (K n episodes instead of the active pairs).
 """
 
 from __future__ import annotations
@@ -35,8 +45,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_diskill.analysis.envs import black_box_env
-from sb3_diskill.analysis.protocol import EvalResult
+from sb3_diskill.analysis.envs import black_box_env, episode_randomness
+from sb3_diskill.analysis.protocol import EvalResult, execute_episodes, replans
 from sb3_diskill.moe.mixture import THRESHOLD_ULPS, active_mask, active_threshold
 from sb3_diskill.moe.policies import mixture_policy
 
@@ -176,9 +186,13 @@ def evaluate_diversity(
     env: gym.Env | VecEnv | str,
     contexts: np.ndarray,
     executed: EvalResult | None = None,
+    episode_seed: int = 0,
 ) -> DiversityResult:
     """Diversity of a black-box policy on the given contexts: the gating of every context, then the mean of every
     active (context, expert) pair executed in one batched ``execute``. Draws no random numbers.
+
+    On a replanning env every active pair runs its closed-loop episode (the expert's mean at every plan's
+    observation), all pairs batched plan by plan, ``executed`` unused (see the module docstring).
 
     An episode is a function of its context and parameters (the tasks' ``execute`` draws nothing), so a pair whose
     episode ``executed`` holds already, the same context and bit for bit the same parameters, takes that episode's
@@ -190,7 +204,10 @@ def evaluate_diversity(
     :param contexts: (n, dc) valid contexts, n >= 1
     :param executed: episodes already run at the first rows of ``contexts`` (row i: ``executed.contexts[i]`` with
         expert ``executed.experts[i]``'s parameters ``executed.params[i]``), e.g. the evaluation's
-        :func:`~sb3_diskill.analysis.protocol.evaluate_black_box` on them (None: execute every pair)
+        :func:`~sb3_diskill.analysis.protocol.evaluate_black_box` on them (None: execute every pair); ignored on a
+        replanning env, whose episodes the protocol ran with other draws of their randomness
+    :param episode_seed: replanning: seed of the generator the episodes' randomness (e.g. goal switches) is drawn
+        from; the env's ``np_random`` is put back afterwards
     :return: the per-context counts and their averages
     """
     policy, bb_env = mixture_policy(model), black_box_env(env)
@@ -203,17 +220,26 @@ def evaluate_diversity(
         n, num_experts = gating.shape
         active = active_mask(gating, expert_axis=1)  # (n, K)
         rows, experts = np.nonzero(active)  # (M,) every active pair, context-major
-        index = th.as_tensor(rows, device=contexts_t.device)
-        params = policy.expert_params(contexts_t[index], th.as_tensor(experts, device=contexts_t.device), sample=False)
-    params_np = params.cpu().numpy()  # (M, dtheta)
-    known = _known_episodes(executed, contexts_np, rows, experts, params_np)  # (M,) bool
+        experts_t = th.as_tensor(experts, device=contexts_t.device)
+        replanning = replans(bb_env)
+        if not replanning:
+            index = th.as_tensor(rows, device=contexts_t.device)
+            params_np = policy.expert_params(contexts_t[index], experts_t, sample=False).cpu().numpy()  # (M, dtheta)
+    if replanning:  # closed-loop episodes: none of the protocol's is one of these
+        known = np.zeros(rows.shape[0], dtype=bool)
+    else:
+        known = _known_episodes(executed, contexts_np, rows, experts, params_np)  # (M,) bool
     run = ~known
     episode_returns = np.full(rows.shape[0], np.nan)
     episode_success = np.zeros(rows.shape[0], dtype=bool)
     episode_modes = np.full(rows.shape[0], -1, dtype=np.int64)
     has_modes = executed is not None and known.any() and executed.modes is not None
     if run.any():
-        returns, infos = bb_env.execute(contexts_np[rows[run]], params_np[run])  # one batched call
+        if replanning:  # every pair, batched plan by plan; the episodes' randomness from episode_seed
+            with episode_randomness(bb_env, int(episode_seed)):
+                returns, infos, _ = execute_episodes(policy, bb_env, contexts_np[rows], experts_t, sample=False)
+        else:
+            returns, infos = bb_env.execute(contexts_np[rows[run]], params_np[run])  # one batched call
         episode_returns[run] = returns
         episode_success[run] = np.asarray(infos["success"], dtype=bool)
         has_modes = "mode" in infos

@@ -19,8 +19,9 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_diskill import plots
 from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.analysis.protocol import replans
 from sb3_diskill.moe.policies import mixture_policy
-from sb3_diskill.plots.task_paths import find_path_extractor
+from sb3_diskill.plots.task_paths import find_path_extractor, find_plan_path_extractor
 from sb3_diskill.saving.atomic import atomic_path
 
 __all__ = ["ANALYSIS_PLOTS", "DEFAULT_PLOTS", "TensorBoardAnalysisCallback", "model_hparams"]
@@ -91,6 +92,12 @@ class TensorBoardAnalysisCallback(BaseCallback):
     The plots degrade to what the task supports: a 1-D context space gets curves over the context line instead
     of the 2-D context maps; a task without a path extractor (:func:`sb3_diskill.plots.register_path_extractor`)
     gets no trajectory plot, which the logger's info line says once.
+
+    On a replanning task (the env's ``replan`` set) the context maps are over the start contexts and the
+    trajectories are those of replanned episodes (the expert kept, its mean or a sample at every plan): where the
+    task has a plan path extractor (:func:`sb3_diskill.plots.task_paths.register_plan_path_extractor`; the 5-link
+    reacher's, with and without the goal switch); elsewhere no trajectory plot, which the logger's info line says
+    once (:mod:`sb3_diskill.plots.trajectories`).
 
     Nothing is drawn when the model logs to no TensorBoard (and no ``save_path`` is given); a plot that
     fails is skipped with a warning, training goes on. The plots leave torch's global random state and the
@@ -194,17 +201,29 @@ class TensorBoardAnalysisCallback(BaseCallback):
             self.log_figures()
 
     def _paths_available(self) -> bool:
-        """Whether the env has a path extractor; the first time it has none, one info line says so."""
+        """Whether the env has a path extractor (a replanning env: a plan path extractor); the first time it has
+        none, one info line says so."""
         if self._has_paths is None:
+            replanning = replans(self.env)
             try:
-                find_path_extractor(self.env, None)
+                if replanning:
+                    find_plan_path_extractor(self.env, None)
+                else:
+                    find_path_extractor(self.env, None)
                 self._has_paths = True
             except ValueError:
                 self._has_paths = False
                 spec_id = getattr(getattr(self.env, "spec", None), "id", None)
+                if replanning:
+                    reason = (
+                        "replans and has no plan path extractor for replanned episodes "
+                        "(sb3_diskill.plots.task_paths.register_plan_path_extractor)"
+                    )
+                else:
+                    reason = "has no task-space path extractor (sb3_diskill.plots.register_path_extractor)"
                 self.logger.info(
-                    f"TensorBoardAnalysisCallback: no trajectory plots, {type(self.env).__name__} (id {spec_id}) has "
-                    "no task-space path extractor (sb3_diskill.plots.register_path_extractor)"
+                    f"TensorBoardAnalysisCallback: no trajectory plots, {type(self.env).__name__} (id {spec_id}) "
+                    f"{reason}"
                 )
         return self._has_paths
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import copy
 import importlib
 import inspect
 from collections.abc import Callable, Sequence
@@ -31,6 +32,9 @@ ALGOS: dict[str, tuple[str, str | None]] = {
     # sample reuse (issue 37, sb3_diskill.zoo.SAMPLE_REUSE): the algorithm's YAML entry, then these
     "diskill_reuse": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
     "bbrl_reuse": ("sb3_diskill.bbrl.bbrl:BBRL", "MPPolicy"),
+    # replanning (issue 38, sb3_diskill.zoo.REPLANNING): the algorithm's YAML entry on the task with a replan schedule
+    "diskill_replan": ("sb3_diskill.diskill.diskill:DiSkilL", "MPPolicy"),
+    "bbrl_replan": ("sb3_diskill.bbrl.bbrl:BBRL", "MPPolicy"),
     # step-based, on the task's step-based twin (sb3_diskill.evaluate.step_based): hyperparams/ppo.yml's entry of it
     **STEP_BASED_ALGOS,
 }
@@ -41,6 +45,8 @@ HYPERPARAM_FILES: dict[str, tuple[str, ...]] = {
     "diskill_v3": ("diskill",),
     "diskill_reuse": ("diskill",),
     "bbrl_reuse": ("bbrl",),
+    "diskill_replan": ("diskill",),
+    "bbrl_replan": ("bbrl",),
 }
 #: rl-zoo3 keys that are not constructor arguments (a black-box algorithm runs on one env, unwrapped)
 ZOO_ONLY_KEYS = frozenset(
@@ -89,6 +95,22 @@ def read_hyperparams(algo: str, env_id: str, directory: Path) -> tuple[dict[str,
         return {}, f"{path} has neither {env_id!r} nor 'default': constructor defaults"
     files = ", ".join(f"{directory / n}.yml" for n in HYPERPARAM_FILES.get(algo, (algo,)))
     return {}, f"{files} not found: constructor defaults"
+
+
+def apply_variant(hyperparams: dict[str, Any], variant: dict[str, Any]) -> dict[str, Any]:
+    """An entry's hyperparameters with a variant's settings on top (:data:`sb3_diskill.zoo.VARIANTS`): its values
+    replace the entry's, except ``env_kwargs``, which is merged into the entry's (a replanning variant adds
+    ``replan`` to the task's keyword arguments and keeps the others).
+
+    :param hyperparams: the YAML entry (not changed)
+    :param variant: the variant's settings
+    :return: the variant's hyperparameters
+    """
+    variant = copy.deepcopy(variant)  # the runs' settings share nothing with the zoo's constants
+    merged = {**hyperparams, **variant}
+    if "env_kwargs" in variant:
+        merged["env_kwargs"] = {**(hyperparams.get("env_kwargs") or {}), **variant["env_kwargs"]}
+    return merged
 
 
 def parse_value(text: str) -> Any:
@@ -318,7 +340,7 @@ def build_specs(args: argparse.Namespace, log: Callable[[str], None]) -> list[Ru
                 hyperparams.pop(key)
             if algo in VARIANTS:
                 log(f"{algo} on {env_id}: the variant's settings {VARIANTS[algo]} (same episode budget)")
-                hyperparams.update(VARIANTS[algo])
+                hyperparams = apply_variant(hyperparams, VARIANTS[algo])
             hyperparams.update({k: v for k, v in unscoped.items() if k in valid or k in SPECIAL_KEYS})
             hyperparams.update(overrides.get(algo, {}))
             vec_env = {key: hyperparams.pop(key) for key in sorted(VEC_ENV_KEYS & set(hyperparams)) if step_based}

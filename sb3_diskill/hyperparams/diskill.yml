@@ -83,6 +83,36 @@ diskill/Reacher5L-v0:
   projection_type: kl
   trust_region_coeff: 100
 
+# Not from the paper: diskill/Reacher5LGoalSwitch-v0 is this project's task (issue 38, docs/REPLANNING.md),
+# not the paper's. The 5LR entry's settings (tab:Reacher_bbrl_ours, column Di-SkilL). Open loop, as here, its
+# success is capped near 56%; the replanning variant (python -m sb3_diskill.evaluate --algos diskill_replan,
+# sb3_diskill.zoo.REPLANNING) runs this entry with env_kwargs replan: {every: 50, max_plans: 4} added.
+diskill/Reacher5LGoalSwitch-v0:
+  policy: MPPolicy
+  n_timesteps: 1125000  # the 5LR entry's budget
+  critic_activation: tanh
+  critic_hidden_sizes: [32, 32]
+  critic_learning_rate: 0.0003
+  critic_epochs: 100
+  context_activation: tanh
+  context_epochs: 100
+  context_hidden_sizes: [16, 16]
+  context_learning_rate: 0.0001
+  context_batch_size: 5000
+  samples_per_expert: 25
+  normalize_advantages: true
+  expert_activation: tanh
+  expert_epochs: 100
+  expert_hidden_sizes: [32, 32]
+  learning_rate: 0.0003
+  alpha: 0.01
+  beta: 8
+  num_experts: 10
+  cov_bound: 0.001
+  mean_bound: 0.05
+  projection_type: kl
+  trust_region_coeff: 100
+
 # Table "Hyperparameters for Di-SkilL, BBRL, and LinDi-SkilL for the Hard Table Tennis Task (TT-H)."
 # (tab:hyperparams_extended_TT_bbrl_ours), column Di-SkilL. The released run agrees
 # (ALRhub/di-skill diskill/configs/table_tennis.yml).

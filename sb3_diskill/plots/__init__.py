@@ -33,7 +33,10 @@ from the registry filled by :func:`register_path_extractor`, keyed by env id or 
 5-link reacher (tip path by forward kinematics of the desired joint trajectory) and the bandit (the
 parameter vector as a point) are registered here; box pushing (the box's (x, y) path), mini golf (the ball's
 (x, y) path), table tennis (the ball's path seen from above, up to the episode's end) and the hopper jump (the
-heel's (x, z) path seen from the side) have their own ``task_space_paths``.
+heel's (x, z) path seen from the side) have their own ``task_space_paths``. On a replanning env (its ``replan``
+set) the maps are over the start contexts and the trajectories are those of replanned episodes, through a *plan
+path extractor* (:func:`register_plan_path_extractor`; the 5-link reacher's, with and without the goal switch);
+a task without one gets no trajectory panel (:mod:`~sb3_diskill.plots.trajectories`).
 
 The modules: :mod:`~sb3_diskill.plots.context_maps` (a, b, b'), :mod:`~sb3_diskill.plots.trajectories` (c),
 :mod:`~sb3_diskill.plots.task_paths` (the path extractors), :mod:`~sb3_diskill.plots.analysis` (a, b and c in one
@@ -58,11 +61,16 @@ from sb3_diskill.plots.context_maps import (
 from sb3_diskill.plots.learning_curves import ALGO_COLORS, plot_learning_curves
 from sb3_diskill.plots.task_paths import (
     PathExtractor,
+    PlanPathExtractor,
     TaskPaths,
     bandit_param_points,
+    find_plan_path_extractor,
+    goal_switch_tip_paths,
     planar_arm_fk,
+    reacher_plan_tip_paths,
     reacher_tip_paths,
     register_path_extractor,
+    register_plan_path_extractor,
     task_paths,
 )
 from sb3_diskill.plots.trajectories import (
@@ -71,10 +79,12 @@ from sb3_diskill.plots.trajectories import (
     classify_contexts,
     plot_trajectories,
     plot_trajectory_panels,
+    replanned_episodes,
 )
 
 __all__ = [
     "PathExtractor",
+    "PlanPathExtractor",
     "TaskPaths",
     "ALGO_COLORS",
     "CONTEXT_KINDS",
@@ -88,6 +98,8 @@ __all__ = [
     "classify_contexts",
     "context_grid",
     "expert_colors",
+    "find_plan_path_extractor",
+    "goal_switch_tip_paths",
     "planar_arm_fk",
     "plot_active_experts",
     "plot_analysis",
@@ -96,7 +108,10 @@ __all__ = [
     "plot_successful_skills",
     "plot_trajectories",
     "plot_trajectory_panels",
+    "reacher_plan_tip_paths",
     "reacher_tip_paths",
     "register_path_extractor",
+    "register_plan_path_extractor",
+    "replanned_episodes",
     "task_paths",
 ]

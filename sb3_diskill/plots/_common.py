@@ -71,7 +71,10 @@ def threshold_text(num_experts: int, threshold: float | None) -> str:
 
 
 #: Axis labels of context dimensions per env class (an env's own ``context_names`` attribute wins).
-CONTEXT_NAMES: dict[str, tuple[str, ...]] = {"Reacher5LEnv": ("goal x (m)", "goal y (m)")}
+CONTEXT_NAMES: dict[str, tuple[str, ...]] = {
+    "Reacher5LEnv": ("goal x (m)", "goal y (m)"),
+    "Reacher5LGoalSwitchEnv": ("start goal x (m)", "start goal y (m)"),  # the goal before a switch
+}
 
 
 def context_label(env: Any, dim: int) -> str:

@@ -46,7 +46,8 @@ def plot_analysis(
     """The three analysis panels of Figure 2 side by side (only (c) for a policy whose experts learn no context
     distributions, BBRL's). The map of
     successful skills per context (:func:`plot_successful_skills`) is not among them: it executes up to K episodes
-    per grid context; draw it on its own axes.
+    per grid context; draw it on its own axes. On a replanning env (a)-(b) are over the start contexts and (c) shows
+    replanned episodes (:mod:`sb3_diskill.plots.trajectories`: refused for a task without a plan path extractor).
 
     :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy)
     :param env: black-box env (id, env or VecEnv)

@@ -1,6 +1,10 @@
 """Figure 2a and 2b over a 2-D slice of the context space: the experts' context regions, the active experts and
 the successful skills (or solution modes) per context. A task with a 1-D context gets curves over the context line
-instead (2a and 2b)."""
+instead (2a and 2b).
+
+The maps are over the (start) contexts, the env's ``context_space`` (its ``observation_space`` unless it replans:
+then the gating and the context distributions are those of the start contexts, and a map of successful skills runs
+each pair's closed-loop episode, :func:`~sb3_diskill.analysis.diversity.evaluate_diversity`)."""
 
 from __future__ import annotations
 
@@ -15,7 +19,7 @@ from matplotlib.colors import BoundaryNorm, ListedColormap, to_rgba
 from matplotlib.figure import Figure
 
 from sb3_diskill.analysis.diversity import evaluate_diversity
-from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.analysis.envs import black_box_env, context_space_of
 from sb3_diskill.moe.mixture import active_expert_mask, active_threshold
 from sb3_diskill.moe.policies import MixturePolicy, mixture_policy
 from sb3_diskill.plots._common import (
@@ -64,8 +68,9 @@ def context_grid(
 ) -> ContextGrid:
     """Grid over two context dimensions; the others are held at ``base_context``.
 
-    The grid spans the context Box in the plotted dimensions (the range of 2000 sampled contexts where
-    the Box is unbounded); the default ``base_context`` is the coordinate-wise median of those samples.
+    The grid spans the context Box (the env's ``context_space``: the start contexts' of a replanning env) in the
+    plotted dimensions (the range of 2000 sampled contexts where the Box is unbounded); the default ``base_context``
+    is the coordinate-wise median of those samples.
 
     :param env: black-box env (id, env or VecEnv)
     :param resolution: grid points per axis
@@ -75,7 +80,8 @@ def context_grid(
     :return: the grid
     """
     env = black_box_env(env)
-    dc = env.observation_space.shape[0]
+    space = context_space_of(env)  # the start contexts' Box (observation_space without replanning)
+    dc = space.shape[0]
     if dc < 2:
         raise ValueError(f"the context space must have at least 2 dimensions to plot a slice, got {dc}")
     if len(dims) != 2 or dims[0] == dims[1] or not all(0 <= d < dc for d in dims):
@@ -83,7 +89,7 @@ def context_grid(
     if int(resolution) != resolution or resolution < 2:
         raise ValueError(f"resolution must be an integer >= 2, got {resolution}")
     samples = np.asarray(env.sample_contexts(2000, np.random.default_rng(seed)), dtype=np.float64)  # (2000, dc)
-    low, high = env.observation_space.low.astype(np.float64), env.observation_space.high.astype(np.float64)
+    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     low = np.where(np.isfinite(low), low, samples.min(axis=0))
     high = np.where(np.isfinite(high), high, samples.max(axis=0))
     base = np.median(samples, axis=0) if base_context is None else np.asarray(base_context, dtype=np.float64)
@@ -108,7 +114,8 @@ def _context_line(env: Any, resolution: int, seed: int = 0) -> tuple[np.ndarray,
     """
     if int(resolution) != resolution or resolution < 2:
         raise ValueError(f"resolution must be an integer >= 2, got {resolution}")
-    low, high = float(env.observation_space.low[0]), float(env.observation_space.high[0])
+    space = context_space_of(env)
+    low, high = float(space.low[0]), float(space.high[0])
     if not (np.isfinite(low) and np.isfinite(high)):
         samples = np.asarray(env.sample_contexts(2000, np.random.default_rng(seed)), dtype=np.float64)[:, 0]
         low, high = (low if np.isfinite(low) else samples.min()), (high if np.isfinite(high) else samples.max())
@@ -117,7 +124,7 @@ def _context_line(env: Any, resolution: int, seed: int = 0) -> tuple[np.ndarray,
 
 
 def _context_dim(env: Any) -> int:
-    return int(env.observation_space.shape[0])
+    return int(context_space_of(env).shape[0])
 
 
 def _context_regions_1d(policy: MixturePolicy, env: Any, ax: Axes | None, resolution: int) -> Figure:

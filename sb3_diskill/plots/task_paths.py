@@ -1,5 +1,16 @@
 """Task-space paths of episodes for the trajectory panels (Fig. 2c): the path-extractor hook and the extractors
-of the 5-link reacher and the bandit (the other tasks have their own ``task_space_paths``)."""
+of the 5-link reacher (also the goal-switch reacher) and the bandit (the other tasks have their own
+``task_space_paths``).
+
+A replanning env's episode is not one parameter vector but a closed loop of plans (:mod:`sb3_diskill.moe.replanning`):
+its paths come from a *plan path extractor* ``fn(env, contexts (B, dc), episodes) -> TaskPaths``, which gets the
+episodes already run (``episodes``: the env's ``plan_results`` infos, the plans' parameters ``plan_params``
+(B, m, P) and, from an env with ``record_desired``, the executed desired trajectory ``desired_pos`` /
+``desired_vel`` (B, T, D) of ``planned_trajectories``). It is looked up from the ``path_fn`` argument and from the
+registry of :func:`register_plan_path_extractor` (env id or class name). The 5-link reacher's (with and without the
+goal switch) is registered here; the other tasks have none (their ``task_space_paths`` simulate one open-loop
+primitive), so their trajectory panels are refused on a replanning env (:func:`find_plan_path_extractor`).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +22,7 @@ import numpy as np
 
 from sb3_diskill.analysis.envs import black_box_env
 from sb3_diskill_envs.tasks.reacher import GOAL_RADIUS, LINK_LENGTHS
+from sb3_diskill_envs.tasks.reacher_goal_switch import mirrored_goals
 
 
 @dataclass
@@ -48,6 +60,9 @@ TARGET_MARKERS = (("*", "red"), ("s", "0.45"), ("D", "tab:blue"), ("^", "tab:pur
 
 PathExtractor = Callable[[Any, np.ndarray, np.ndarray], TaskPaths]
 _PATH_EXTRACTORS: dict[str, PathExtractor] = {}
+#: ``fn(env, contexts (B, dc), episodes) -> TaskPaths`` of a replanning env's episodes (see the module docstring)
+PlanPathExtractor = Callable[[Any, np.ndarray, dict[str, np.ndarray]], TaskPaths]
+_PLAN_PATH_EXTRACTORS: dict[str, PlanPathExtractor] = {}
 
 
 def register_path_extractor(key: str, fn: PathExtractor) -> None:
@@ -72,6 +87,39 @@ def find_path_extractor(env: Any, path_fn: PathExtractor | None) -> PathExtracto
     raise ValueError(
         f"no task-space path extractor for {type(env).__name__} (id {getattr(spec, 'id', None)}): pass path_fn, "
         "give the env a task_space_paths(contexts, params) method or call register_path_extractor"
+    )
+
+
+def register_plan_path_extractor(key: str, fn: PlanPathExtractor) -> None:
+    """Register how to turn the replanned episodes of a task into task-space paths for :func:`plot_trajectories`
+    on a replanning env.
+
+    :param key: env id (``"diskill/Reacher5LGoalSwitch-v0"``) or env class name (``"Reacher5LGoalSwitchEnv"``)
+    :param fn: ``fn(env, contexts (B, dc), episodes) -> TaskPaths``; ``env`` is the unwrapped env, ``episodes`` the
+        episodes run (see the module docstring)
+    """
+    _PLAN_PATH_EXTRACTORS[key] = fn
+
+
+def find_plan_path_extractor(env: Any, path_fn: PlanPathExtractor | None) -> PlanPathExtractor:
+    """The plan path extractor of a replanning env: ``path_fn``, else the registered one of its id or class name.
+
+    :param env: the unwrapped black-box env
+    :param path_fn: an explicit plan path extractor (None: look it up)
+    :return: the extractor
+    :raises ValueError: none is registered (the open-loop ``task_space_paths`` of an env simulate one primitive, not
+        a replanned episode)
+    """
+    if path_fn is not None:
+        return path_fn
+    spec = getattr(env, "spec", None)
+    for key in (getattr(spec, "id", None), type(env).__name__):
+        if key in _PLAN_PATH_EXTRACTORS:
+            return _PLAN_PATH_EXTRACTORS[key]
+    raise ValueError(
+        f"no plan path extractor for {type(env).__name__} (id {getattr(spec, 'id', None)}), which replans: its "
+        "task_space_paths simulate one open-loop primitive, not a replanned episode; pass path_fn "
+        "(fn(env, contexts, episodes)) or call register_plan_path_extractor"
     )
 
 
@@ -113,7 +161,11 @@ def reacher_tip_paths(env: Any, contexts: np.ndarray, params: np.ndarray) -> Tas
     """
     pos, _ = env.desired_trajectories(contexts, params)  # (B, T, 5)
     pos = np.concatenate([np.zeros_like(pos[:, :1]), pos], axis=1)  # (B, T + 1, 5) from the initial state
-    joints = planar_arm_fk(pos, LINK_LENGTHS)  # (B, T + 1, 6, 2)
+    return _arm_paths(contexts, planar_arm_fk(pos, LINK_LENGTHS))
+
+
+def _arm_paths(contexts: np.ndarray, joints: np.ndarray) -> TaskPaths:
+    """The reacher's paths from its joint positions (B, T + 1, 6, 2): the tip's path, the final arm, the goal."""
     phi = np.linspace(0, 2 * np.pi, 200)
     reach = GOAL_RADIUS + 0.05
     return TaskPaths(
@@ -125,6 +177,43 @@ def reacher_tip_paths(env: Any, contexts: np.ndarray, params: np.ndarray) -> Tas
         xlabel="x (m)",
         ylabel="y (m)",
     )
+
+
+def goal_switch_tip_paths(env: Any, contexts: np.ndarray, params: np.ndarray) -> TaskPaths:
+    """The goal-switch reacher without replanning: :func:`reacher_tip_paths` (one open-loop primitive, whatever the
+    switch), with the goal and its mirror image, the goal if it switches, as the two targets."""
+    paths = reacher_tip_paths(env, contexts, params)
+    paths.targets = np.stack([contexts[:, :2], mirrored_goals(contexts[:, :2])], axis=1)  # (B, 2, 2)
+    paths.target_labels = ("goal", "goal if switched")
+    return paths
+
+
+def reacher_plan_tip_paths(env: Any, contexts: np.ndarray, episodes: dict[str, np.ndarray]) -> TaskPaths:
+    """5-link reacher on a replanning env (also the goal-switch reacher): the tip path of the executed desired
+    trajectory of each replanned episode, all its plans (``episodes["desired_pos"]``, forward kinematics as
+    :func:`reacher_tip_paths`), held at its last target where a plan was rejected (the episode ended there).
+
+    The targets are the start goal and, on the goal-switch reacher (``episodes["goal_switched"]``), the goal in
+    effect at the end (the mirror image where the goal switched; the start goal elsewhere).
+    """
+    if "desired_pos" not in episodes:
+        raise ValueError("reacher_plan_tip_paths needs the episodes' desired_pos (an env with record_desired)")
+    pos = np.asarray(episodes["desired_pos"], dtype=np.float64)  # (B, T, 5)
+    horizon = pos.shape[1]
+    pos = np.concatenate([np.zeros_like(pos[:, :1]), pos], axis=1)  # (B, T + 1, 5) from the initial state
+    starts = np.asarray(env.replan.plan_starts(env.horizon), dtype=np.int64)  # (m,) t_j
+    plans = np.asarray(episodes["plans_executed"], dtype=np.int64)  # (B,)
+    # a row rejected at plan j has its targets up to t_j: the path stops there
+    last = np.where(np.asarray(episodes["executed"], dtype=bool), horizon, starts[plans - 1])  # (B,)
+    steps = np.minimum(np.arange(horizon + 1)[None], last[:, None])  # (B, T + 1)
+    joints = planar_arm_fk(np.take_along_axis(pos, steps[..., None], axis=1), LINK_LENGTHS)  # (B, T + 1, 6, 2)
+    paths = _arm_paths(contexts, joints)
+    if "goal_switched" in episodes:
+        switched = np.asarray(episodes["goal_switched"], dtype=bool)[:, None]  # (B, 1)
+        final = np.where(switched, mirrored_goals(contexts[:, :2]), contexts[:, :2])  # (B, 2)
+        paths.targets = np.stack([contexts[:, :2], final], axis=1)  # (B, 2, 2)
+        paths.target_labels = ("start goal", "final goal")
+    return paths
 
 
 def bandit_param_points(env: Any, contexts: np.ndarray, params: np.ndarray) -> TaskPaths:
@@ -141,5 +230,9 @@ def bandit_param_points(env: Any, contexts: np.ndarray, params: np.ndarray) -> T
 
 register_path_extractor("diskill/Reacher5L-v0", reacher_tip_paths)
 register_path_extractor("Reacher5LEnv", reacher_tip_paths)
+register_path_extractor("diskill/Reacher5LGoalSwitch-v0", goal_switch_tip_paths)
+register_path_extractor("Reacher5LGoalSwitchEnv", goal_switch_tip_paths)
 register_path_extractor("diskill/MultimodalBandit-v0", bandit_param_points)
 register_path_extractor("MultimodalBanditEnv", bandit_param_points)
+for _key in ("diskill/Reacher5L-v0", "Reacher5LEnv", "diskill/Reacher5LGoalSwitch-v0", "Reacher5LGoalSwitchEnv"):
+    register_plan_path_extractor(_key, reacher_plan_tip_paths)

@@ -1,5 +1,14 @@
 """Figure 2c: the paths of the active experts' means and of mixture samples at fixed contexts, or at candidate
-contexts classified by whether the model solves them."""
+contexts classified by whether the model solves them.
+
+On a replanning env (its ``replan`` set; :mod:`sb3_diskill.moe.replanning`) an episode is the closed loop of its
+expert: the expert drawn (or, for the means, given) at the start context and kept, its mean or a sample at every
+plan's observation, the plans executed batched plan by plan (:func:`replanned_episodes`); the paths are those of
+the replanned episodes (a plan path extractor, :func:`~sb3_diskill.plots.task_paths.find_plan_path_extractor`:
+the 5-link reacher's, with and without the goal switch). A task without one gets no trajectory panel on a replanning
+env: :func:`plot_trajectories` and :func:`plot_trajectory_panels` raise a ValueError that says so, and the
+TensorBoard callback skips them with one logged line. :func:`classify_contexts` works on every replanning env.
+"""
 
 from __future__ import annotations
 
@@ -12,11 +21,19 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill.analysis.envs import black_box_env, episode_randomness, has_env_attr
+from sb3_diskill.analysis.protocol import execute_episodes, replans
 from sb3_diskill.moe.mixture import active_expert_mask
 from sb3_diskill.moe.policies import MixturePolicy, mixture_policy
 from sb3_diskill.plots._common import expert_colors, log_gating_of, new_axes, threshold_text
-from sb3_diskill.plots.task_paths import TARGET_MARKERS, PathExtractor, find_path_extractor
+from sb3_diskill.plots.task_paths import (
+    TARGET_MARKERS,
+    PathExtractor,
+    PlanPathExtractor,
+    TaskPaths,
+    find_path_extractor,
+    find_plan_path_extractor,
+)
 
 #: How :func:`plot_trajectories` chooses its contexts among the candidates of :func:`classify_contexts`.
 CONTEXT_KINDS = ("solved", "unsolved", "random")
@@ -58,6 +75,61 @@ def _expert_params(
             sample = policy.expert_params(c, e, sample=True)
             params = th.where(th.as_tensor(is_mean, device=c.device)[:, None], params, sample)
         return params.cpu().numpy()
+
+
+def replanned_episodes(
+    policy: MixturePolicy,
+    env: Any,
+    contexts: np.ndarray,
+    experts: np.ndarray,
+    is_mean: np.ndarray,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Run the closed-loop episodes of given experts on a replanning env: the expert kept for the episode, its mean
+    (``is_mean``) or a sample at every plan's observation (:func:`~sb3_diskill.analysis.protocol.execute_episodes`,
+    one batch of the means and one of the samples, each plan by plan).
+
+    The samples (torch) and the episodes' randomness (the env's draws, e.g. goal switches) come from seeds drawn
+    from ``rng``; torch's global random state and the env's generator are left as they were. From an env with
+    ``record_desired`` (the MuJoCo tasks) the executed desired trajectories come back too.
+
+    :param policy: the policy (a replanning one)
+    :param env: the unwrapped replanning env (:func:`~sb3_diskill.analysis.envs.black_box_env`)
+    :param contexts: (R, dc) start contexts
+    :param experts: (R,) the expert of each episode
+    :param is_mean: (R,) bool, the means' episodes
+    :param rng: seeds the samples and the episodes' randomness
+    :return: returns (R,) and the episodes: the ``plan_results`` infos, ``plan_params`` (R, m, P) and, with
+        ``record_desired``, ``desired_pos`` / ``desired_vel`` (R, T, D)
+    """
+    is_mean = np.asarray(is_mean, dtype=bool)
+    torch_seed, episode_seed = (int(seed) for seed in rng.integers(2**63, size=2))
+    record = has_env_attr(env, "record_desired")
+    recording = bool(env.record_desired) if record else False
+    returns = np.empty(contexts.shape[0])
+    episodes: dict[str, np.ndarray] = {}
+    with th.random.fork_rng(devices=[]), episode_randomness(env, episode_seed):
+        th.manual_seed(torch_seed)
+        if record:
+            env.record_desired = True
+        try:
+            for sample in (False, True):
+                rows = np.flatnonzero(is_mean != sample)
+                if rows.size == 0:
+                    continue
+                experts_t = th.as_tensor(experts[rows], dtype=th.long, device=policy.device)
+                batch_returns, infos, params = execute_episodes(policy, env, contexts[rows], experts_t, sample=sample)
+                infos = {**infos, "plan_params": params, **(env.planned_trajectories() if record else {})}
+                returns[rows] = batch_returns
+                for key, value in infos.items():
+                    value = np.asarray(value)
+                    if key not in episodes:
+                        episodes[key] = np.zeros((contexts.shape[0], *value.shape[1:]), dtype=value.dtype)
+                    episodes[key][rows] = value
+        finally:
+            if record:
+                env.record_desired = recording
+    return returns, episodes
 
 
 @dataclass
@@ -111,8 +183,9 @@ def classify_contexts(
     """Draw candidate contexts and mark those the model solves: the mean of an active expert succeeds there.
 
     Active: gating pi(o|c) >= ``threshold`` (default 1/(2K)), at least the most probable expert. The means of
-    all active experts at all candidates run in one batched ``execute``; success is the env's ``success``
-    info. Torch's global random state is left untouched, the candidates come from a generator of ``seed``.
+    all active experts at all candidates run in one batched ``execute`` (a replanning env: their closed-loop
+    episodes, :func:`replanned_episodes`); success is the env's ``success`` info. Torch's global random state is
+    left untouched, the candidates come from a generator of ``seed``.
 
     :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy)
     :param env: black-box env (id, env or VecEnv)
@@ -127,8 +200,11 @@ def classify_contexts(
     rng = np.random.default_rng(seed)
     contexts = np.asarray(env.sample_contexts(int(n_candidates), rng), dtype=np.float64)  # (N, dc)
     ctx_idx, experts = _active_rows(log_gating_of(policy, contexts), threshold)  # (R,), (R,)
-    params = _expert_params(policy, contexts[ctx_idx], experts, np.ones(ctx_idx.size, dtype=bool), rng)
-    _, infos = env.execute(contexts[ctx_idx], params)
+    if replans(env):
+        _, infos = replanned_episodes(policy, env, contexts[ctx_idx], experts, np.ones(ctx_idx.size, dtype=bool), rng)
+    else:
+        params = _expert_params(policy, contexts[ctx_idx], experts, np.ones(ctx_idx.size, dtype=bool), rng)
+        _, infos = env.execute(contexts[ctx_idx], params)
     if "success" not in infos:
         raise ValueError(f"{type(env).__name__}.execute reports no `success`: cannot tell solved contexts")
     solved = np.zeros(contexts.shape[0], dtype=bool)  # (N,)
@@ -182,13 +258,18 @@ def plot_trajectories(
     kind and how many candidates were solved, and a panel with no context of its kind says so. Torch's global
     random state is left untouched.
 
+    On a replanning env the paths are those of the replanned episodes (the expert kept, its mean or a sample at every
+    plan; :func:`replanned_episodes`) through a plan path extractor; a task without one (all but the 5-link
+    reacher's) is refused with a ValueError (see the module docstring).
+
     :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy)
     :param env: black-box env (id, env or VecEnv)
     :param contexts: (B, dc) fixed contexts, all drawn into the same axes, or a kind of :data:`CONTEXT_KINDS`
     :param ax: axes to draw into (None: a new figure)
     :param n_samples: sampled episodes per context
     :param threshold: gating probability from which an expert's mean is drawn (None: 1/(2K))
-    :param path_fn: path extractor (default: the env's, see the module docstring)
+    :param path_fn: path extractor (default: the env's, see the module docstring); on a replanning env a plan path
+        extractor ``fn(env, contexts, episodes)`` (default: the registered one)
     :param seed: seed of the samples (and of the candidates)
     :param n_contexts: number of contexts of a kind
     :param n_candidates: number of candidates drawn for a kind (when ``candidates`` is None)
@@ -196,6 +277,7 @@ def plot_trajectories(
     :return: the figure
     """
     policy, env = mixture_policy(model), black_box_env(env)
+    _check_paths(env, path_fn)
     title = None
     if isinstance(contexts, str):
         kind, candidates = contexts, _candidates(policy, env, candidates, n_candidates, threshold, seed)
@@ -244,8 +326,7 @@ def _draw_trajectories(
     ctx_idx = np.concatenate([mean_ctx, sample_ctx])  # (R,)
     experts = np.concatenate([mean_experts, *sample_experts]).astype(np.int64)  # (R,)
     is_mean = np.arange(ctx_idx.size) < mean_ctx.size  # (R,)
-    params = _expert_params(policy, contexts[ctx_idx], experts, is_mean, rng)  # (R, dtheta)
-    tp = find_path_extractor(env, path_fn)(env, contexts[ctx_idx], params)
+    tp = _paths(policy, env, contexts[ctx_idx], experts, is_mean, rng, path_fn)
     if tp.boundary is not None:
         ax.plot(tp.boundary[:, 0], tp.boundary[:, 1], color="red", lw=1.0, label=tp.boundary_label or "_boundary")
     order = np.argsort(is_mean, kind="stable")  # samples first, means on top
@@ -280,6 +361,32 @@ def _draw_trajectories(
     ax.set_ylabel(tp.ylabel)
     title = title if title is not None else f"(c) diverse solutions: {_context_text(contexts)}"
     ax.set_title(f"{title}\nmeans: experts with pi(o|c) >= {threshold_text(num_experts, threshold)}", fontsize=9)
+
+
+def _check_paths(env: Any, path_fn: PathExtractor | PlanPathExtractor | None) -> None:
+    """Refuse, before anything runs, a trajectory plot of a replanning env without a plan path extractor (the
+    ValueError of :func:`~sb3_diskill.plots.task_paths.find_plan_path_extractor`)."""
+    if replans(env):
+        find_plan_path_extractor(env, path_fn)
+
+
+def _paths(
+    policy: MixturePolicy,
+    env: Any,
+    contexts: np.ndarray,
+    experts: np.ndarray,
+    is_mean: np.ndarray,
+    rng: np.random.Generator,
+    path_fn: PathExtractor | PlanPathExtractor | None,
+) -> TaskPaths:
+    """The task-space paths of the episodes of (R, dc) contexts with (R,) experts, their means (``is_mean``) or
+    samples: of one primitive each, or on a replanning env of the replanned episodes."""
+    if replans(env):
+        extractor = find_plan_path_extractor(env, path_fn)  # type: ignore[arg-type]
+        _, episodes = replanned_episodes(policy, env, contexts, experts, is_mean, rng)
+        return extractor(env, contexts, episodes)
+    params = _expert_params(policy, contexts, experts, is_mean, rng)  # (R, dtheta)
+    return find_path_extractor(env, path_fn)(env, contexts, params)  # type: ignore[arg-type]
 
 
 def _draw_targets(ax: Axes, targets: np.ndarray, labels: tuple[str, ...] | None) -> None:
@@ -325,13 +432,15 @@ def plot_trajectory_panels(
     :param n_contexts: number of contexts of a kind
     :param n_samples: sampled episodes per context
     :param threshold: gating threshold of the active experts (None: 1/(2K))
-    :param path_fn: path extractor
+    :param path_fn: path extractor (a replanning env: a plan path extractor, see :func:`plot_trajectories`)
     :param seed: seed of the samples and of the candidates
     :param n_candidates: number of candidates drawn for a kind (when ``candidates`` is None)
     :param candidates: classified candidates to choose from (classified with the same ``threshold``)
     :return: the figure
+    :raises ValueError: a replanning env without a plan path extractor (see :func:`plot_trajectories`)
     """
     policy, env = mixture_policy(model), black_box_env(env)
+    _check_paths(env, path_fn)
     if isinstance(contexts, str):
         kind, candidates = contexts, _candidates(policy, env, candidates, n_candidates, threshold, seed)
         chosen = candidates.indices(kind, n_contexts)
