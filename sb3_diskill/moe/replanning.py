@@ -102,7 +102,7 @@ from sb3_diskill.moe.critics import ExpertCritics
 from sb3_diskill.moe.experts import GaussianExperts
 from sb3_diskill.moe.mixture import log_responsibilities
 from sb3_diskill.moe.sample_reuse import weighted_standardize
-from sb3_diskill.moe.updates import NonFiniteUpdateError, torch_threads
+from sb3_diskill.moe.updates import critic_update
 
 __all__ = [
     "augmented_returns_to_go",
@@ -279,18 +279,7 @@ def plan_critic_update(
     :return: ``{"critic_loss": ...}``, the last epoch's weighted loss
     :raises NonFiniteUpdateError: a non-finite loss (run it in a transaction, which undoes the update)
     """
-    loss = th.zeros(())
-    finite = th.ones((), dtype=th.bool)
-    with torch_threads(1):
-        for _ in range(epochs):
-            loss = critics.loss(observations, targets, weights)
-            finite &= th.isfinite(loss.detach())
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-    if not bool(finite):
-        raise NonFiniteUpdateError("critic update: non-finite loss")
-    return {"critic_loss": loss.item()}
+    return critic_update(critics, optimizer, observations, targets, epochs, weights=weights)
 
 
 def episode_experts(

@@ -166,7 +166,12 @@ def check_expert_update_backend(backend: str, proj_type: str) -> bool:
 
 
 def critic_update(
-    critics: ExpertCritics, optimizer: th.optim.Optimizer, contexts: th.Tensor, returns: th.Tensor, epochs: int
+    critics: ExpertCritics,
+    optimizer: th.optim.Optimizer,
+    contexts: th.Tensor,
+    returns: th.Tensor,
+    epochs: int,
+    weights: th.Tensor | None = None,
 ) -> dict[str, float]:
     """Regress each expert's V_o(c) onto the raw returns of its samples (MSE, full batch), on one torch thread.
 
@@ -175,6 +180,7 @@ def critic_update(
     :param contexts: (K, n, dc)
     :param returns: (K, n)
     :param epochs: full-batch Adam steps
+    :param weights: (K, n) per-sample weights of the MSE (:meth:`ExpertCritics.loss`), or None (the plain mean)
     :return: statistics for the logger
     :raises NonFiniteUpdateError: a non-finite loss (run it in a :func:`transaction`, which undoes the update)
     """
@@ -182,7 +188,7 @@ def critic_update(
     finite = th.ones((), dtype=th.bool)  # every epoch's loss finite (read once, after the loop)
     with torch_threads(1):
         for _ in range(epochs):
-            loss = critics.loss(contexts, returns)
+            loss = critics.loss(contexts, returns, weights)
             finite &= th.isfinite(loss.detach())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

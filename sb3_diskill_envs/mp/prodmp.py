@@ -407,6 +407,22 @@ def prodmp_trajectory(
     """
     init_pos, init_vel, times, init_time, batch = _checked_inputs(config, params, init_pos, init_vel, times, init_time)
     tau, delay, mp_params = _split_params(config, params)  # (*Bp) or (), (*Bp) or (), (*Bp, D, n + g?)
+    vals_times, vals_init, scale = _basis_values(config, params, times, init_time, init_vel, tau, delay)
+    wg = _effective_weights(config, mp_params, scale, init_pos, batch)  # (*B, D, n + 1)
+    c1, c2 = _initial_coefficients(config.num_basis, vals_init, wg, init_pos, init_vel, tau)  # (*B, D) each
+    # ---- [P4] y(s) = Phi(s)^T [w; g] + c1 y1(s) + c2 y2(s) ----
+    coef = torch.cat([wg, c1[..., None], c2[..., None]], dim=-1)  # (*B, D, K)
+    return _positions_and_velocities(vals_times, coef, tau, batch)
+
+
+def _basis_values(
+    config: ProDMPConfig, params: Tensor, times: Tensor, init_time: Tensor, init_vel: Tensor, tau: Tensor, delay: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The basis [Phi, dPhi, y1, y2, ...] pairs looked up at the query times and at the initial time, and the
+    basis scale (``_basis_table`` on ``params``' dtype and device, cached).
+
+    :return: values at the times (T, 2K) or (*Bp, T, 2K), at the initial time (*Bi, 2K), and the scale
+    """
     pairs, scale = _basis_table(
         config.num_basis,
         float(config.basis_bandwidth_factor),
@@ -422,13 +438,7 @@ def prodmp_trajectory(
     )
     s_times, s_init = _scaled_times(config, times, init_time, init_vel, tau, delay)
     steps = config.grid_index_scale
-    vals_times = _lookup(pairs, s_times * steps)  # (T, 2K) or (*Bp, T, 2K)
-    vals_init = _lookup(pairs, s_init * steps)  # (*Bi, 2K)
-    wg = _effective_weights(config, mp_params, scale, init_pos, batch)  # (*B, D, n + 1)
-    c1, c2 = _initial_coefficients(config.num_basis, vals_init, wg, init_pos, init_vel, tau)  # (*B, D) each
-    # ---- [P4] y(s) = Phi(s)^T [w; g] + c1 y1(s) + c2 y2(s) ----
-    coef = torch.cat([wg, c1[..., None], c2[..., None]], dim=-1)  # (*B, D, K)
-    return _positions_and_velocities(vals_times, coef, tau, batch)
+    return _lookup(pairs, s_times * steps), _lookup(pairs, s_init * steps), scale
 
 
 def _checked_inputs(

@@ -70,13 +70,11 @@ from gymnasium import spaces
 # The ProDMP's steps, to carry a plan's coefficients into the next plan (plan_trajectory)
 from sb3_diskill_envs.mp.prodmp import (
     ProDMPConfig,
-    _basis_table,
+    _basis_values,
     _checked_inputs,
     _effective_weights,
     _initial_coefficients,
-    _lookup,
     _positions_and_velocities,
-    _scaled_times,
     _split_params,
 )
 
@@ -264,23 +262,7 @@ def plan_trajectory(
         config, params, init_pos, init_vel, times, init_time
     )
     tau, delay, mp_params = _split_params(config, params)
-    pairs, scale = _basis_table(
-        config.num_basis,
-        float(config.basis_bandwidth_factor),
-        config.num_basis_outside,
-        float(config.alpha),
-        float(config.alpha_phase),
-        config.steps_per_tau,
-        config.auto_scale_basis,
-        float(config.weights_scale),
-        float(config.goal_scale),
-        params.dtype,
-        params.device,
-    )
-    s_times, s_init = _scaled_times(config, times, init_time_t, init_vel, tau, delay)
-    steps = config.grid_index_scale
-    vals_times = _lookup(pairs, s_times * steps)  # (T, 2K) or (B, T, 2K)
-    vals_init = _lookup(pairs, s_init * steps)  # (*Bi, 2K)
+    vals_times, vals_init, scale = _basis_values(config, params, times, init_time_t, init_vel, tau, delay)
     wg = _effective_weights(config, mp_params, scale, anchor.to(params.dtype), batch)  # (B, D, n + 1)
     c1, c2 = _initial_coefficients(config.num_basis, vals_init, wg, init_pos, init_vel, tau)  # (B, D) each
     if previous is not None:
