@@ -329,3 +329,150 @@ def test_export_trained_renders_a_replanning_model_s_replanned_episode(tmp_path,
         assert gif.n_frames == card["gif"]["frames"] == 11  # 200 control steps, a frame every 20 and the first
     model = DiSkilL.load(folder / "diskill-Reacher5LGoalSwitch-v0.zip", env=_env())
     assert model.context_space == _env().unwrapped.context_space
+
+
+# ============================================================================================ record_video and enjoy
+def _spy_renders(monkeypatch: pytest.MonkeyPatch) -> list[tuple[np.ndarray, np.ndarray, Any]]:
+    """What ``render_episode`` is asked to show: (context, params, episode) per call (rendered as before)."""
+    calls = []
+    render = MuJoCoBlackBoxEnv.render_episode
+
+    def spy(self, context, params, every=None, episode=None):
+        calls.append((np.array(context), np.array(params), episode))
+        return render(self, context, params, every=every, episode=episode)
+
+    monkeypatch.setattr(MuJoCoBlackBoxEnv, "render_episode", spy)
+    return calls
+
+
+@pytest.mark.usefixtures("offscreen_gl")
+def test_record_video_renders_the_scored_replanned_episodes_plan_by_plan(tmp_path, switch_model, monkeypatch):
+    from PIL import Image
+
+    from sb3_diskill import record_video
+
+    rendered, predicted = _spy_renders(monkeypatch), []
+    predict = switch_model.predict
+
+    def spy_predict(observation, state=None, episode_start=None, deterministic=False):
+        answer = predict(observation, state=state, episode_start=episode_start, deterministic=deterministic)
+        predicted.append((state, np.array(episode_start), answer[1]))
+        return answer
+
+    monkeypatch.setattr(switch_model, "predict", spy_predict)
+    env = _env(render_mode="rgb_array", width=32, height=32)
+    u = env.unwrapped
+    steps = u.horizon * u.frame_skip  # a frame every episode's length: its first and its last
+    frames, returns = record_video.record_episodes(switch_model, env, tmp_path / "v.gif", 4, seed=1, every=steps)
+    assert frames == 8 and len(rendered) == 4
+    # one predict per plan, SB3's recurrent convention: a new episode starts without a state, the next plans pass
+    # the state the previous predict returned
+    assert len(predicted) == 4 * u.num_plans
+    for j, (state, start, _) in enumerate(predicted):
+        if j % u.num_plans == 0:
+            assert state is None and start.tolist() == [True]
+        else:
+            assert state is predicted[j - 1][2] and start.tolist() == [False]
+    with Image.open(tmp_path / "v.gif") as gif:
+        assert gif.n_frames == 8 and gif.size == (32, 32)
+    policy, switched = switch_model.policy, []
+    for (context, params, episode), scored in zip(rendered, returns, strict=True):
+        assert params.shape == (u.num_plans, u.action_space.shape[0])
+        # the rendered episode is the scored one: its plans with its randomness replayed give its return, bit for bit
+        monkeypatch.setattr(u, "draw_episodes", lambda n, rng, e=episode: np.array([e]))
+        replayed, infos = u.execute_plans(context[None], lambda z, j, p=params: p[None, j])
+        assert replayed[0] == scored and infos["goal_switched"][0] == episode
+        switched.append(bool(episode))
+        # every plan is one expert's mean at the plan's observation: predict kept the episode's expert (its state)
+        with th.no_grad():
+            means = [  # (m, P) per expert, one plan observation at a time as predict computes it
+                np.concatenate(
+                    [
+                        policy.expert_params(policy._as_expert_inputs(z[None], "z"), th.tensor([o]), sample=False)
+                        for z in infos["plan_observations"][0]
+                    ]
+                )
+                for o in range(2)
+            ]
+        assert sum(np.array_equal(mean, params) for mean in means) == 1
+    assert 0 < sum(switched) < 4  # the video shows switched goals and goals that stay
+
+
+@pytest.mark.usefixtures("offscreen_gl")
+def test_record_video_shows_the_open_loop_goal_switch_that_was_scored(tmp_path, monkeypatch):
+    from sb3_diskill import record_video
+
+    rendered = _spy_renders(monkeypatch)
+    env = gym.make(SWITCH, render_mode="rgb_array", width=32, height=32)  # open loop: the switch is drawn by step
+    u = env.unwrapped
+    model = DiSkilL("MPPolicy", gym.make(SWITCH), seed=0, **SMALL)
+    steps = u.horizon * u.frame_skip
+    _, returns = record_video.record_episodes(model, env, tmp_path / "v.gif", 4, seed=1, every=steps)
+    episodes = [episode for _, _, episode in rendered]
+    assert 0 < sum(map(bool, episodes)) < 4
+    for (context, params, episode), scored in zip(rendered, returns, strict=True):
+        assert params.shape == u.action_space.shape
+        monkeypatch.setattr(u, "draw_episodes", lambda n, rng, e=episode: np.array([e]))
+        assert u.execute(context[None], params[None])[0][0] == scored
+    # a task that draws something else first: the randomness drawn again would not be the episode's, and is refused
+    draws = iter(range(100))
+    monkeypatch.setattr(u, "draw_episodes", lambda n, rng: np.full(n, next(draws) % 2 == 0))
+    with pytest.raises(RuntimeError, match="gives goal_switched=True, the env reported goal_switched=False"):
+        record_video.record_episodes(model, env, tmp_path / "w.gif", 1, every=steps)
+
+
+def test_the_env_kwargs_of_a_run_as_rl_zoo3_saves_them_or_an_export_s_card(tmp_path):
+    from collections import OrderedDict
+
+    import yaml
+
+    from sb3_diskill.enjoy import exported_env_kwargs, saved_env_kwargs
+
+    run, name = tmp_path / "diskill-Reacher5LGoalSwitch-v0_1", "diskill-Reacher5LGoalSwitch-v0"
+    (run / name).mkdir(parents=True)
+    assert saved_env_kwargs(run, name) == {} == exported_env_kwargs(run)
+    (run / "card.json").write_text(json.dumps({"env_kwargs": {**SCHEDULE, "width": 8}}))
+    assert saved_env_kwargs(run, name) == {**SCHEDULE, "width": 8} == exported_env_kwargs(run)
+    # rl-zoo3's files (OrderedDicts, with Python tags): the config's env_kwargs update the card's ...
+    config = OrderedDict([("env_kwargs", {"replan": {"every": 25}}), ("policy", "MPPolicy")])
+    (run / name / "config.yml").write_text(yaml.dump(config))
+    assert saved_env_kwargs(run, name) == {"replan": {"every": 25}, "width": 8}
+    (run / name / "args.yml").write_text(yaml.dump(OrderedDict([("algo", "diskill"), ("env_kwargs", None)])))
+    assert saved_env_kwargs(run, name) == {"replan": {"every": 25}, "width": 8}
+    # ... and the command line's (args.yml) replace them, as in rl-zoo3's enjoy
+    (run / name / "args.yml").write_text(yaml.dump(OrderedDict([("env_kwargs", SCHEDULE)])))
+    assert saved_env_kwargs(run, name) == SCHEDULE
+
+
+@pytest.mark.usefixtures("offscreen_gl")
+def test_record_video_and_enjoy_recreate_the_replanning_env_of_a_run(tmp_path, monkeypatch, capsys):
+    """A replanning run trained by ``python -m sb3_diskill.train`` (the schedule in its args.yml) and the same model
+    exported as ``--export-trained`` writes it (the schedule in its card.json, under the variant's name)."""
+    import shutil
+
+    from PIL import Image
+
+    from sb3_diskill import enjoy, record_video, train
+
+    monkeypatch.chdir(tmp_path)
+    name = "diskill-Reacher5LGoalSwitch-v0"
+    params = [f"{key}:{value!r}" for key, value in SMALL.items()]
+    train.main(["--algo", "diskill", "--env", SWITCH, "-f", "logs", "-n", "32", "--eval-freq", "-1", "--seed", "0",
+                "--env-kwargs", "replan:dict(every=50, max_plans=4)", "-params", *params])  # fmt: skip
+    run = tmp_path / "logs" / "diskill" / f"{name}_1"
+    exported = tmp_path / "exported" / "diskill_replan" / f"{name}_1"
+    exported.mkdir(parents=True)
+    shutil.copyfile(run / f"{name}.zip", exported / f"{name}.zip")
+    (exported / "card.json").write_text(json.dumps({"algo": "diskill_replan", "env_kwargs": SCHEDULE}))
+    small = ["-n", "1", "--format", "gif", "--frame-every", "800", "--env-kwargs", "width:32", "height:32"]
+    for algo, folder in (("diskill", "logs"), ("diskill_replan", "exported")):
+        path = record_video.main(["--algo", algo, "--env", SWITCH, "-f", folder, "--exp-id", "1", *small])
+        assert path.parent == Path(folder, algo, f"{name}_1", "videos")
+        with Image.open(path) as gif:
+            assert gif.n_frames == 2 and gif.size == (32, 32)  # one whole replanned episode: its first and last frame
+        capsys.readouterr()
+        enjoy.main(["--algo", algo, "--env", SWITCH, "-f", folder, "--exp-id", "1", "-n", "8", "--no-render"])
+        out = capsys.readouterr().out
+        assert out.count("Episode Length 4") == 2 and "2 Episodes" in out  # one step per plan, 4 plans an episode
+    with pytest.raises(ValueError, match="replans, and the env made with env_kwargs .* does not: give the replan"):
+        record_video.main(["--algo", "diskill", "--env", SWITCH, "-f", "logs", *small, "replan:None"])

@@ -278,21 +278,28 @@ def test_plot_commands(bandit_run: Path, monkeypatch: pytest.MonkeyPatch, capsys
 def test_record_video_whole_episodes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, offscreen_gl: None) -> None:
     """``python -m sb3_diskill.record_video`` writes whole episodes (tens of frames each), not a frame per episode."""
     import imageio.v3 as iio
+    from PIL import Image, ImageSequence
 
     from sb3_diskill import record_video
 
     monkeypatch.chdir(tmp_path)
     env_id = "diskill/Reacher5L-v0"
     run = tmp_path / "logs" / "diskill" / "diskill-Reacher5L-v0_1"
-    DiSkilL("MPPolicy", env_id, **TINY_DISKILL).save(run / "diskill-Reacher5L-v0.zip")
+    DiSkilL("MPPolicy", env_id, seed=0, **TINY_DISKILL).save(run / "diskill-Reacher5L-v0.zip")
     every = 40  # physics steps between frames: ~10 frames per episode (software GL renders ~0.1 s per frame)
     path = record_video.main(["--algo", "diskill", "--env", env_id, "-n", "2", "--format", "gif",
                               "--frame-every", str(every), "--env-kwargs", "width:64", "height:48"])  # fmt: skip
     name = "final-model-diskill-diskill-Reacher5L-v0-episode-0-to-episode-2.gif"  # rl-zoo3's prefix, episodes
     assert path == Path("logs/diskill/diskill-Reacher5L-v0_1/videos") / name
     frames = iio.imread(path, index=None)
-    steps = gym.make(env_id).unwrapped.horizon * gym.make(env_id).unwrapped.frame_skip  # physics steps per episode
-    assert frames.shape[1:3] == (48, 64) and len(frames) >= 2 * (steps // every) >= 2 * 5  # every episode whole
+    base = gym.make(env_id).unwrapped
+    steps = base.horizon * base.frame_skip  # physics steps per episode
+    # Pillow merges identical consecutive frames (an arm at rest) into one of the summed duration: count the time shown
+    with Image.open(path) as gif:
+        shown_ms = sum(frame.info["duration"] for frame in ImageSequence.Iterator(gif))
+    frame_ms = 1000.0 * every * base.model.opt.timestep
+    assert frames.shape[1:3] == (48, 64) and len(frames) >= 2
+    assert shown_ms >= 2 * (steps // every) * frame_ms - 1 and steps // every >= 5  # every episode whole
     assert frames.std() > 1.0
     with pytest.raises(ValueError, match="renders episodes"):
         record_video.record_episodes(None, gym.make(BANDIT), tmp_path / "x.gif", 1)
