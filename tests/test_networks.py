@@ -131,6 +131,11 @@ def test_box_normalizer():
         BoxNormalizer(2, low=[0.0, 1.0], high=[1.0, 1.0])
     with pytest.raises(ValueError, match="finite"):
         BoxNormalizer(2, low=[0.0, -np.inf], high=[1.0, 1.0])
+    with pytest.raises(ValueError, match="finite"):
+        BoxNormalizer(2, low=[0.0, np.nan], high=[1.0, 1.0])
+    # unbounded on both sides: that dimension passes unchanged (a replanning env's joint observations)
+    half = BoxNormalizer(2, low=[-1.0, -np.inf], high=[3.0, np.inf])
+    th.testing.assert_close(half(x), th.stack([expected[:, 0], x[:, 1]], dim=1))
 
 
 # ---------------------------------------------------------------------------------------------------- ExpertCritics

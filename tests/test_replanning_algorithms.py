@@ -611,6 +611,17 @@ def test_set_env_refuses_an_env_with_the_other_replan_setting(tmp_path):
     replanning_model.set_env(point_env(num_plans=2))  # another schedule, the same spaces: fine
 
 
+def test_load_refuses_an_env_with_the_other_replan_setting(tmp_path):
+    model_on("diskill", point_env()).save(tmp_path / "replans.zip")
+    model_on("diskill", point_env(num_plans=None)).save(tmp_path / "plain.zip")
+    message = "DiSkilL.load: .*replans.zip holds a replanning model, and .* does not replan"
+    with pytest.raises(ValueError, match=message):
+        DiSkilL.load(tmp_path / "replans.zip", env=point_env(num_plans=None))
+    with pytest.raises(ValueError, match="plain.zip holds a model that does not replan, and .* replans"):
+        DiSkilL.load(tmp_path / "plain.zip", env=point_env())
+    assert DiSkilL.load(tmp_path / "replans.zip", env=point_env(num_plans=2)).context_space is not None
+
+
 def test_svsl_and_sample_reuse_refuse_replanning():
     with pytest.raises(ValueError, match="SVSL does not replan"):
         SVSL("MPPolicy", point_env(), samples_per_component=20)

@@ -28,6 +28,7 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 from mujoco import rollout as mj_rollout
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from sb3_diskill_envs import BLACK_BOX_IDS
 from sb3_diskill_envs.execution import STATE_SPEC, EpisodeRecord
@@ -348,7 +349,9 @@ def test_plan_observations_and_spaces():
     env = _make(REACHER, replan={"every": 50})
     assert env.num_plans == 4 and env.replan == ReplanSchedule(50)
     assert env.context_space.shape == (2,) and env.observation_space is env.plan_observation_space
-    assert env.observation_space.shape == (2 + 1 + 2 * 5,) and np.all(np.isfinite(env.observation_space.high))
+    assert env.observation_space.shape == (2 + 1 + 2 * 5,)
+    np.testing.assert_array_equal(env.observation_space.high[:3], [*env.context_space.high, 1.0])
+    assert np.all(np.isposinf(env.observation_space.high[3:])) and np.all(np.isneginf(env.observation_space.low[3:]))
     contexts = env.sample_contexts(3, np.random.default_rng(0))  # sampled from the context space
     z0 = env.start_plans(contexts)
     np.testing.assert_array_equal(z0, np.concatenate([contexts, np.zeros((3, 11))], axis=1))
@@ -388,9 +391,13 @@ def test_step_runs_one_plan_per_step():
 
 
 @pytest.mark.parametrize("env_id", [REACHER, "diskill/HopperJump-v0", "diskill/Reacher5LGoalSwitch-v0"])
-def test_gymnasium_env_checker_with_replanning(env_id):
+def test_env_checkers_with_replanning(env_id):
     env = gym.make(env_id, num_threads=1, replan=ReplanSchedule(50))
     check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=True)  # asserts every observation lies in observation_space
+    space = env.unwrapped.observation_space
+    dc = env.unwrapped.context_space.shape[0]
+    assert np.all(np.isinf(space.low[dc + 1 :])) and np.all(np.isinf(space.high[dc + 1 :]))
     env.close()
 
 

@@ -372,18 +372,46 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :param force_reset: reset it before training
         :raises ValueError: the env replans and the model does not, or the other way round
         """
-        context_space = self._replanning_context_space(env)
-        mine = getattr(self, "context_space", None)
+        self._check_replan_setting(getattr(self, "context_space", None), env, "set_env")
+        super().set_env(env, force_reset)
+
+    @classmethod
+    def _check_replan_setting(cls, mine: spaces.Box | None, env: GymEnv, where: str) -> None:
+        """Refuse an env that replans where the model does not, or the other way round (or with another start
+        context Box).
+
+        :param mine: the model's ``context_space`` (None: the model does not replan)
+        :param env: the env to run it on
+        :param where: the calling method, for the message
+        :raises ValueError: on a mismatch
+        """
+        context_space = cls._replanning_context_space(env)
         if (context_space is None) != (mine is None) or (mine is not None and context_space != mine):
             model = (
                 f"a replanning model (start contexts {mine})" if mine is not None else "a model that does not replan"
             )
             other = f"replans (start contexts {context_space})" if context_space is not None else "does not replan"
             raise ValueError(
-                f"{type(self).__name__}.set_env: {model} cannot run on {self._env_name(env)}, which {other}: make the "
+                f"{cls.__name__}.{where}: {model} cannot run on {cls._env_name(env)}, which {other}: make the "
                 f"env with the replan setting the model was trained with"
             )
-        super().set_env(env, force_reset)
+
+    @classmethod
+    def _check_saved_replan_setting(cls, path: str | os.PathLike | io.BufferedIOBase, env: GymEnv) -> None:
+        """:meth:`load`'s check that ``env`` replans exactly when the saved model does (its file holds a
+        ``context_space`` only then); the start context Boxes are compared by :meth:`set_env`.
+
+        :raises ValueError: on a mismatch
+        """
+        saved_replans = "context_space" in read_model_data(path)
+        env_replans = cls._replanning_context_space(env) is not None
+        if saved_replans != env_replans:
+            model = "a replanning model" if saved_replans else "a model that does not replan"
+            raise ValueError(
+                f"{cls.__name__}.load: {path} holds {model}, and {cls._env_name(env)} "
+                f"{'replans' if env_replans else 'does not replan'}: make the env with the replan setting the model "
+                f"was trained with"
+            )
 
     @staticmethod
     def _env_name(env: GymEnv) -> str:
@@ -1184,6 +1212,8 @@ class BlackBoxAlgorithm(BaseAlgorithm):
                 )
             custom_objects = safe_custom_objects(path, cls.policy_aliases, custom_objects)
         cls._check_saved_class(path)
+        if env is not None:  # before SB3's space check, whose "spaces do not match" would not say why
+            cls._check_saved_replan_setting(path, env)
         token = _LOADING.set(True)
         try:
             model = super().load(

@@ -199,14 +199,17 @@ class BoxNormalizer(nn.Module):
     """
     Affine map of a box ``[low, high]`` onto ``[-1, 1]`` (per dimension): ``2 (x - low) / (high - low) - 1``.
 
-    Used to normalise contexts before they enter an energy or value network. Without bounds it is the identity.
-    The bounds are buffers, so they follow ``.to(device/dtype)`` and are stored in the ``state_dict``.
-    Inputs outside the box are mapped affinely outside ``[-1, 1]`` (not clipped).
+    Used to normalise contexts before they enter an energy or value network. Without bounds it is the identity,
+    and so it is in a dimension unbounded on both sides (``(-inf, inf)``, as the joint parts of a replanning env's
+    plan observations: Gymnasium's convention for observations with no true bound). The bounds are buffers, so
+    they follow ``.to(device/dtype)`` and are stored in the ``state_dict``. Inputs outside the box are mapped
+    affinely outside ``[-1, 1]`` (not clipped).
 
     :param dim: Dimension of the inputs.
     :param low: Lower bounds, shape ``(dim,)`` (a scalar is broadcast), or ``None`` for no normalisation.
     :param high: Upper bounds, shape ``(dim,)`` (a scalar is broadcast), or ``None`` for no normalisation.
-        ``low`` and ``high`` must be given together, be finite and satisfy ``high > low`` in every dimension.
+        ``low`` and ``high`` must be given together; in every dimension both finite with ``high > low``, or
+        ``-inf`` and ``inf``.
     """
 
     def __init__(
@@ -225,16 +228,23 @@ class BoxNormalizer(nn.Module):
         else:
             low_arr = np.broadcast_to(np.asarray(low, dtype=np.float64), (self.dim,))
             high_arr = np.broadcast_to(np.asarray(high, dtype=np.float64), (self.dim,))
-            if not (np.all(np.isfinite(low_arr)) and np.all(np.isfinite(high_arr))):
-                raise ValueError(f"context bounds must be finite, got low={low_arr.tolist()}, high={high_arr.tolist()}")
-            if np.any(high_arr <= low_arr):
+            unbounded = np.isneginf(low_arr) & np.isposinf(high_arr)  # identity there
+            bounded = np.isfinite(low_arr) & np.isfinite(high_arr)
+            if not np.all(bounded | unbounded):
+                raise ValueError(
+                    f"context bounds must be finite (or -inf and inf together), got low={low_arr.tolist()}, "
+                    f"high={high_arr.tolist()}"
+                )
+            if np.any(high_arr[bounded] <= low_arr[bounded]):
                 raise ValueError(
                     f"context bounds must satisfy high > low in every dimension, "
                     f"got low={low_arr.tolist()}, high={high_arr.tolist()}"
                 )
             # x_norm = (x - center) * scale with center = (low + high) / 2, scale = 2 / (high - low)
-            shift = th.as_tensor((low_arr + high_arr) / 2.0, dtype=th.get_default_dtype())
-            scale = th.as_tensor(2.0 / (high_arr - low_arr), dtype=th.get_default_dtype())
+            center = np.where(bounded, (low_arr + high_arr) / 2.0, 0.0)
+            inverse_half_width = np.where(bounded, 2.0 / np.where(bounded, high_arr - low_arr, 1.0), 1.0)
+            shift = th.as_tensor(center, dtype=th.get_default_dtype())
+            scale = th.as_tensor(inverse_half_width, dtype=th.get_default_dtype())
         self.register_buffer("shift", shift)  # (dim,)
         self.register_buffer("scale", scale)  # (dim,)
 

@@ -151,10 +151,6 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     #: splits its simulation there and applies :meth:`boundary_states`; a task with events runs ``execute`` through
     #: the segmented pipeline too (one plan). Empty for the tasks whose episodes are fixed by their context.
     event_steps: tuple[int, ...] = ()
-    #: Nominal bound of an unlimited joint's position in the plan observation Box (rad; limited joints: their range).
-    plan_position_bound: float = 2 * np.pi
-    #: Nominal bound of the joint velocities in the plan observation Box (joint units per second).
-    plan_velocity_bound: float = 10.0
     #: Whether the replanning pipeline keeps the executed desired trajectory of a batch (:meth:`planned_trajectories`).
     record_desired: bool = False
     render_camera: str | None = None
@@ -221,11 +217,6 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         self._times = torch.arange(1, self.horizon + 1, dtype=torch.float64) * self.dt  # (T,)
         low, high = self._param_box(param_bound)
         self.action_space = spaces.Box(low=low, high=high, dtype=np.float64)
-        # Plan observation bounds of the joints (nominal, see plan_observation_space): the model's range where it
-        # limits a joint, else +-plan_position_bound
-        model_limited = self.model.jnt_limited[jnt].astype(bool)
-        self._plan_position_low = np.where(model_limited, self.model.jnt_range[jnt, 0], -self.plan_position_bound)
-        self._plan_position_high = np.where(model_limited, self.model.jnt_range[jnt, 1], self.plan_position_bound)
 
     # ------------------------------------------------------------------------------------- spaces
     @property
@@ -237,9 +228,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     def observation_space(self, space: spaces.Box) -> None:
         # A task sets its context Box here (after the base's __init__); the plan observation Box follows it.
         self._context_space = space
-        self._plan_space = plan_observation_space(
-            space, self._plan_position_low, self._plan_position_high, self.plan_velocity_bound
-        )
+        self._plan_space = plan_observation_space(space, self.mp_config.num_dof)
 
     @property
     def context_space(self) -> spaces.Box:
@@ -248,7 +237,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
 
     @property
     def plan_observation_space(self) -> spaces.Box:
-        """The Box of the plan observations ``[c, t / T, q, qd]`` (dc + 1 + 2D,) with nominal joint bounds
+        """The Box of the plan observations ``[c, t / T, q, qd]`` (dc + 1 + 2D,), its joint parts unbounded
         (:func:`~sb3_diskill_envs.mp.replanning.plan_observation_space`), also without replanning (one plan)."""
         return self._plan_space
 

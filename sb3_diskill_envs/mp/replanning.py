@@ -174,25 +174,21 @@ def as_schedule(replan: Any) -> ReplanSchedule | None:
     )
 
 
-def plan_observation_space(
-    context_space: spaces.Box, position_low: np.ndarray, position_high: np.ndarray, velocity_bound: float
-) -> spaces.Box:
+def plan_observation_space(context_space: spaces.Box, num_dof: int) -> spaces.Box:
     """The Box of the plan observations ``[c (dc), t / T (1), q (D), qd (D)]``.
 
-    The context part is the context Box and the time part [0, 1]; the joint parts are nominal finite bounds (the
-    joint range where the model limits the joint, else the task's ``plan_position_bound``; velocities within
-    +-``velocity_bound``): the observations are never clipped and may leave them, as parameters may leave the
-    parameter Box (a desired trajectory need not respect the joint range where the task checks none).
+    The context part is the context Box and the time part [0, 1]; the joint parts are unbounded, as in Gymnasium's
+    MuJoCo envs: no joint state has a true bound (soft joint limits can be passed, velocities have none), and
+    the observations are never clipped. The experts' and critics' normalisers pass unbounded dimensions unchanged
+    (:class:`~sb3_diskill.moe.networks.BoxNormalizer`).
 
     :param context_space: the task's context Box (dc,)
-    :param position_low: (D,) lower position bounds
-    :param position_high: (D,) upper position bounds
-    :param velocity_bound: the velocity bound (joint units per second)
+    :param num_dof: D, the number of joints the motion primitive drives
     :return: Box (dc + 1 + 2D,), float64
     """
-    num_dof = position_low.shape[0]
-    low = np.concatenate([context_space.low, [0.0], position_low, np.full(num_dof, -velocity_bound)])
-    high = np.concatenate([context_space.high, [1.0], position_high, np.full(num_dof, velocity_bound)])
+    unbounded = np.full(2 * num_dof, np.inf)
+    low = np.concatenate([context_space.low, [0.0], -unbounded])
+    high = np.concatenate([context_space.high, [1.0], unbounded])
     return spaces.Box(low.astype(np.float64), high.astype(np.float64), dtype=np.float64)
 
 
