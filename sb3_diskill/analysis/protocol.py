@@ -66,6 +66,30 @@ class EvalResult:
     plan_params: np.ndarray | None = None
     plans: np.ndarray | None = None
 
+    @classmethod
+    def from_episodes(
+        cls, contexts: np.ndarray, experts: th.Tensor, returns: np.ndarray, infos: dict[str, Any], **kept: Any
+    ) -> EvalResult:
+        """The result of executed episodes: their returns and the infos' ``success``, ``trajectory_length`` and
+        ``mode`` (zeros, or None for the modes, where the task reports none).
+
+        :param contexts: (n, dc) the contexts
+        :param experts: (n,) the chosen experts
+        :param returns: (n,) the returns
+        :param infos: the env's infos of the batch
+        :param kept: the other fields (``params``, ``plan_params``, ``plans``)
+        """
+        n = contexts.shape[0]
+        return cls(
+            contexts=contexts,
+            experts=experts.cpu().numpy(),
+            returns=np.asarray(returns, dtype=np.float64),
+            successes=np.asarray(infos.get("success", np.zeros(n)), dtype=bool),
+            lengths=np.asarray(infos.get("trajectory_length", np.zeros(n)), dtype=np.int64),
+            modes=np.asarray(infos["mode"], dtype=np.int64) if "mode" in infos else None,
+            **kept,
+        )
+
     @property
     def mean_reward(self) -> float:
         return float(np.mean(self.returns))
@@ -171,16 +195,7 @@ def evaluate_black_box(
         params = policy.expert_params(contexts, experts, sample=False)  # (n, dtheta) the expert's mean
     params_np = params.cpu().numpy()  # (n, dtheta)
     returns, infos = bb_env.execute(contexts_np, params_np)
-    n = contexts_np.shape[0]
-    return EvalResult(
-        contexts=contexts_np,
-        experts=experts.cpu().numpy(),
-        returns=np.asarray(returns, dtype=np.float64),
-        successes=np.asarray(infos.get("success", np.zeros(n)), dtype=bool),
-        lengths=np.asarray(infos.get("trajectory_length", np.zeros(n)), dtype=np.int64),
-        params=params_np,
-        modes=np.asarray(infos["mode"], dtype=np.int64) if "mode" in infos else None,
-    )
+    return EvalResult.from_episodes(contexts_np, experts, returns, infos, params=params_np)
 
 
 def _evaluate_plans(
@@ -194,14 +209,5 @@ def _evaluate_plans(
         experts = policy.select_experts(contexts, deterministic=deterministic)  # (n,) o ~ pi(o|c)
     # the episodes' randomness (e.g. goal switches) from rng too: the same rng, the same evaluation
     returns, infos, plan_params = execute_episodes(policy, bb_env, contexts_np, experts, rng=rng)  # (n, m, dtheta)
-    n = contexts_np.shape[0]
-    return EvalResult(
-        contexts=contexts_np,
-        experts=experts.cpu().numpy(),
-        returns=np.asarray(returns, dtype=np.float64),
-        successes=np.asarray(infos.get("success", np.zeros(n)), dtype=bool),
-        lengths=np.asarray(infos.get("trajectory_length", np.zeros(n)), dtype=np.int64),
-        modes=np.asarray(infos["mode"], dtype=np.int64) if "mode" in infos else None,
-        plan_params=plan_params,
-        plans=np.asarray(infos["plans_executed"], dtype=np.int64) if "plans_executed" in infos else None,
-    )
+    plans = np.asarray(infos["plans_executed"], dtype=np.int64) if "plans_executed" in infos else None
+    return EvalResult.from_episodes(contexts_np, experts, returns, infos, plan_params=plan_params, plans=plans)

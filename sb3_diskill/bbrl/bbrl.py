@@ -166,16 +166,11 @@ class BBRL(BlackBoxAlgorithm):
                 advantages = batch.executed_returns() - policy.critics(batch.contexts)  # (1, n) R - V(c)
                 if self.normalize_advantages:
                     advantages = normalize_per_expert(advantages)
-        # transactions (BlackBoxAlgorithm._update): an update with non-finite values is undone and skipped
-        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
-            update.stats = self._trust_region_expert_update(expert_batch, advantages, 0.0)  # no entropy terms
-        stats = update.stats
+        # no entropy terms (alpha = 0)
+        stats, _ = self._expert_and_critic_updates(
+            expert_batch, advantages, 0.0, lambda: self._critic_update(batch), start
+        )
         stats.update(reuse_stats)
-        start = self._time("expert_update", start)
-        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
-            update.stats = self._critic_update(batch)
-        stats.update(update.stats)
-        self._time("critic_update", start)
         if self._reuses_samples():
             self._push_samples(batch, log_b_theta)  # contexts from the env's fixed p(c): log b(c) = 0
         self._train_stats = stats
@@ -204,14 +199,9 @@ class BBRL(BlackBoxAlgorithm):
         start = self._time("execute", start)
         continue_training = self._on_episodes(callback, returns_np, infos)
         samples, advantages = self._plan_expert_advantages(plans)  # (1, n m) w (G_j - V(z_j))
-        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
-            update.stats = self._trust_region_expert_update(samples, advantages, 0.0)  # no entropy terms
-        stats = update.stats
-        start = self._time("expert_update", start)
-        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
-            update.stats = self._plan_critic_update(plans)
-        stats.update(update.stats)
-        self._time("critic_update", start)
+        stats, _ = self._expert_and_critic_updates(
+            samples, advantages, 0.0, lambda: self._plan_critic_update(plans), start
+        )
         self._train_stats = stats
         return continue_training
 

@@ -738,6 +738,35 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self.policy = self.policy.to(self.device)
 
     # ------------------------------------------------------------------ shared by the algorithms' iterations
+    def _expert_and_critic_updates(
+        self,
+        expert_batch: IterationBatch,
+        advantages: th.Tensor,
+        alpha: float,
+        critic_update: Callable[[], dict[str, float]],
+        start: float,
+    ) -> tuple[dict[str, float], float]:
+        """The experts' trust-region update (:meth:`_trust_region_expert_update`), then the critics', each a
+        transaction (:meth:`_update`): one with a non-finite loss, gradient or new parameter (e.g. a return of 1e39)
+        is undone and skipped.
+
+        :param expert_batch: the experts' samples
+        :param advantages: (K, N) their advantages
+        :param alpha: the entropy terms' weight (BBRL: 0)
+        :param critic_update: runs the critic update, returns its statistics
+        :param start: ``time.perf_counter()`` when the expert update starts
+        :return: both updates' statistics, and ``time.perf_counter()`` after them
+        """
+        policy = self.policy
+        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
+            update.stats = self._trust_region_expert_update(expert_batch, advantages, alpha)
+        stats = update.stats
+        start = self._time("expert_update", start)
+        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
+            update.stats = critic_update()
+        stats.update(update.stats)
+        return stats, self._time("critic_update", start)
+
     def _trust_region_expert_update(
         self, batch: IterationBatch, advantages: th.Tensor, alpha: float
     ) -> dict[str, float]:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
@@ -359,23 +359,13 @@ class DiSkilL(BlackBoxAlgorithm):
         else:
             reuse, expert_batch = None, batch
             advantages = self._expert_advantages(batch)  # (K, n)
-        # Every update is a transaction (BlackBoxAlgorithm._update): one with a non-finite loss, gradient or new
-        # parameter (e.g. a return of 1e39 overflows the float32 context update) is undone and skipped.
-        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
-            update.stats = self._trust_region_expert_update(expert_batch, advantages, self.alpha)
-        stats = update.stats
-        start = self._time("expert_update", start)
-        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
-            update.stats = self._critic_update(batch)  # V(c) regresses R
-        stats.update(update.stats)
-        start = self._time("critic_update", start)
-        # Context update, Eq. 8, with the experts already updated.
-        with self._update(
-            "context_update", [policy.context_dist], [policy.context_optimizer], attributes=["return_history"]
-        ) as update:  # the return window too: a skipped update leaves no return in the baseline
-            update.stats = self._context_update(batch) if reuse is None else self._context_update_reuse(batch, reuse)
-        stats.update(update.stats)
-        self._time("context_update", start)
+        stats = self._updates(
+            expert_batch,
+            advantages,
+            lambda: self._critic_update(batch),  # V(c) regresses R
+            lambda: self._context_update(batch) if reuse is None else self._context_update_reuse(batch, reuse),
+            start,
+        )
         if reuse is not None:
             stats.update(reuse.stats)
             self._push_samples(batch, reuse.log_b_theta, reuse.log_b_context)
@@ -417,23 +407,46 @@ class DiSkilL(BlackBoxAlgorithm):
                 policy.experts, plans.observations, plans.params, batch.log_gating_samples
             )  # (K, n, m)
         samples, advantages = self._plan_expert_advantages(plans, self.alpha, log_resp_old)  # (K, n m)
-        with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
-            update.stats = self._trust_region_expert_update(samples, advantages, self.alpha)
-        stats = update.stats
-        start = self._time("expert_update", start)
-        with self._update("critic_update", [policy.critics], [policy.critic_optimizer]) as update:
-            update.stats = self._plan_critic_update(plans)  # V(z_j) regresses G_j
-        stats.update(update.stats)
-        start = self._time("critic_update", start)
-        with self._update(
-            "context_update", [policy.context_dist], [policy.context_optimizer], attributes=["return_history"]
-        ) as update:  # Eq. 8 on the start contexts, with the experts already updated (point 6)
-            update.stats = self._context_update(batch)
-        stats.update(update.stats)
-        self._time("context_update", start)
+        stats = self._updates(
+            samples,
+            advantages,
+            lambda: self._plan_critic_update(plans),  # V(z_j) regresses G_j
+            lambda: self._context_update(batch),  # Eq. 8 on the start contexts (point 6)
+            start,
+        )
         stats["active_experts"] = self._record_mixture_stats(batch)
         self._train_stats = stats
         return continue_training
+
+    def _updates(
+        self,
+        expert_batch: IterationBatch,
+        advantages: th.Tensor,
+        critic_update: Callable[[], dict[str, float]],
+        context_update: Callable[[], dict[str, float]],
+        start: float,
+    ) -> dict[str, float]:
+        """An iteration's three updates in the paper's order: the experts (Eq. 7) and the critics
+        (:meth:`_expert_and_critic_updates`), then the context distributions (Eq. 8) with the experts already
+        updated, a transaction too; a skipped context update also puts the return window back, so it leaves no
+        return in the baseline.
+
+        :param expert_batch: the experts' samples
+        :param advantages: (K, N) their advantages
+        :param critic_update: runs the critic update, returns its statistics
+        :param context_update: runs the context update, returns its statistics
+        :param start: ``time.perf_counter()`` when the expert update starts
+        :return: the three updates' statistics
+        """
+        policy = self.policy
+        stats, start = self._expert_and_critic_updates(expert_batch, advantages, self.alpha, critic_update, start)
+        with self._update(
+            "context_update", [policy.context_dist], [policy.context_optimizer], attributes=["return_history"]
+        ) as update:
+            update.stats = context_update()
+        stats.update(update.stats)
+        self._time("context_update", start)
+        return stats
 
     def _sample_start_contexts(self) -> dict[str, th.Tensor]:
         """The context part of the sampling phase: an env context batch, pi_old(c|o) over it and each expert's n
