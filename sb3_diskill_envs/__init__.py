@@ -17,6 +17,9 @@ BLACK_BOX_IDS = {
     "diskill/MultimodalBandit-v0": "sb3_diskill_envs.tasks.bandit:MultimodalBanditEnv",
     "diskill/HopperJump-v0": "sb3_diskill_envs.tasks.hopper_jump:HopperJumpEnv",
     "diskill/BoxPushingObstacle-v0": "sb3_diskill_envs.tasks.box_pushing:BoxPushingObstacleEnv",
+    "diskill/BoxPushingObstacleGoalSwitch-v0": (
+        "sb3_diskill_envs.tasks.box_pushing_goal_switch:BoxPushingObstacleGoalSwitchEnv"
+    ),
     "diskill/MiniGolf-v0": "sb3_diskill_envs.tasks.mini_golf:MiniGolfEnv",
     "diskill/TableTennis-v0": "sb3_diskill_envs.tasks.table_tennis:TableTennisEnv",
     "diskill/TableTennisHard-v0": "sb3_diskill_envs.tasks.table_tennis:TableTennisHardEnv",

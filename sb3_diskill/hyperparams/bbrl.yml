@@ -76,6 +76,31 @@ diskill/Reacher5LGoalSwitch-v0:
   projection_type: kl
   trust_region_coeff: 25
 
+# Not from the paper: diskill/BoxPushingObstacleGoalSwitch-v0 is this project's task (issue 38,
+# docs/REPLANNING.md), not the paper's. The BPO entry's settings (tab:BoxP_bbrl_ours, column BBRL). Open
+# loop, as here, its success is capped at 50%; the replanning variant (python -m sb3_diskill.evaluate --algos
+# bbrl_replan, sb3_diskill.zoo.REPLANNING) runs this entry with env_kwargs replan: {every: 50, max_plans: 4}
+# added, i.e. 2 plans of BPO's 100 steps, the turned goal seen at 1.0 s; the task's natural schedule (4 plans,
+# the turned goal seen at the switch, 0.5 s) takes --hyperparams-overrides
+# "bbrl_replan.env_kwargs={'replan': {'every': 25, 'max_plans': 4}}".
+diskill/BoxPushingObstacleGoalSwitch-v0:
+  policy: MPPolicy
+  n_timesteps: 2250000  # the BPO entry's budget
+  critic_activation: tanh
+  critic_hidden_sizes: [32, 32]
+  critic_learning_rate: 0.0003
+  critic_epochs: 100
+  samples_per_iteration: 500
+  normalize_advantages: true
+  expert_activation: tanh
+  expert_epochs: 100
+  expert_hidden_sizes: [64, 64]
+  learning_rate: 0.0003
+  cov_bound: 0.0005
+  mean_bound: 0.05
+  projection_type: kl
+  trust_region_coeff: 25
+
 # Table "Hyperparameters for Di-SkilL, BBRL, and LinDi-SkilL for the Hard Table Tennis Task (TT-H)."
 # (tab:hyperparams_extended_TT_bbrl_ours), column BBRL.
 diskill/TableTennisHard-v0:

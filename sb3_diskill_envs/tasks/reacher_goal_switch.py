@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_diskill_envs.tasks.goal_switch import GoalSwitch
 from sb3_diskill_envs.tasks.reacher import GOAL_RADIUS, SUCCESS_DISTANCE, Reacher5LEnv
 
 #: Control step of the switch: 1.0 s into the 4 s episode (50 of 200 steps of 0.02 s).
@@ -45,7 +46,7 @@ def open_loop_success_cap(
     return float(max(probability, 1.0 - probability) + min(probability, 1.0 - probability) * strip)
 
 
-class Reacher5LGoalSwitchEnv(Reacher5LEnv):
+class Reacher5LGoalSwitchEnv(GoalSwitch, Reacher5LEnv):
     """
     ## Description
     :class:`~sb3_diskill_envs.tasks.reacher.Reacher5LEnv` (the 5-link planar reacher) whose goal switches partway
@@ -99,27 +100,18 @@ class Reacher5LGoalSwitchEnv(Reacher5LEnv):
         ``render_mode``, ``width``, ``height``, ``camera`` (default ``"top"``)
     """
 
+    switch_step = SWITCH_STEP
+    switch_probability = SWITCH_PROBABILITY
     event_steps = (SWITCH_STEP,)
 
     def __init__(self, num_params: int = 30, num_threads: int | None = None, **kwargs: Any) -> None:
         super().__init__(num_params=num_params, num_threads=num_threads, **kwargs)
 
-    def draw_episodes(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """Whether each episode's goal switches: (n,) bool, probability :data:`SWITCH_PROBABILITY`."""
-        return rng.random(n) < SWITCH_PROBABILITY
-
-    def plan_contexts(self, contexts: np.ndarray, episodes: np.ndarray | None, step: int) -> np.ndarray:
-        """The goals in effect at control step ``step``: the mirrored goal from :data:`SWITCH_STEP` on where the goal
-        switches."""
-        if episodes is None or step < SWITCH_STEP:
-            return contexts
-        return np.where(np.asarray(episodes, dtype=bool)[:, None], mirrored_goals(contexts), contexts)
+    def switched_contexts(self, contexts: np.ndarray) -> np.ndarray:
+        """The mirrored goals (:func:`mirrored_goals`)."""
+        return mirrored_goals(contexts)
 
     def boundary_states(self, states: np.ndarray, contexts: np.ndarray) -> np.ndarray:
         """The goal marker at the goal in effect (it has no contact and no mass effect on the arm)."""
         states[:, self._target_adr] = contexts
         return states
-
-    def episode_infos(self, episodes: np.ndarray | None, batch: int) -> dict[str, np.ndarray]:
-        switched = np.zeros(batch, dtype=bool) if episodes is None else np.asarray(episodes, dtype=bool).copy()
-        return {"goal_switched": switched}
