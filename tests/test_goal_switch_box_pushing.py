@@ -109,24 +109,6 @@ def test_switched_contexts_are_valid_contexts_with_the_goal_turned_by_a_quarter(
     np.testing.assert_array_equal(contexts, copy)  # turned_goals copies, never in place
 
 
-def test_switches_are_drawn_from_np_random_with_probability_one_half():
-    env = _make()
-    env.reset(seed=0)
-    first = env.draw_episodes(4000, env.np_random)
-    assert first.dtype == bool and abs(first.mean() - 0.5) < 0.03
-    env.reset(seed=0)
-    np.testing.assert_array_equal(env.draw_episodes(4000, env.np_random), first)
-    contexts = env.sample_contexts(8, np.random.default_rng(1))
-    env.np_random = np.random.default_rng(2)
-    _, infos = env.execute(contexts, np.zeros((8, 35)))
-    np.testing.assert_array_equal(infos["goal_switched"], np.random.default_rng(2).random(8) < 0.5)
-    replanning = _make(replan=ReplanSchedule(25))
-    replanning.reset(seed=3)
-    _, infos = replanning.execute_plans(contexts, lambda z, j: np.zeros((8, 35)))
-    replanning.reset(seed=3)
-    np.testing.assert_array_equal(infos["goal_switched"], replanning.np_random.random(8) < 0.5)
-
-
 @pytest.mark.parametrize(("every", "seen_from"), [(25, 1), (20, 2)])
 def test_plan_observations_show_the_turned_goal_from_the_switch_on(every, seen_from):
     """Plans start at 0, 25, 50, 75 (the switch at 25 is seen by plan 1), or at 0, 20, 40, ... (seen at 40)."""

@@ -65,8 +65,11 @@ def test_registered_with_a_gymnasium_docstring():
     env.close()
 
 
-def test_switches_are_drawn_from_np_random_with_probability_one_half():
-    env = _make()
+@pytest.mark.parametrize("env_id", [GOAL_SWITCH, "diskill/BoxPushingObstacleGoalSwitch-v0"])
+def test_switches_are_drawn_from_np_random_with_probability_one_half(env_id):
+    """Both goal-switch tasks (sb3_diskill_envs.tasks.goal_switch): open loop and replanning draw the same way."""
+    env = gym.make(env_id, num_threads=1).unwrapped
+    num_params = env.action_space.shape[0]
     env.reset(seed=0)
     first = env.draw_episodes(4000, env.np_random)
     assert first.dtype == bool and abs(first.mean() - 0.5) < 0.03
@@ -74,8 +77,13 @@ def test_switches_are_drawn_from_np_random_with_probability_one_half():
     np.testing.assert_array_equal(env.draw_episodes(4000, env.np_random), first)
     contexts = env.sample_contexts(8, np.random.default_rng(1))
     env.np_random = np.random.default_rng(2)
-    _, infos = env.execute(contexts, np.zeros((8, 30)))
+    _, infos = env.execute(contexts, np.zeros((8, num_params)))
     np.testing.assert_array_equal(infos["goal_switched"], np.random.default_rng(2).random(8) < 0.5)
+    replanning = gym.make(env_id, num_threads=1, replan=ReplanSchedule(25)).unwrapped
+    replanning.reset(seed=3)
+    _, infos = replanning.execute_plans(contexts, lambda z, j: np.zeros((8, num_params)))
+    replanning.reset(seed=3)
+    np.testing.assert_array_equal(infos["goal_switched"], replanning.np_random.random(8) < 0.5)
 
 
 def test_episodes_are_the_reachers_with_the_goal_in_effect_at_the_end():
