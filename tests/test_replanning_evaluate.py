@@ -476,3 +476,17 @@ def test_record_video_and_enjoy_recreate_the_replanning_env_of_a_run(tmp_path, m
         assert out.count("Episode Length 4") == 2 and "2 Episodes" in out  # one step per plan, 4 plans an episode
     with pytest.raises(ValueError, match="replans, and the env made with env_kwargs .* does not: give the replan"):
         record_video.main(["--algo", "diskill", "--env", SWITCH, "-f", "logs", *small, "replan:None"])
+
+
+def test_the_gif_shows_a_solved_episode_whose_goal_switched_first():
+    from sb3_diskill.evaluate.export import shown_episode
+
+    returns = np.array([1.0, 5.0, 2.0, 3.0])
+    success = np.array([False, True, False, True])
+    assert shown_episode(returns, {"success": success, "goal_switched": np.array([True, False, True, True])}) == (
+        3,
+        True,
+    )
+    assert shown_episode(returns, {"success": success, "goal_switched": np.zeros(4, bool)}) == (1, True)
+    assert shown_episode(returns, {"success": success}) == (1, True)  # a task without switches
+    assert shown_episode(returns, {"success": np.zeros(4, bool), "goal_switched": np.ones(4, bool)}) == (1, False)

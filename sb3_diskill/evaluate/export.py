@@ -16,7 +16,8 @@ offscreen OpenGL (``MUJOCO_GL=egl`` where there is no display).
 A replanning model (its run's ``env_kwargs`` hold ``replan``; :mod:`sb3_diskill.moe.replanning`) gets the GIFs of
 replanned episodes: the expert kept for the episode, its mean at every plan's observation, every plan rendered
 (the env's ``render_episode`` with the plans' parameters (m, P) and the episode's randomness, e.g. whether the goal
-switches). The episodes' randomness is drawn from a generator of the export's seed
+switches; on a goal-switch task the GIF shows a solved episode in which the goal switched where there is one,
+:func:`shown_episode`). The episodes' randomness is drawn from a generator of the export's seed
 (:func:`replanned_mean_episodes`), so the rendered episode is the one whose success the card reports; the skills
 of ``skills.gif`` all run in the same episode (the same randomness), and the card says whether each succeeds there.
 
@@ -54,6 +55,7 @@ from sb3_diskill.evaluate import step_based
 from sb3_diskill.evaluate.specs import load_algo_class
 from sb3_diskill.saving.atomic import atomic_write_text
 from sb3_diskill_envs.rendering import TILE_GAP, save_episode, tile_episodes
+from sb3_diskill_envs.tasks.goal_switch import SWITCH_INFO
 
 #: Width (px) of the tiled frames of ``skills.gif``: GitHub shows a README image about 880 px wide, and a GIF's size
 #: grows with its pixels (the first 5LR ``skills.gif``, three 480 px tiles, was 2.6 MB).
@@ -126,8 +128,8 @@ def solved_replanned_episode(
     model: Any, env: Any, n_candidates: int = 64, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, Any, bool]:
     """:func:`solved_episode` on a replanning env: the experts the protocol draws from the gating at
-    ``n_candidates`` seeded contexts, their replanned episodes (:func:`replanned_mean_episodes`), the first solved one
-    (else the one of the highest return).
+    ``n_candidates`` seeded contexts, their replanned episodes (:func:`replanned_mean_episodes`), and the one
+    :func:`shown_episode` picks (a solved one in which the goal switched first).
 
     :param model: the algorithm (a replanning one)
     :param env: its black-box env
@@ -138,9 +140,25 @@ def solved_replanned_episode(
     """
     result = evaluate_black_box(model, env, n_candidates, np.random.default_rng(seed))  # the experts pi(o|c) draws
     returns, infos, params, episodes = replanned_mean_episodes(model, env, result.contexts, result.experts, seed)
-    solved = np.flatnonzero(np.asarray(infos["success"], dtype=bool))
-    index = int(solved[0]) if len(solved) else int(np.argmax(returns))
-    return result.contexts[index], params[index], episodes[index], bool(len(solved))
+    index, solved = shown_episode(returns, infos)
+    return result.contexts[index], params[index], episodes[index], solved
+
+
+def shown_episode(returns: np.ndarray, infos: dict[str, np.ndarray]) -> tuple[int, bool]:
+    """Which of a batch of candidate episodes a GIF shows: the first solved one in which the goal switched
+    (``infos["goal_switched"]``, :mod:`sb3_diskill_envs.tasks.goal_switch`: a replanned skill reacting to the
+    change), else the first solved one, else the one of the highest return.
+
+    :param returns: (B,) the episodes' returns
+    :param infos: their infos (``success``; ``goal_switched`` where the task has it)
+    :return: the episode's index and whether it is solved
+    """
+    success = np.asarray(infos["success"], dtype=bool)  # (B,)
+    switched = np.asarray(infos.get(SWITCH_INFO, np.zeros_like(success)), dtype=bool)  # (B,)
+    for candidates in (np.flatnonzero(success & switched), np.flatnonzero(success)):
+        if len(candidates):
+            return int(candidates[0]), True
+    return int(np.argmax(returns)), False
 
 
 def save_replanned_episode(
@@ -340,7 +358,7 @@ def export_trained(
                 context, params, episode, solved = solved_replanned_episode(model, env)
                 frames = save_replanned_episode(folder / "episode.gif", env, context, params, episode)
                 card["gif"] = {"context": context.tolist(), "solved": solved, "frames": frames, "plans": len(params)}
-                card["gif"]["episode"] = None if episode is None else np.asarray(episode).tolist()
+                card["gif"]["episode"] = None if episode is None else np.asarray(episode).tolist()  # e.g. goal switched
             else:
                 context, params, solved = solved_episode(model, env)
                 frames = save_episode(folder / "episode.gif", env, context, params)

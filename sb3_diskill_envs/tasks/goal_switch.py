@@ -12,6 +12,9 @@ from typing import ClassVar
 
 import numpy as np
 
+#: The info key that says whether an episode's goal switched: (B,) bool.
+SWITCH_INFO = "goal_switched"
+
 
 class GoalSwitch:
     """The per-task hooks of :class:`~sb3_diskill_envs.mp.mujoco_black_box.MuJoCoBlackBoxEnv`'s segmented pipeline
@@ -54,4 +57,4 @@ class GoalSwitch:
     def episode_infos(self, episodes: np.ndarray | None, batch: int) -> dict[str, np.ndarray]:
         """``goal_switched``: (batch,) bool."""
         switched = np.zeros(batch, dtype=bool) if episodes is None else np.asarray(episodes, dtype=bool).copy()
-        return {"goal_switched": switched}
+        return {SWITCH_INFO: switched}
