@@ -241,8 +241,9 @@ class BoxNormalizer(nn.Module):
                     f"got low={low_arr.tolist()}, high={high_arr.tolist()}"
                 )
             # x_norm = (x - center) * scale with center = (low + high) / 2, scale = 2 / (high - low)
-            center = np.where(bounded, (low_arr + high_arr) / 2.0, 0.0)
-            inverse_half_width = np.where(bounded, 2.0 / np.where(bounded, high_arr - low_arr, 1.0), 1.0)
+            low_arr, high_arr = np.where(bounded, low_arr, -1.0), np.where(bounded, high_arr, 1.0)  # identity there
+            center = (low_arr + high_arr) / 2.0
+            inverse_half_width = 2.0 / (high_arr - low_arr)
             shift = th.as_tensor(center, dtype=th.get_default_dtype())
             scale = th.as_tensor(inverse_half_width, dtype=th.get_default_dtype())
         self.register_buffer("shift", shift)  # (dim,)
