@@ -156,20 +156,24 @@ def test_the_same_motion_is_scored_against_the_goal_in_effect_at_the_end():
         assert infos["reward_goal"][kept] == pytest.approx(-GOAL_WEIGHT * infos["box_goal_distance"][kept])
 
 
-def test_kept_episodes_are_box_pushings_within_the_solver_tolerance():
-    """The simulation is split at the switch step in every episode, the second part without the solver's warm start
-    (docs/REPLANNING.md): a kept episode is BPO's to ~1e-9 on moderate parameters, not bit for bit."""
+def test_the_physics_is_box_pushing_s_bit_for_bit():
+    """The switch changes only the goal that is scored and the contact-free marker (``events_change_physics`` is
+    False, so the simulation is not split at the switch): a kept episode is BPO's bit for bit, and a switched one
+    moves as BPO's, every term but the final goal's."""
     env, bpo = _make(), gym.make(BOX_PUSHING, num_threads=1).unwrapped
     rng = np.random.default_rng(8)
-    contexts, params = env.sample_contexts(12, rng), _params(rng, 12)
+    contexts, params = env.sample_contexts(12, rng), _params(rng, 12, scale=2.0)  # contact-rich pushes too
     env.np_random = np.random.default_rng(9)
     returns, infos = env.execute(contexts, params)
     expected_returns, expected = bpo.execute(contexts, params)
     kept = ~infos["goal_switched"]
     assert 0 < kept.sum() < 12
-    np.testing.assert_allclose(returns[kept], expected_returns[kept], rtol=0, atol=1e-6)
-    np.testing.assert_array_equal(infos["success"][kept], expected["success"][kept])
     assert set(expected) | {"goal_switched"} == set(infos)
+    np.testing.assert_array_equal(returns[kept], expected_returns[kept])
+    for key, value in expected.items():
+        np.testing.assert_array_equal(infos[key][kept], value[kept], err_msg=key)
+    for key in MOTION_KEYS:
+        np.testing.assert_array_equal(infos[key], expected[key], err_msg=key)
 
 
 def test_open_loop_execute_is_the_replanning_env_with_a_continuing_schedule():

@@ -148,9 +148,16 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
     #: Control steps at which the task changes something mid-episode (e.g. a goal switch): the segmented pipeline
-    #: splits its simulation there and applies :meth:`boundary_states`; a task with events runs ``execute`` through
-    #: the segmented pipeline too (one plan). Empty for the tasks whose episodes are fixed by their context.
+    #: applies :meth:`boundary_states` there (see :attr:`events_change_physics`); a task with events runs
+    #: ``execute`` through the segmented pipeline too (one plan). Empty for the tasks whose episodes are fixed by
+    #: their context.
     event_steps: tuple[int, ...] = ()
+    #: Whether the task's events change the physics (e.g. an object moved): then the simulation is split at them and
+    #: continues from :meth:`boundary_states`, without the solver's warm start. False where they change only what
+    #: is scored and observed, and a contact-free marker that shows it (a goal switch): the physics runs unsplit,
+    #: exactly as without the event, and :meth:`boundary_states` is applied to the recorded states only (what
+    #: :meth:`episode_states` and :meth:`render_episode` show).
+    events_change_physics: bool = True
     #: Whether the replanning pipeline keeps the executed desired trajectory of a batch (:meth:`planned_trajectories`).
     record_desired: bool = False
     render_camera: str | None = None
@@ -784,7 +791,8 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         :return: the sensors of the physics steps (R, (b - a) frame_skip (+ 1 if b = T), nsensordata)
         """
         fs, horizon = self.frame_skip, self.horizon
-        bounds = [a, *(e for e in self.event_steps if a < e < b), b]
+        events = [e for e in self.event_steps if a < e < b]
+        bounds = [a, *events, b] if self.events_change_physics else [a, b]
         episodes = None if plans.episodes is None else plans.episodes[rows]
         states, keep, parts = plans.states[rows], plans.state_record is not None, []
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=False):
@@ -804,6 +812,15 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
                 plans.state_record[rows, lo * fs + 1 : hi * fs + 1] = trajectory[:, : (hi - lo) * fs]
             if not last:
                 states = trajectory[:, -1]
+        if keep and not self.events_change_physics:  # the marker in the recorded states from each event on
+            assert plans.state_record is not None
+            for e in events:
+                record = plans.state_record[rows, e * fs : b * fs + 1]  # (R, n, nstate)
+                contexts = self.plan_contexts(plans.contexts[rows], episodes, e)  # (R, dc)
+                flat = self.boundary_states(
+                    record.reshape(-1, record.shape[-1]), np.repeat(contexts, record.shape[1], 0)
+                )
+                plans.state_record[rows, e * fs : b * fs + 1] = flat.reshape(record.shape)
         if b < horizon:
             plans.states[rows] = states
         return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)

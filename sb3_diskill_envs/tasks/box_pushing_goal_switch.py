@@ -86,8 +86,8 @@ class BoxPushingObstacleGoalSwitchEnv(GoalSwitch, BoxPushingObstacleEnv):
     starts at or after the switch holds the turned goal, so it is observed at the next replanning point and the
     plans from there on can turn the box to it. Measured on the shipped BBRL and Di-SkilL models of BPO (the
     likeliest expert's mean plan, 400 contexts of the authors' distribution, 190 switched): open loop succeeds on
-    0.300 / 0.263 of the episodes (kept goals 0.538 / 0.481, turned goals 0.037 / 0.021); replanning every 25 steps
-    with the model's own plan for the observed goal (the ProDMP's phase continues) on 0.345 / 0.297 (turned goals
+    0.292 / 0.263 of the episodes (kept goals 0.524 / 0.481, turned goals 0.037 / 0.021); replanning every 25 steps
+    with the model's own plan for the observed goal (the ProDMP's phase continues) on 0.338 / 0.297 (turned goals
     0.132 / 0.095): a replanner never trained on a switch, so no bound on what training with replanning reaches.
 
     Why the switch at 0.5 s: BPO's ProDMP has tau = 1.5 s, so at 0.5 s the first plan is a third through its phase,
@@ -124,14 +124,11 @@ class BoxPushingObstacleGoalSwitchEnv(GoalSwitch, BoxPushingObstacleEnv):
     ## Episode end
     After 100 control steps of 0.02 s; ``terminated`` is always True (with replanning: after the last plan).
     ``step`` (open loop) and ``execute`` draw each episode's switch from ``np_random`` (seed it with
-    ``reset(seed=...)`` for reproducible episodes); with replanning ``start_plans`` (and ``reset``) draw them. Every
-    episode's simulation is split at the switch step (switched or not, so a switch changes nothing but the marker
-    and the goal): the second part starts from the full physics state without the solver's warm start, as every
-    segmented MuJoCo simulation here (docs/REPLANNING.md), so a kept episode agrees with BPO's to the solver's
-    tolerance, not bit for bit, and contact-rich episodes amplify the difference: on the models' plans above the
-    returns of the kept episodes differ from BPO's by 7e-7 (median), at most 104 / 5.2, and their success agrees on
-    98.6% / 100% of them; on moderate random parameters by less than 1e-9. A switched episode and a kept one with the
-    same parameters move identically, bit for bit.
+    ``reset(seed=...)`` for reproducible episodes); with replanning ``start_plans`` (and ``reset``) draw them. The
+    switch changes only the goal that is scored and observed and the contact-free marker
+    (``events_change_physics = False``): the simulation is not split at the switch, so the physics of every episode
+    is BPO's bit for bit (a kept episode is BPO's episode), and the marker is turned in the recorded states that
+    ``episode_states`` and ``render_episode`` show.
 
     ## Version history
     - v0: first version.

@@ -28,6 +28,9 @@ class GoalSwitch:
     switch_step: ClassVar[int]
     #: Probability that an episode's goal switches.
     switch_probability: ClassVar[float] = 0.5
+    #: The switch changes what is scored and observed, and a contact-free marker: the physics runs unsplit, exactly
+    #: the task's without the switch (MuJoCoBlackBoxEnv.events_change_physics).
+    events_change_physics: ClassVar[bool] = False
 
     def switched_contexts(self, contexts: np.ndarray) -> np.ndarray:
         """The contexts after the switch.
