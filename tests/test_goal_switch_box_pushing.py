@@ -212,17 +212,6 @@ def test_the_marker_turns_at_the_switch_and_the_obstacle_is_left_as_simulated():
     assert np.all(np.isfinite(turned[:, obstacle]))
 
 
-def test_a_gif_shows_the_switch(offscreen_gl):
-    env = gym.make(GOAL_SWITCH, render_mode="rgb_array", width=48, height=48, camera="top").unwrapped
-    context = np.array([0.45, -0.4, 1.0, 0.4, -0.05])
-    every = SWITCH_STEP * env.frame_skip // 2
-    switched = env.render_episode(context, np.zeros(35), every=every, episode=True)
-    kept = env.render_episode(context, np.zeros(35), every=every, episode=False)
-    assert switched.shape == kept.shape == (9, 48, 48, 3)
-    np.testing.assert_array_equal(switched[:2], kept[:2])  # before the switch
-    assert np.all([np.any(a != b) for a, b in zip(switched[2:], kept[2:], strict=True)])  # the marker turned
-
-
 def test_pickle_keeps_the_task():
     env = _make(replan=ReplanSchedule(25))
     copy = pickle.loads(pickle.dumps(env))

@@ -114,12 +114,22 @@ def test_the_marker_moves_at_the_switch():
     np.testing.assert_array_equal(env.episode_states(context, np.zeros(30), episode=False)[:, adr][-1], context)
 
 
-def test_a_gif_shows_the_switch(offscreen_gl):
-    env = gym.make(GOAL_SWITCH, render_mode="rgb_array", width=48, height=48).unwrapped
-    context = np.array([0.0, 0.35])  # far from the arm's straight start pose and from its mirror image
-    every = SWITCH_STEP * env.frame_skip // 2
-    switched = env.render_episode(context, np.zeros(30), every=every, episode=True)
-    kept = env.render_episode(context, np.zeros(30), every=every, episode=False)
+@pytest.mark.parametrize(
+    ("env_id", "context", "camera"),
+    [
+        (GOAL_SWITCH, [0.0, 0.35], None),  # far from the arm's straight start pose and from its mirror image
+        ("diskill/BoxPushingObstacleGoalSwitch-v0", [0.45, -0.4, 1.0, 0.4, -0.05], "top"),
+    ],
+)
+def test_a_gif_shows_the_switch(offscreen_gl, env_id, context, camera):
+    """Both goal-switch tasks: the frames equal the kept episode's before the switch, and differ after it (the
+    marker moved, in the recorded states only)."""
+    kwargs = {} if camera is None else {"camera": camera}
+    env = gym.make(env_id, render_mode="rgb_array", width=48, height=48, **kwargs).unwrapped
+    params = np.zeros(env.action_space.shape[0])
+    every = env.switch_step * env.frame_skip // 2
+    switched = env.render_episode(np.array(context), params, every=every, episode=True)
+    kept = env.render_episode(np.array(context), params, every=every, episode=False)
     assert switched.shape == kept.shape == (9, 48, 48, 3)
     np.testing.assert_array_equal(switched[:2], kept[:2])  # before the switch
     assert np.all([np.any(a != b) for a, b in zip(switched[2:], kept[2:], strict=True)])  # the marker moved
