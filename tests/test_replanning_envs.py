@@ -33,7 +33,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from sb3_diskill_envs import BLACK_BOX_IDS
 from sb3_diskill_envs.execution import STATE_SPEC, EpisodeRecord
 from sb3_diskill_envs.mp.prodmp import prodmp_trajectory
-from sb3_diskill_envs.mp.replanning import ReplanSchedule, as_schedule
+from sb3_diskill_envs.mp.replanning import ReplanSchedule, as_schedule, split_returns
 from sb3_diskill_envs.tasks.table_tennis import TableTennisEnv
 
 MUJOCO_IDS = sorted(i for i in BLACK_BOX_IDS if i != "diskill/MultimodalBandit-v0")
@@ -161,7 +161,7 @@ def test_a_continuing_schedule_is_bit_identical_to_no_replanning(env_id, every):
     np.testing.assert_array_equal(infos["plan_params"], np.repeat(params[:, None], m, axis=1))
     executed = infos["executed"]
     np.testing.assert_array_equal(infos["plans_executed"], np.where(executed, m, 1))  # rejections at plan 0
-    np.testing.assert_array_equal(infos["segment_returns"].sum(axis=1), returns)
+    np.testing.assert_allclose(infos["segment_returns"].sum(axis=1), returns, rtol=1e-12, atol=1e-10)
     desired_pos, desired_vel = env.desired_trajectories(contexts, params)
     planned = replanning.planned_trajectories()
     np.testing.assert_array_equal(planned["desired_pos"][executed], desired_pos[executed])
@@ -301,6 +301,56 @@ def test_desired_trajectory_is_continuous_at_every_replanning_point(env_id):
         np.testing.assert_allclose(vel.numpy()[:, 0], qd, rtol=0, atol=1e-12)  # ... with its velocity
         np.testing.assert_allclose(desired["desired_pos"][rows, t0:t1], pos[:, 1:], rtol=0, atol=1e-10)
         np.testing.assert_allclose(desired["desired_vel"][rows, t0:t1], vel.numpy()[:, 1:], rtol=0, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------- segment returns
+def test_split_returns_on_a_hand_checked_batch():
+    step_rewards = np.array([[-1.0, -1.0, -2.0, -2.0, -3.0, -3.0], [9.0, 9.0, 9.0, 9.0, 9.0, 9.0]])  # (B, T)
+    returns, plans_run, starts = np.array([10.0, -3.0]), np.array([3, 2]), np.array([0, 2, 4])
+    split = split_returns(returns, plans_run, starts, step_rewards, executed=np.array([True, False]))
+    # row 0: steps [0, 2) and [2, 4), the last plan its steps (-6) and the rest (10 - (-12) - (-6) = 16) ...
+    np.testing.assert_array_equal(split[0], [-2.0, -4.0, 16.0])
+    np.testing.assert_array_equal(split[1], [0.0, -3.0, 0.0])  # ... row 1 rejected at plan 1: all on that plan
+    np.testing.assert_array_equal(split_returns(returns, plans_run, starts), [[0.0, 0.0, 10.0], [0.0, -3.0, 0.0]])
+    with pytest.raises(ValueError, match="needs executed"):
+        split_returns(returns, plans_run, starts, step_rewards)
+
+
+STEP_REWARD_IDS = [i for i in MUJOCO_IDS if "TableTennis" not in i]  # TT's return has no per-step part
+
+
+@pytest.mark.parametrize("env_id", STEP_REWARD_IDS)
+def test_a_plans_segment_return_is_its_own_steps_rewards(env_id):
+    """Each plan is credited with the rewards of its own control steps (fancy_gym's segment reward): the segments
+    before plan 2 do not depend on plans 2 and 3, and they are the (negative: costs) rewards of their steps."""
+    env = _make(env_id, replan=ReplanSchedule(-(-_make(env_id).horizon // 4)))  # 4 plans
+    rng = np.random.default_rng(3)
+    contexts = env.sample_contexts(6, rng)
+    early = [_params(env, rng, 6, scale=0.3) for _ in range(2)]
+    results = []
+    for seed in (4, 5):  # different later plans, the same episode randomness
+        late = [_params(env, np.random.default_rng(seed + j), 6, scale=0.3) for j in range(2)]
+        _seed(env, 9)
+        results.append(env.execute_plans(contexts, lambda z, j, plans=early + late: plans[j]))
+    (returns_a, infos_a), (returns_b, infos_b) = results
+    assert infos_a["executed"].all() and infos_b["executed"].all()
+    segments_a, segments_b = infos_a["segment_returns"], infos_b["segment_returns"]
+    np.testing.assert_array_equal(segments_a[:, :2], segments_b[:, :2])
+    assert np.all(segments_a[:, :3] < 0.0)  # costs only before the end (MG: 0.0005 tau_t, every step but the last)
+    assert not np.array_equal(segments_a[:, 2:], segments_b[:, 2:])
+    np.testing.assert_allclose(segments_a.sum(axis=1), returns_a, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(segments_b.sum(axis=1), returns_b, rtol=1e-12, atol=1e-10)
+
+
+def test_a_task_without_step_rewards_credits_the_whole_return_to_the_last_plan():
+    env = _make("diskill/TableTennis-v0", replan=ReplanSchedule(25))
+    rng = np.random.default_rng(2)
+    contexts = env.sample_contexts(8, rng)
+    params = _params(env, rng, 8, scale=0.3)
+    returns, infos = env.execute_plans(contexts, lambda z, j: params)
+    last = infos["plans_executed"] - 1
+    np.testing.assert_array_equal(infos["segment_returns"][np.arange(8), last], returns)
+    assert np.count_nonzero(infos["segment_returns"]) == np.count_nonzero(returns)
 
 
 # ------------------------------------------------------------------------------------------------ rejections

@@ -60,8 +60,9 @@ The design, and why
    ``KL(pi(.|z,o) || pi_old(.|z,o)) <= eps`` at every plan observation of the batch, as it does at every context
    without replanning; the surrogate is the mean over the plan samples (the episode objective divided by the mean
    number of plans, a constant of the update). We chose the Monte-Carlo return-to-go over a value-based segment
-   advantage ``r_j + V(z_{j+1}) - V(z_j)``: the latter has lower variance but carries the critic's bias, and with
-   the tasks' default split of the segment returns (the whole return on the last executed plan) all credit of the
+   advantage ``r_j + V(z_{j+1}) - V(z_j)``: the latter has lower variance but carries the critic's bias, and as the
+   tasks' returns are mostly final and non-Markovian terms on the last plan (r_j of an earlier plan holds only its
+   own steps' rewards, e.g. action costs: ``sb3_diskill_envs.mp.replanning.split_returns``) nearly all credit of the
    earlier plans would flow through a critic fitted on a few hundred samples per iteration.
 
 5. **Rows that ended early.** A plan after the one that ended its row is not executed (its parameters are ignored)

@@ -35,7 +35,7 @@ from sb3_diskill_envs.mp.replanning import (
     plan_observation_space,
     plan_observations,
     plan_trajectory,
-    returns_on_last_plan,
+    split_returns,
 )
 
 
@@ -131,7 +131,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
 
     Per-task hooks of the segmented pipeline (defaults: nothing changes mid-episode): :attr:`event_steps`,
     :meth:`draw_episodes`, :meth:`plan_contexts`, :meth:`boundary_states`, :meth:`episode_infos`,
-    :meth:`segment_returns`; :meth:`_rejection_results` rewrites the returns of rejected trajectories.
+    :meth:`step_rewards`; :meth:`_rejection_results` rewrites the returns of rejected trajectories.
 
     :param mp_config: the ProDMP configuration (its ``num_dof`` must equal the number of actuators)
     :param param_bound: the parameter Box is ``[-param_bound, param_bound]^P`` (learned tau/delay
@@ -522,17 +522,18 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         none)."""
         return {}
 
-    def segment_returns(self, returns: np.ndarray, plans_executed: np.ndarray, plan_starts: np.ndarray) -> np.ndarray:
-        """Task hook: the returns split over the plans (their rows sum to the returns). Default: the whole return on
-        each row's last plan, the one that ended its episode or was rejected
-        (:func:`~sb3_diskill_envs.mp.replanning.returns_on_last_plan`).
+    def step_rewards(self, contexts: np.ndarray, record: EpisodeRecord) -> np.ndarray | None:
+        """Task hook: the part of the return given at each control step (its per-step terms, e.g. an action cost),
+        from executed episodes' records; the rest of the return (the final and non-Markovian terms) counts as given
+        at the end. With replanning it splits the returns over the plans
+        (:func:`~sb3_diskill_envs.mp.replanning.split_returns`: each plan gets its own steps' rewards, the last
+        one also the rest). Default ``None``: no per-step part, the whole return on each row's last plan.
 
-        :param returns: (B,)
-        :param plans_executed: (B,) the plans each row ran, a rejected one included
-        :param plan_starts: (m,) the control steps of the plan starts
-        :return: (B, m)
+        :param contexts: (B, dc) the contexts the return is computed with (those of ``episode_returns``)
+        :param record: the episodes' record
+        :return: (B, T) or ``None``
         """
-        return returns_on_last_plan(returns, plans_executed, plan_starts.shape[0])
+        return None
 
     # -------------------------------------------------------------------------------- replanning API
     def execute(self, contexts: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -588,7 +589,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         """Returns and infos of the batch of :meth:`start_plans`, after its last plan.
 
         :return: returns (B,) and infos: every key of ``execute``'s, plus ``segment_returns`` (B, m) (the returns
-            split over the plans, :meth:`segment_returns`) and ``plans_executed`` (B,) int64 (the plans each row
+            split over the plans, :meth:`step_rewards`) and ``plans_executed`` (B,) int64 (the plans each row
             ran, the rejected one included: m, or j + 1 for a row whose plan j was rejected). A row rejected at
             plan j has ``executed=False``, the rejection return of plan j and ``trajectory_length`` the physics
             steps of the episode before plan j's start.
@@ -854,6 +855,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         if self.mode_names:
             infos["mode"] = np.full(batch, -1, dtype=np.int64)
         rows = np.flatnonzero(executed)
+        step_rewards: np.ndarray | None = None  # (B, T) the tasks' per-step rewards of the executed rows
         if rows.size:
             final_contexts = self.plan_contexts(plans.contexts, plans.episodes, self.horizon)  # (B, dc)
             parts = []
@@ -865,6 +867,12 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
                     sensordata = self._simulate(plans, chunk, 0, self.horizon)
                 record = EpisodeRecord(sensordata, self._sensors, fs)
                 parts.append(self.episode_returns(final_contexts[chunk], record))
+                if plan_keys:
+                    rewards = self.step_rewards(final_contexts[chunk], record)  # (chunk, T) or None
+                    if rewards is not None:
+                        if step_rewards is None:
+                            step_rewards = np.zeros((batch, self.horizon))
+                        step_rewards[chunk] = rewards
             ret, terms = parts[0] if len(parts) == 1 else _merge_chunks(parts)
             returns[rows] = ret
             infos["trajectory_length"][rows] = self.horizon * fs  # unless the task ends it earlier
@@ -875,7 +883,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         returns, infos = self._rejection_results(plans.rejection_params, returns, infos)
         infos.update(self.episode_infos(plans.episodes, batch))
         if plan_keys:
-            infos["segment_returns"] = self.segment_returns(returns, plans.plans_run, plans.starts)
+            infos["segment_returns"] = split_returns(returns, plans.plans_run, plans.starts, step_rewards, executed)
             infos["plans_executed"] = plans.plans_run.copy()
         return returns, infos
 
@@ -921,7 +929,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         :return: (the next plan's observation, reward, terminated, False, info): reward 0 and ``info = {"plan":
             j}`` until the episode ends, then (the last plan's observation, the episode's return, True, False, the
             episode's infos with ``is_success`` and ``plan``); it ends after the last plan or at a rejected one. The
-            rewards sum to the return (the default split of :meth:`segment_returns`).
+            rewards sum to the return; its split over the plans is ``info["segment_returns"]``.
         """
         if self.replan is None:
             return super().step(action)

@@ -222,6 +222,42 @@ def returns_on_last_plan(returns: np.ndarray, plans_run: np.ndarray, num_plans: 
     return split
 
 
+def split_returns(
+    returns: np.ndarray,
+    plans_run: np.ndarray,
+    plan_starts: np.ndarray,
+    step_rewards: np.ndarray | None = None,
+    executed: np.ndarray | None = None,
+) -> np.ndarray:
+    """The returns split over the plans, each plan's segment return r_j (issue 38: fancy_gym's replanning credits
+    each plan with its segment's summed reward).
+
+    Without ``step_rewards`` (a task without per-step rewards): :func:`returns_on_last_plan`. With them, an executed
+    row's plan j gets the rewards of its control steps ``[t_j, t_{j+1})`` and its last plan also the rest of the return
+    (the final and non-Markovian terms, ``R - sum_t step_rewards[t]``); a row that was rejected keeps its rejection
+    return on the rejected plan (its simulation never ran to the end). The rows sum to the returns up to rounding
+    (exactly with ``step_rewards=None``).
+
+    :param returns: (B,)
+    :param plans_run: (B,) int, the plans each row ran, the rejected one included (>= 1)
+    :param plan_starts: (m,) the control steps of the plan starts, increasing, the first 0
+    :param step_rewards: (B, T) the per-control-step part of the executed rows' returns (rows not executed: any
+        value), or ``None``
+    :param executed: (B,) bool, the rows that ran every plan (needed with ``step_rewards``)
+    :return: (B, m)
+    """
+    split = returns_on_last_plan(returns, plans_run, plan_starts.shape[0])
+    if step_rewards is None:
+        return split
+    if executed is None:
+        raise ValueError("split_returns with step_rewards needs executed, the rows that ran every plan")
+    rows = np.flatnonzero(executed)
+    segments = np.add.reduceat(step_rewards[rows], plan_starts, axis=1)  # (R, m) the steps' rewards per plan
+    split[rows, :-1] = segments[:, :-1]
+    split[rows, -1] = returns[rows] - segments[:, :-1].sum(axis=1)  # the last plan's steps and the rest
+    return split
+
+
 def plan_trajectory(
     config: ProDMPConfig,
     params: torch.Tensor,

@@ -240,23 +240,27 @@ class BoxPushingObstacleEnv(PandaBlackBoxEnv, EzPickle):
             "ylabel": "y (m)",
         }
 
+    @staticmethod
+    def _states_after_steps(record: EpisodeRecord) -> tuple[np.ndarray, ...]:
+        """The states after each control step: box position (B, T, 3) and orientation (B, T, 4), rod tip (B, T, 3)
+        and orientation (B, T, 4), joint positions and velocities (B, T, 7) each."""
+        after = slice(1, None)  # row 0 of the control rows is the start
+        sensors = (("box_pos",), ("box_quat",), ("tip_pos",), ("rod_quat",), JOINT_POS_SENSORS, JOINT_VEL_SENSORS)
+        return tuple(record.control(*names)[:, after] for names in sensors)
+
+    def step_rewards(self, contexts: np.ndarray, record: EpisodeRecord) -> np.ndarray:
+        """The rewards of :func:`box_pushing_step_terms` at every control step, summed (the goal terms come at the
+        end), (B, T)."""
+        box_pos, _, tip_pos, rod_quat, qpos, qvel = self._states_after_steps(record)
+        step = box_pushing_step_terms(box_pos, tip_pos, rod_quat, qpos, qvel, self.action_costs(record), self.variant)
+        return sum(step[name] for name in STEP_TERMS)
+
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
-        action_cost = self.action_costs(record)  # (B, T)
-        after = slice(1, None)  # states after each control step
         goal_pos, goal_quat = goal_poses(contexts)
-        box_pos = record.control("box_pos")  # (B, T + 1, 3): the start and the state after each control step
         returns, terms = box_pushing_return(
-            box_pos[:, after],
-            record.control("box_quat")[:, after],
-            record.control("tip_pos")[:, after],
-            record.control("rod_quat")[:, after],
-            record.control(*JOINT_POS_SENSORS)[:, after],
-            record.control(*JOINT_VEL_SENSORS)[:, after],
-            action_cost,
-            goal_pos,
-            goal_quat,
-            self.variant,
+            *self._states_after_steps(record), self.action_costs(record), goal_pos, goal_quat, self.variant
         )
+        box_pos = record.control("box_pos")  # (B, T + 1, 3): the start and the state after each control step
         terms["mode"] = passing_side(box_pos[..., :2], contexts[:, 0:2], contexts[:, 3:5])
         return returns, terms
 

@@ -301,16 +301,22 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
         floor = np.array([[min(0.0, CONTEXT_LOW[3]) - 0.2, 0.0], [CONTEXT_HIGH[3] + 0.2, 0.0]])
         return {"paths": paths, "targets": targets, "boundary": floor, "xlabel": "x (m)", "ylabel": "z (m)"}
 
+    @staticmethod
+    def _action_costs(record: EpisodeRecord) -> np.ndarray:
+        """tau_t = 1e-3 sum_i a_i^2 of each control step, averaged over its physics steps, (B, T)."""
+        return CTRL_COST_WEIGHT * record.per_control_step_mean(np.square(record.physics(*_ACTUATOR_SENSORS)).sum(-1))
+
+    def step_rewards(self, contexts: np.ndarray, record: EpisodeRecord) -> np.ndarray:
+        """-tau_t at every control step (the height, distance and healthy terms come at the end), (B, T)."""
+        return -self._action_costs(record)
+
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         sd, fs = record.sensordata, record.frame_skip  # (B, N + 1, nsensordata)
 
         def at(rows: slice | int, *names: str) -> np.ndarray:  # named sensors at some rows, no full-length copies
             return np.concatenate([sd[:, rows, record.slices[n]] for n in names], axis=-1)
 
-        # (B, T): 1e-3 sum_i a_i^2, averaged over the physics steps of each control step
-        action_cost = CTRL_COST_WEIGHT * record.per_control_step_mean(
-            np.square(at(slice(None), *_ACTUATOR_SENSORS)).sum(-1)
-        )
+        action_cost = self._action_costs(record)  # (B, T)
         # The state after each control step (row 0 of the control rows is the initial state).
         after_step = slice(fs, None, fs)
         torso_height = at(after_step, "torso_com")[..., 2]  # (B, T)

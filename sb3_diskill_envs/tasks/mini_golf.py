@@ -379,6 +379,13 @@ class MiniGolfEnv(PandaBlackBoxEnv, EzPickle):
             "ylabel": "y (m)",
         }
 
+    def step_rewards(self, contexts: np.ndarray, record: EpisodeRecord) -> np.ndarray:
+        """-0.0005 tau_t at every control step but the last (cond. 1 of :func:`mini_golf_return`; the task reward
+        comes at the end), (B, T)."""
+        rewards = -CTRL_WEIGHT * self.action_costs(record)  # (B, T)
+        rewards[:, -1] = 0.0
+        return rewards
+
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         action_cost = self.action_costs(record)  # (B, T)
         goal_pos = goal_centre(contexts)  # (B, 3)

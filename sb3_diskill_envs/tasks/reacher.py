@@ -203,11 +203,18 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
         states[:, self._target_adr] = contexts  # the goal marker sits at the context
         return states
 
+    @staticmethod
+    def _action_costs(record: EpisodeRecord) -> np.ndarray:
+        """tau_t = sum_i a_i^2 of each control step, averaged over its physics steps, (B, T)."""
+        return record.per_control_step_mean(np.square(record.physics("a0", "a1", "a2", "a3", "a4")).sum(-1))
+
+    def step_rewards(self, contexts: np.ndarray, record: EpisodeRecord) -> np.ndarray:
+        """-tau_t at every control step (the goal and velocity terms come at the end), (B, T)."""
+        return -self._action_costs(record)
+
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
-        # (B, T): sum_i a_i^2, averaged over the physics steps of each control step
-        action_cost = record.per_control_step_mean(np.square(record.physics("a0", "a1", "a2", "a3", "a4")).sum(-1))
         returns, terms = reacher_return(
-            action_cost,
+            self._action_costs(record),
             record.final("tip_pos")[:, :2],
             contexts,
             record.final("qvel0", "qvel1", "qvel2", "qvel3", "qvel4"),
