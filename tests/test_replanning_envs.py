@@ -353,6 +353,25 @@ def test_a_task_without_step_rewards_credits_the_whole_return_to_the_last_plan()
     assert np.count_nonzero(infos["segment_returns"]) == np.count_nonzero(returns)
 
 
+@pytest.mark.parametrize("env_id", [REACHER, BOX_PUSHING, "diskill/BoxPushingObstacleGoalSwitch-v0"])
+def test_record_tracking_of_the_executed_desired_trajectory_is_the_replanned_episode(env_id):
+    env = _make(env_id, replan=ReplanSchedule(-(-_make(env_id).horizon // 4)))
+    env.record_desired = True
+    rng = np.random.default_rng(4)
+    contexts = env.sample_contexts(5, rng)
+    plans = [_params(env, rng, 5, scale=0.3) for _ in range(env.num_plans)]  # a different plan at every start
+    _seed(env, 1)
+    returns, infos = env.execute_plans(contexts, lambda z, j: plans[j])
+    desired = env.planned_trajectories()
+    record = env.record_tracking(contexts, desired["desired_pos"], desired["desired_vel"])
+    final_contexts = env.plan_contexts(contexts, env._plans.episodes, env.horizon)  # the goal in effect at the end
+    np.testing.assert_array_equal(env.episode_returns(final_contexts, record)[0], returns)
+    with pytest.raises(ValueError, match=r"desired_vel must be finite of shape \(5, "):
+        env.record_tracking(contexts, desired["desired_pos"], desired["desired_vel"][:, :-1])
+    with pytest.raises(ValueError, match="ends must be"):
+        env.record_tracking(contexts, desired["desired_pos"], desired["desired_vel"], ends=np.full(5, -1))
+
+
 # ------------------------------------------------------------------------------------------------ rejections
 def test_a_rejected_later_plan_ends_its_episode_with_its_penalty():
     env = _make(BOX_PUSHING, replan=ReplanSchedule(25))  # 4 plans

@@ -29,7 +29,7 @@ from sb3_diskill.analysis.protocol import evaluate_black_box, execute_episodes
 from sb3_diskill.callbacks.tensorboard import TensorBoardAnalysisCallback
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
 from sb3_diskill.evaluate.runs import run_one
-from sb3_diskill.plots.task_paths import planar_arm_fk, reacher_plan_tip_paths
+from sb3_diskill.plots.task_paths import box_plan_paths, planar_arm_fk, reacher_plan_tip_paths
 from sb3_diskill.zoo import REPLANNING, VARIANTS
 from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 from sb3_diskill_envs.tasks.reacher import LINK_LENGTHS
@@ -154,6 +154,30 @@ def test_replanned_paths_are_the_executed_desired_trajectories():
     switched = episodes["goal_switched"]
     np.testing.assert_array_equal(paths.targets[:, 1, 1], np.where(switched, -1.0, 1.0) * contexts[:, 1])
     assert paths.target_labels == ("start goal", "final goal")
+
+
+@pytest.mark.parametrize("env_id", ["diskill/BoxPushingObstacle-v0", "diskill/BoxPushingObstacleGoalSwitch-v0"])
+def test_replanned_box_paths_are_the_simulated_box_paths(env_id):
+    """Plans that continue the first one give the open-loop box path bit for bit; a row rejected at plan 2 has the
+    box path of its first two plans, then held."""
+    u = gym.make(env_id, num_threads=1, replan={"every": 25}).unwrapped  # 4 plans
+    rng = np.random.default_rng(1)
+    contexts = u.sample_contexts(3, rng)
+    params = 0.3 * rng.normal(size=(3, u.action_space.shape[0]))
+    plans = np.repeat(params[:, None], u.num_plans, axis=1)
+    plans[1, 2] = 1e12  # row 1's plan 2 is rejected (controls MuJoCo would not execute)
+    u.record_desired = True
+    _, infos = u.execute_plans(contexts, lambda z, j: plans[:, j])
+    assert infos["executed"].tolist() == [True, False, True] and infos["plans_executed"][1] == 3
+    paths = box_plan_paths(u, contexts, {**infos, **u.planned_trajectories()})
+    open_loop = u.task_space_paths(contexts, params)
+    np.testing.assert_array_equal(paths.paths[[0, 2]], open_loop["paths"][[0, 2]])
+    np.testing.assert_array_equal(paths.paths[1, :51], open_loop["paths"][1, :51])  # up to t_2 = 50 ...
+    np.testing.assert_array_equal(paths.paths[1, 51:], np.repeat(paths.paths[1, 50:51], 50, axis=0))  # ... held
+    np.testing.assert_array_equal(paths.targets, open_loop["targets"])
+    assert paths.target_labels == ("goal", "obstacle")
+    figure = plots.plot_trajectory_panels(DiSkilL("MPPolicy", u, seed=0, **SMALL), u, "random", 1, n_samples=1)
+    assert figure.axes[0].lines
 
 
 def test_trajectory_plots_of_a_replanning_model_and_a_clear_refusal(switch_model):

@@ -96,8 +96,8 @@ class TensorBoardAnalysisCallback(BaseCallback):
     On a replanning task (the env's ``replan`` set) the context maps are over the start contexts and the
     trajectories are those of replanned episodes (the expert kept, its mean or a sample at every plan): where the
     task has a plan path extractor (:func:`sb3_diskill.plots.task_paths.register_plan_path_extractor`; the 5-link
-    reacher's, with and without the goal switch); elsewhere no trajectory plot, which the logger's info line says
-    once (:mod:`sb3_diskill.plots.trajectories`).
+    reacher's and the box pushing's, with and without the goal switch); elsewhere no trajectory plot, which the logger's
+    info line says once (:mod:`sb3_diskill.plots.trajectories`).
 
     Nothing is drawn when the model logs to no TensorBoard (and no ``save_path`` is given); a plot that
     fails is skipped with a warning, training goes on. The plots leave torch's global random state and the

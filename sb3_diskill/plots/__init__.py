@@ -35,7 +35,8 @@ parameter vector as a point) are registered here; box pushing (the box's (x, y) 
 (x, y) path), table tennis (the ball's path seen from above, up to the episode's end) and the hopper jump (the
 heel's (x, z) path seen from the side) have their own ``task_space_paths``. On a replanning env (its ``replan``
 set) the maps are over the start contexts and the trajectories are those of replanned episodes, through a *plan
-path extractor* (:func:`register_plan_path_extractor`; the 5-link reacher's, with and without the goal switch);
+path extractor* (:func:`register_plan_path_extractor`; the 5-link reacher's and the box pushing's, with and
+without the goal switch);
 a task without one gets no trajectory panel (:mod:`~sb3_diskill.plots.trajectories`).
 
 The modules: :mod:`~sb3_diskill.plots.context_maps` (a, b, b'), :mod:`~sb3_diskill.plots.trajectories` (c),

@@ -1,15 +1,16 @@
 """Task-space paths of episodes for the trajectory panels (Fig. 2c): the path-extractor hook and the extractors
 of the 5-link reacher (also the goal-switch reacher) and the bandit (the other tasks have their own
-``task_space_paths``).
+``task_space_paths``), and the plan path extractors of the reachers and the box pushing.
 
 A replanning env's episode is not one parameter vector but a closed loop of plans (:mod:`sb3_diskill.moe.replanning`):
 its paths come from a *plan path extractor* ``fn(env, contexts (B, dc), episodes) -> TaskPaths``, which gets the
 episodes already run (``episodes``: the env's ``plan_results`` infos, the plans' parameters ``plan_params``
 (B, m, P) and, from an env with ``record_desired``, the executed desired trajectory ``desired_pos`` /
 ``desired_vel`` (B, T, D) of ``planned_trajectories``). It is looked up from the ``path_fn`` argument and from the
-registry of :func:`register_plan_path_extractor` (env id or class name). The 5-link reacher's (with and without the
-goal switch) is registered here; the other tasks have none (their ``task_space_paths`` simulate one open-loop
-primitive), so their trajectory panels are refused on a replanning env (:func:`find_plan_path_extractor`).
+registry of :func:`register_plan_path_extractor` (env id or class name). The 5-link reacher's and the box pushing's
+(each with and without the goal switch) are registered here; the other tasks have none (their ``task_space_paths``
+simulate one open-loop primitive), so their trajectory panels are refused on a replanning env
+(:func:`find_plan_path_extractor`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from sb3_diskill.analysis.envs import black_box_env
+from sb3_diskill_envs.tasks.box_pushing import box_path_targets
 from sb3_diskill_envs.tasks.reacher import GOAL_RADIUS, LINK_LENGTHS
 from sb3_diskill_envs.tasks.reacher_goal_switch import mirrored_goals
 
@@ -199,14 +201,8 @@ def reacher_plan_tip_paths(env: Any, contexts: np.ndarray, episodes: dict[str, n
     if "desired_pos" not in episodes:
         raise ValueError("reacher_plan_tip_paths needs the episodes' desired_pos (an env with record_desired)")
     pos = np.asarray(episodes["desired_pos"], dtype=np.float64)  # (B, T, 5)
-    horizon = pos.shape[1]
     pos = np.concatenate([np.zeros_like(pos[:, :1]), pos], axis=1)  # (B, T + 1, 5) from the initial state
-    starts = np.asarray(env.replan.plan_starts(env.horizon), dtype=np.int64)  # (m,) t_j
-    plans = np.asarray(episodes["plans_executed"], dtype=np.int64)  # (B,)
-    # a row rejected at plan j has its targets up to t_j: the path stops there
-    last = np.where(np.asarray(episodes["executed"], dtype=bool), horizon, starts[plans - 1])  # (B,)
-    steps = np.minimum(np.arange(horizon + 1)[None], last[:, None])  # (B, T + 1)
-    joints = planar_arm_fk(np.take_along_axis(pos, steps[..., None], axis=1), LINK_LENGTHS)  # (B, T + 1, 6, 2)
+    joints = planar_arm_fk(_held_after_end(pos, _plan_path_ends(env, episodes)), LINK_LENGTHS)  # (B, T + 1, 6, 2)
     paths = _arm_paths(contexts, joints)
     if "goal_switched" in episodes:
         switched = np.asarray(episodes["goal_switched"], dtype=bool)[:, None]  # (B, 1)
@@ -214,6 +210,34 @@ def reacher_plan_tip_paths(env: Any, contexts: np.ndarray, episodes: dict[str, n
         paths.targets = np.stack([contexts[:, :2], final], axis=1)  # (B, 2, 2)
         paths.target_labels = ("start goal", "final goal")
     return paths
+
+
+def box_plan_paths(env: Any, contexts: np.ndarray, episodes: dict[str, np.ndarray]) -> TaskPaths:
+    """Box pushing on a replanning env (also the goal-switch box pushing): the box's (x, y) path of each replanned
+    episode, simulated from its executed desired trajectory (``episodes["desired_pos"]`` and ``["desired_vel"]``,
+    ``record_tracking``: the controls the episode ran), held where a plan was rejected (the episode ended there).
+    The targets are the goal and the obstacle, as without replanning (the goal switch turns the goal's yaw, not its
+    position)."""
+    if "desired_pos" not in episodes or "desired_vel" not in episodes:
+        raise ValueError("box_plan_paths needs the episodes' desired_pos and desired_vel (an env with record_desired)")
+    ends = _plan_path_ends(env, episodes)  # (B,)
+    record = env.record_tracking(contexts, episodes["desired_pos"], episodes["desired_vel"], ends)
+    paths = _held_after_end(record.control("box_pos")[..., :2], ends)  # (B, T + 1, 2)
+    return TaskPaths(paths=paths, **box_path_targets(np.asarray(contexts, dtype=np.float64)))
+
+
+def _plan_path_ends(env: Any, episodes: dict[str, np.ndarray]) -> np.ndarray:
+    """(B,) the control step at which each replanned episode ended: T, or t_j for a row rejected at plan j (its
+    targets stop there)."""
+    starts = np.asarray(env.replan.plan_starts(env.horizon), dtype=np.int64)  # (m,) t_j
+    plans = np.asarray(episodes["plans_executed"], dtype=np.int64)  # (B,)
+    return np.where(np.asarray(episodes["executed"], dtype=bool), env.horizon, starts[plans - 1])
+
+
+def _held_after_end(values: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """``values`` (B, T + 1, ...) with each row's entries after row ``ends`` replaced by the one at ``ends``."""
+    steps = np.minimum(np.arange(values.shape[1])[None], ends[:, None])  # (B, T + 1)
+    return np.take_along_axis(values, steps.reshape(*steps.shape, *([1] * (values.ndim - 2))), axis=1)
 
 
 def bandit_param_points(env: Any, contexts: np.ndarray, params: np.ndarray) -> TaskPaths:
@@ -236,3 +260,10 @@ register_path_extractor("diskill/MultimodalBandit-v0", bandit_param_points)
 register_path_extractor("MultimodalBanditEnv", bandit_param_points)
 for _key in ("diskill/Reacher5L-v0", "Reacher5LEnv", "diskill/Reacher5LGoalSwitch-v0", "Reacher5LGoalSwitchEnv"):
     register_plan_path_extractor(_key, reacher_plan_tip_paths)
+for _key in (
+    "diskill/BoxPushingObstacle-v0",
+    "BoxPushingObstacleEnv",
+    "diskill/BoxPushingObstacleGoalSwitch-v0",
+    "BoxPushingObstacleGoalSwitchEnv",
+):
+    register_plan_path_extractor(_key, box_plan_paths)

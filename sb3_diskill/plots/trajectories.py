@@ -5,9 +5,10 @@ On a replanning env (its ``replan`` set; :mod:`sb3_diskill.moe.replanning`) an e
 expert: the expert drawn (or, for the means, given) at the start context and kept, its mean or a sample at every
 plan's observation, the plans executed batched plan by plan (:func:`replanned_episodes`); the paths are those of
 the replanned episodes (a plan path extractor, :func:`~sb3_diskill.plots.task_paths.find_plan_path_extractor`:
-the 5-link reacher's, with and without the goal switch). A task without one gets no trajectory panel on a replanning
-env: :func:`plot_trajectories` and :func:`plot_trajectory_panels` raise a ValueError that says so, and the
-TensorBoard callback skips them with one logged line. :func:`classify_contexts` works on every replanning env.
+the 5-link reacher's and the box pushing's, each with and without the goal switch). A task without one gets no
+trajectory panel on a replanning env: :func:`plot_trajectories` and :func:`plot_trajectory_panels` raise a ValueError
+that says so, and the TensorBoard callback skips them with one logged line. :func:`classify_contexts` works on every
+replanning env.
 """
 
 from __future__ import annotations
@@ -260,7 +261,7 @@ def plot_trajectories(
 
     On a replanning env the paths are those of the replanned episodes (the expert kept, its mean or a sample at every
     plan; :func:`replanned_episodes`) through a plan path extractor; a task without one (all but the 5-link
-    reacher's) is refused with a ValueError (see the module docstring).
+    reacher and the box pushing) is refused with a ValueError (see the module docstring).
 
     :param model: DiSkilL, LinDi-SkilL, BBRL or SVSL model (or policy)
     :param env: black-box env (id, env or VecEnv)

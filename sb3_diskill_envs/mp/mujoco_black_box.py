@@ -473,6 +473,44 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             raise ValueError(f"names must be sensors of the model {sorted(self._sensors)}, got {list(names)}")
         return self.record_executed(contexts, params).control(*names)
 
+    def record_tracking(
+        self,
+        contexts: np.ndarray,
+        desired_pos: np.ndarray,
+        desired_vel: np.ndarray,
+        ends: np.ndarray | None = None,
+    ) -> EpisodeRecord:
+        """The sensors of episodes whose robot tracks given desired trajectories from the contexts' initial states,
+        for analysis: e.g. a replanned batch's executed desired trajectory (:meth:`planned_trajectories`), whose
+        servo controls are the ones the batch ran (``start="desired"``: the same episodes, bit for bit).
+
+        :param contexts: (B, dc)
+        :param desired_pos: (B, T, D) the target position of every control step
+        :param desired_vel: (B, T, D) the target velocity of every control step
+        :param ends: (B,) control steps from which each row holds its pose instead (the target position of the step
+            before, the initial one at 0, velocity 0), e.g. where a replanned row was rejected; ``None``: T
+        :return: the record of the whole horizon (``record.physics(name)``: (B, T * frame_skip + 1, dim))
+        """
+        contexts = self._check_contexts(contexts, "contexts")
+        shape = (contexts.shape[0], self.horizon, len(self._qpos_adr))
+        pos, vel = as_real_array(desired_pos, "desired_pos"), as_real_array(desired_vel, "desired_vel")
+        for name, value in (("desired_pos", pos), ("desired_vel", vel)):
+            if value.shape != shape or not np.all(np.isfinite(value)):
+                raise ValueError(f"{name} must be finite of shape {shape} (B, T, D), got shape {value.shape}")
+        states = self.initial_states(contexts)
+        if ends is not None:
+            ends = np.asarray(ends)
+            if ends.shape != (shape[0],) or np.any((ends < 0) | (ends > self.horizon)):
+                raise ValueError(f"ends must be ({shape[0]},) control steps in [0, {self.horizon}], got {ends}")
+            start = states[:, self._qpos_adr][:, None]  # (B, 1, D) the initial pose
+            held = np.concatenate([start, pos[:, :-1]], axis=1)  # (B, T, D) the target of the step before
+            after = np.arange(self.horizon)[None] >= ends[:, None]  # (B, T)
+            hold = np.take_along_axis(held, np.minimum(ends, self.horizon - 1)[:, None, None], axis=1)  # (B, 1, D)
+            pos = np.where(after[..., None], hold, pos)
+            vel = np.where(after[..., None], 0.0, vel)
+        controls = self._physics_controls(pos, vel)
+        return EpisodeRecord(self._rollout.run(states, controls), self._sensors, self.frame_skip)
+
     def _physics_controls(self, desired_pos: np.ndarray, desired_vel: np.ndarray) -> np.ndarray:
         """Servo controls of every physics step, (B, T * frame_skip + 1, nu): each control step's target
         is held for its ``frame_skip`` physics steps; one extra step lets the last sensor row read the

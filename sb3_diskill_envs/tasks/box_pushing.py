@@ -231,14 +231,7 @@ class BoxPushingObstacleEnv(PandaBlackBoxEnv, EzPickle):
         """
         contexts = np.asarray(contexts, dtype=np.float64)
         paths = self.record_sensors(contexts, params, "box_pos")[..., :2]  # (B, T + 1, 2)
-        targets = np.stack([contexts[:, 0:2], contexts[:, 3:5]], axis=1)  # (B, 2, 2): goal, obstacle
-        return {
-            "paths": paths,
-            "targets": targets,
-            "target_labels": ("goal", "obstacle"),
-            "xlabel": "x (m)",
-            "ylabel": "y (m)",
-        }
+        return {"paths": paths, **box_path_targets(contexts)}
 
     @staticmethod
     def _states_after_steps(record: EpisodeRecord) -> tuple[np.ndarray, ...]:
@@ -263,6 +256,20 @@ class BoxPushingObstacleEnv(PandaBlackBoxEnv, EzPickle):
         box_pos = record.control("box_pos")  # (B, T + 1, 3): the start and the state after each control step
         terms["mode"] = passing_side(box_pos[..., :2], contexts[:, 0:2], contexts[:, 3:5])
         return returns, terms
+
+
+def box_path_targets(contexts: np.ndarray) -> dict[str, Any]:
+    """What the box paths of analysis plots are drawn against: ``targets`` (B, 2, 2), the goal's and the obstacle's
+    (x, y), with their ``target_labels`` and the axes' labels.
+
+    :param contexts: (B, 5)
+    """
+    return {
+        "targets": np.stack([contexts[:, 0:2], contexts[:, 3:5]], axis=1),  # (B, 2, 2): goal, obstacle
+        "target_labels": ("goal", "obstacle"),
+        "xlabel": "x (m)",
+        "ylabel": "y (m)",
+    }
 
 
 def _start_state(model: mujoco.MjModel, template: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
