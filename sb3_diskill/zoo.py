@@ -114,12 +114,13 @@ SAMPLE_REUSE: dict[str, dict[str, Any]] = {
     "bbrl_reuse": {"reuse_iterations": 2, "reuse_weight_clip": 1.0},
 }
 #: Replanning (issue 38; ``sb3_diskill/moe/replanning.py``, docs/REPLANNING.md): the algorithm's own entry on the
-#: task with a replan schedule, ``env_kwargs`` merged into the entry's (its other env keyword arguments kept). A new
-#: plan every 50 control steps, at most 4: the 5LR's 200 steps in 4 plans, the first replanning point at the
-#: goal-switch reacher's switch (step 50), so a plan sees the switched goal as soon as it is in effect.
+#: task with a replan schedule, ``env_kwargs`` merged into the entry's (its other env keyword arguments kept). Four
+#: plans evenly spaced over the task's horizon (``ReplanSchedule.evenly``): every 50 control steps on the 5LR's 200,
+#: every 25 on BPO's 100, so the first replanning point is each goal-switch task's switch (5LR-GS step 50, BPO-GS
+#: step 25) and a plan sees the switched goal as soon as it is in effect.
 REPLANNING: dict[str, dict[str, Any]] = {
-    "diskill_replan": {"env_kwargs": {"replan": {"every": 50, "max_plans": 4}}},
-    "bbrl_replan": {"env_kwargs": {"replan": {"every": 50, "max_plans": 4}}},
+    "diskill_replan": {"env_kwargs": {"replan": {"plans": 4}}},
+    "bbrl_replan": {"env_kwargs": {"replan": {"plans": 4}}},
 }
 #: Every named variant of an algorithm's YAML entry: the TT ablations, the sample-reuse and the replanning variants.
 VARIANTS: dict[str, dict[str, Any]] = {**ABLATIONS, **SAMPLE_REUSE, **REPLANNING}

@@ -77,6 +77,26 @@ def test_schedule_counts_plans():
     assert as_schedule(None) is None
 
 
+def test_plans_evenly_spaced_over_each_tasks_horizon():
+    assert ReplanSchedule.evenly(4, 200) == ReplanSchedule(50, 4)
+    assert ReplanSchedule.evenly(4, 350, start="actual") == ReplanSchedule(88, 4, "actual")  # the last plan 86 steps
+    assert ReplanSchedule.evenly(1, 100) == ReplanSchedule(100, 1)
+    assert as_schedule({"plans": 4}, horizon=100) == ReplanSchedule(25, 4)
+    for env_id, every in ((REACHER, 50), ("diskill/BoxPushingObstacleGoalSwitch-v0", 25)):  # the switch: a plan start
+        env = _make(env_id, replan={"plans": 4})
+        assert env.replan == ReplanSchedule(every, 4) and env.num_plans == 4
+    with pytest.raises(ValueError, match="plans=6 cannot be spaced over 10 control steps"):
+        ReplanSchedule.evenly(6, 10)  # every 2 gives 5 plans
+    with pytest.raises(ValueError, match="plans must be <= the horizon"):
+        _make(REACHER, replan={"plans": 201})
+    with pytest.raises(ValueError, match="plans must be an int >= 1"):
+        _make(REACHER, replan={"plans": 0})
+    with pytest.raises(TypeError, match="no 'max_plans'"):
+        _make(REACHER, replan={"plans": 4, "max_plans": 2})
+    with pytest.raises(TypeError, match="needs the task's horizon"):
+        as_schedule({"plans": 4})
+
+
 @pytest.mark.parametrize(
     ("kwargs", "error", "name"),
     [
@@ -107,6 +127,8 @@ def test_a_schedule_that_cannot_replan_is_refused_unless_it_asks_for_one_plan():
     env = _make(REACHER, replan=ReplanSchedule(500, max_plans=1))  # one plan, asked for
     assert env.num_plans == 1
     with pytest.raises(TypeError, match="unknown keys"):
+        _make(REACHER, replan={"every": 50, "steps": 4})
+    with pytest.raises(TypeError, match="either 'every'"):
         _make(REACHER, replan={"every": 50, "plans": 4})
     with pytest.raises(TypeError, match="every"):
         _make(REACHER, replan={"max_plans": 4})

@@ -39,7 +39,7 @@ from tests.test_replanning_algorithms import PointReplanEnv
 pytestmark = pytest.mark.filterwarnings("ignore::sb3_diskill.common.black_box_algorithm.PaperSettingsWarning")
 
 REACHER, SWITCH = "diskill/Reacher5L-v0", "diskill/Reacher5LGoalSwitch-v0"
-SCHEDULE = {"replan": {"every": 50, "max_plans": 4}}
+SCHEDULE = {"replan": {"plans": 4}}  # the variants' schedule: 5LR every 50
 #: a tiny Di-SkilL (2 experts x 8 episodes per iteration) and BBRL (16 per iteration)
 SMALL = {**TINY, "num_experts": 2, "context_batch_size": 32, "num_reference_contexts": 32}
 SMALL_BBRL = {**TINY_BBRL, "samples_per_iteration": 16}
@@ -224,8 +224,8 @@ def test_replanning_variants_merge_the_schedule_into_the_entry_s_env_kwargs(tmp_
     merged = cli.apply_variant(entry, REPLANNING["bbrl_replan"])
     assert merged == {"num_experts": 2, "env_kwargs": {"num_params": 25, **SCHEDULE}}
     assert entry == {"num_experts": 2, "env_kwargs": {"num_params": 25}}  # the entry is not changed
-    merged["env_kwargs"]["replan"]["every"] = 1
-    assert REPLANNING["bbrl_replan"]["env_kwargs"]["replan"]["every"] == 50  # nor the zoo's constant
+    merged["env_kwargs"]["replan"]["plans"] = 1
+    assert REPLANNING["bbrl_replan"]["env_kwargs"]["replan"]["plans"] == 4  # nor the zoo's constant
     (tmp_path / "diskill.yml").write_text(json.dumps({SWITCH: entry}))  # JSON is YAML
     argv = ["--algos", "diskill", "diskill_replan", "bbrl", "bbrl_replan", "--envs", SWITCH, "--seeds", "1"]
     args = cli.parse_args([*argv, "--budget", "10", "--out", str(tmp_path), "--hyperparams-dir", str(tmp_path)])

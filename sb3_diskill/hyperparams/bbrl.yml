@@ -57,7 +57,7 @@ diskill/Reacher5L-v0:
 # Not from the paper: diskill/Reacher5LGoalSwitch-v0 is this project's task (issue 38, docs/REPLANNING.md),
 # not the paper's. The 5LR entry's settings (tab:Reacher_bbrl_ours, column BBRL). Open loop, as here, its
 # success is capped near 56%; the replanning variant (python -m sb3_diskill.evaluate --algos bbrl_replan,
-# sb3_diskill.zoo.REPLANNING) runs this entry with env_kwargs replan: {every: 50, max_plans: 4} added.
+# sb3_diskill.zoo.REPLANNING) runs this entry with env_kwargs replan: {plans: 4} added.
 diskill/Reacher5LGoalSwitch-v0:
   policy: MPPolicy
   n_timesteps: 1125000  # the 5LR entry's budget
@@ -79,10 +79,8 @@ diskill/Reacher5LGoalSwitch-v0:
 # Not from the paper: diskill/BoxPushingObstacleGoalSwitch-v0 is this project's task (issue 38,
 # docs/REPLANNING.md), not the paper's. The BPO entry's settings (tab:BoxP_bbrl_ours, column BBRL). Open
 # loop, as here, its success is capped at 50%; the replanning variant (python -m sb3_diskill.evaluate --algos
-# bbrl_replan, sb3_diskill.zoo.REPLANNING) runs this entry with env_kwargs replan: {every: 50, max_plans: 4}
-# added, i.e. 2 plans of BPO's 100 steps, the turned goal seen at 1.0 s; the task's natural schedule (4 plans,
-# the turned goal seen at the switch, 0.5 s) takes --hyperparams-overrides
-# "bbrl_replan.env_kwargs={'replan': {'every': 25, 'max_plans': 4}}".
+# bbrl_replan, sb3_diskill.zoo.REPLANNING) runs this entry with env_kwargs replan: {plans: 4}
+# added, i.e. every 25 of BPO's 100 steps: the turned goal is seen at the switch (0.5 s).
 diskill/BoxPushingObstacleGoalSwitch-v0:
   policy: MPPolicy
   n_timesteps: 2250000  # the BPO entry's budget

@@ -181,7 +181,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         replan: ReplanSchedule | dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        self.replan = as_schedule(replan)
+        self.replan = as_schedule(replan, self.horizon)
         if self.replan is not None:
             self.replan.check_horizon(self.horizon, type(self).__name__)
         #: m, the plans of an episode (1 without replanning)

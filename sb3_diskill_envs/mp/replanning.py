@@ -129,6 +129,29 @@ class ReplanSchedule:
         if not isinstance(self.start, str) or self.start not in START_MODES:
             raise ValueError(f"start must be one of {START_MODES}, got {self.start!r}")
 
+    @classmethod
+    def evenly(cls, plans: int, horizon: int, start: str = "desired") -> ReplanSchedule:
+        """The schedule of ``plans`` plans evenly spaced over ``horizon`` control steps: ``every = ceil(T / m)``,
+        ``max_plans = m`` (the last plan the shortest where m does not divide T), e.g. 4 plans: every 50 steps on the
+        5LR's 200, every 25 on BPO's 100.
+
+        :param plans: m, an int in [1, T] (1: a single plan, the open-loop task in the replanning interface)
+        :param horizon: T, the task's control steps
+        :param start: see :data:`START_MODES`
+        :raises ValueError: m outside [1, T], or an m that no fixed interval gives (e.g. 6 plans of 10 steps: every 2
+            gives 5)
+        """
+        plans, horizon = _check_int(plans, "plans", 1), _check_int(horizon, "horizon", 1)
+        if plans > horizon:
+            raise ValueError(f"plans must be <= the horizon ({horizon} control steps), got plans={plans}")
+        every = -(-horizon // plans)  # ceil
+        if -(-horizon // every) != plans:
+            raise ValueError(
+                f"plans={plans} cannot be spaced over {horizon} control steps with one interval (every={every} gives "
+                f"{-(-horizon // every)} plans); give every instead"
+            )
+        return cls(every=every, max_plans=plans, start=start)
+
     def num_plans(self, horizon: int) -> int:
         """m, the plans of an episode of ``horizon`` control steps."""
         m = -(-horizon // self.every)  # ceil
@@ -152,25 +175,38 @@ class ReplanSchedule:
             )
 
 
-def as_schedule(replan: Any) -> ReplanSchedule | None:
+def as_schedule(replan: Any, horizon: int | None = None) -> ReplanSchedule | None:
     """The ``replan`` argument of a task as a schedule: ``None`` (no replanning), a :class:`ReplanSchedule`, or a
-    mapping of its fields (``{"every": 50, "max_plans": 4}``, e.g. from a YAML hyperparameter file).
+    mapping, e.g. from a YAML hyperparameter file: of its fields (``{"every": 50, "max_plans": 4}``), or
+    ``{"plans": m}`` (with an optional ``start``) for m plans evenly spaced over the task's horizon
+    (:meth:`ReplanSchedule.evenly`), which is what a setting for every task needs.
 
-    :raises TypeError: another type, or a mapping with unknown keys
+    :param replan: the argument
+    :param horizon: the task's control steps (needed by ``{"plans": m}``)
+    :raises TypeError: another type, or a mapping with unknown keys, without ``every`` or ``plans``, or with both
     """
     if replan is None or isinstance(replan, ReplanSchedule):
         return replan
     if isinstance(replan, Mapping):
-        known = {f.name for f in fields(ReplanSchedule)}
+        known = {f.name for f in fields(ReplanSchedule)} | {"plans"}
         unknown = sorted(map(str, set(replan) - known))
         if unknown:
             raise TypeError(f"replan has unknown keys {unknown}; expected a subset of {sorted(known)}")
-        if "every" not in replan:
-            raise TypeError("replan must give 'every' (control steps between two plan starts)")
-        return ReplanSchedule(**replan)
+        if ("every" in replan) == ("plans" in replan):
+            raise TypeError(
+                "replan must give either 'every' (control steps between two plan starts) or 'plans' (that many "
+                f"plans evenly spaced), got {sorted(map(str, replan))}"
+            )
+        if "every" in replan:
+            return ReplanSchedule(**replan)
+        if "max_plans" in replan:
+            raise TypeError("replan's 'plans' fixes the number of plans: give no 'max_plans' with it")
+        if horizon is None:
+            raise TypeError("replan={'plans': m} needs the task's horizon")
+        return ReplanSchedule.evenly(replan["plans"], horizon, **{k: v for k, v in replan.items() if k == "start"})
     raise TypeError(
-        f"replan must be None, a ReplanSchedule or a dict of its fields (every, max_plans, start), got "
-        f"{type(replan).__name__}"
+        f"replan must be None, a ReplanSchedule or a dict of its fields (every, max_plans, start) or of plans "
+        f"(and start), got {type(replan).__name__}"
     )
 
 
