@@ -145,10 +145,11 @@ class ReplanSchedule:
         if plans > horizon:
             raise ValueError(f"plans must be <= the horizon ({horizon} control steps), got plans={plans}")
         every = -(-horizon // plans)  # ceil
-        if -(-horizon // every) != plans:
+        spaced = -(-horizon // every)  # the plans that interval gives
+        if spaced != plans:
             raise ValueError(
                 f"plans={plans} cannot be spaced over {horizon} control steps with one interval (every={every} gives "
-                f"{-(-horizon // every)} plans); give every instead"
+                f"{spaced} plans); give every instead"
             )
         return cls(every=every, max_plans=plans, start=start)
 
