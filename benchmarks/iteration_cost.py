@@ -1,4 +1,4 @@
-"""Cost of one Di-SkilL iteration, split into its phases, at the paper's sizes.
+"""Cost of one Di-SkilL (or BBRL) iteration, split into its phases, at the paper's sizes.
 
 Phases: context sampling (env batch + per-expert sampling + parameter sampling), execution (one batched
 ``execute``), expert update, critic update, context update. Sizes and hyperparameters are the package's
@@ -21,8 +21,13 @@ batched env calls; the expert and critic updates on K n m plan samples). ``--max
 (``--max-plans 1 2 4``): one row per m, the same ``every``. ``execute`` then includes drawing every plan's
 parameters (the plan loop runs them between the env calls).
 
-Run: ``python benchmarks/iteration_cost.py [--iterations 3] [--threads-torch 1] [--reuse-iterations 0]
-[--replan-every 50 --max-plans 1 2 4] [--ids diskill/Reacher5L-v0 ...]``
+BBRL (``--algo bbrl``): the same phases from ``sb3_diskill/hyperparams/bbrl.yml`` (one expert of
+``samples_per_iteration`` episodes; no context update, its column is 0), so that a campaign's BBRL hours come from a
+measured iteration too; BBRL runs many more, smaller iterations than Di-SkilL for the same episodes (TT-H: 10766 of
+209 against 4500 of 500).
+
+Run: ``python benchmarks/iteration_cost.py [--algo diskill] [--iterations 3] [--threads-torch 1]
+[--reuse-iterations 0] [--replan-every 50 --max-plans 1 2 4] [--ids diskill/Reacher5L-v0 ...]``
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ import numpy as np
 import torch as th
 from machine import describe_machine  # benchmarks/machine.py (the script's folder is on sys.path)
 
-from sb3_diskill import DiSkilL
+from sb3_diskill import BBRL, DiSkilL
 from sb3_diskill.evaluate.runs import make_env
 from sb3_diskill.zoo import load_hyperparams
 
@@ -68,6 +73,7 @@ def main() -> None:
         default=None,
         help="with --replan-every: the most plans per episode, one row per value (default: as many as fit)",
     )
+    parser.add_argument("--algo", choices=("diskill", "bbrl"), default="diskill", help="the algorithm (its YAML)")
     parser.add_argument("--ids", nargs="*", default=list(DEFAULT_IDS))
     args = parser.parse_args()
     if args.max_plans is not None and args.replan_every is None:
@@ -80,13 +86,13 @@ def main() -> None:
     sim_threads = args.sim_threads if args.sim_threads is not None else args.threads_torch
     if sim_threads is not None and sim_threads < 1:
         parser.error(f"--sim-threads must be >= 1, got {sim_threads}")
-    table = load_hyperparams("diskill")
+    table = load_hyperparams(args.algo)
     sim = sim_threads if sim_threads is not None else f"every core ({os.cpu_count()})"
     threads = f"torch threads {th.get_num_threads()} (expert and critic updates: 1), simulation threads {sim}"
     print(describe_machine())
     warm_up = max(1, args.reuse_iterations)
     reuse = f"; reuse_iterations {args.reuse_iterations}" if args.reuse_iterations else ""
-    print(f"seconds per iteration (mean of {args.iterations}, after {warm_up} warm-up); {threads}{reuse}")
+    print(f"{args.algo}: seconds per iteration (mean of {args.iterations}, after {warm_up} warm-up); {threads}{reuse}")
     print("| task | K x n | plans | " + " | ".join(PHASES) + " | iteration | updates share | whole run (h) |")
     print("|---" * (len(PHASES) + 6) + "|")
     for env_id, replan in [(env_id, replan) for env_id in args.ids for replan in schedules]:
@@ -98,18 +104,26 @@ def main() -> None:
         env = gym.make(env_id, **env_kwargs) if sim_threads is None else make_env(env_id, env_kwargs, sim_threads)
         plans = env.unwrapped.num_plans if replan is not None else 1
         cfg["reuse_iterations"] = args.reuse_iterations
-        model = DiSkilL(table[env_id]["policy"], env, seed=0, num_reference_contexts=cfg["context_batch_size"], **cfg)
-        per_it = cfg["num_experts"] * cfg["samples_per_expert"]
+        if args.algo == "bbrl":
+            model = BBRL(table[env_id]["policy"], env, seed=0, **cfg)
+            experts, per_expert = 1, cfg["samples_per_iteration"]
+        else:
+            model = DiSkilL(
+                table[env_id]["policy"], env, seed=0, num_reference_contexts=cfg["context_batch_size"], **cfg
+            )
+            experts, per_expert = cfg["num_experts"], cfg["samples_per_expert"]
+        per_it = experts * per_expert
         model.learn(warm_up * per_it)  # warm-up (thread pools, caches; with reuse: a full buffer)
         rows = []
         for _ in range(args.iterations):
             model.learn(per_it, reset_num_timesteps=False)
-            rows.append([model._timings[p] for p in PHASES] + [model._timings["iteration"]])
+            # BBRL has no context update (its phase is absent: 0)
+            rows.append([model._timings.get(p, 0.0) for p in PHASES] + [model._timings["iteration"]])
         mean = np.mean(rows, axis=0)
         share = sum(mean[2:5]) / mean[-1]
         hours = mean[-1] * table[env_id]["n_timesteps"] / per_it / 3600
         print(
-            f"| {env_id} | {cfg['num_experts']} x {cfg['samples_per_expert']} | {plans if replan else 'off'} | "
+            f"| {env_id} | {experts} x {per_expert} | {plans if replan else 'off'} | "
             + " | ".join(f"{v:.3f}" for v in mean)
             + f" | {share:.0%} | {hours:.1f} |"
         )

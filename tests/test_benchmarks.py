@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from sb3_diskill.zoo import load_hyperparams
+
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
@@ -64,6 +66,19 @@ def test_iteration_cost_benchmark_one_task() -> None:
     )
     assert "torch threads 1 (expert and critic updates: 1), simulation threads 1" in out, out  # as evaluate --threads 1
     assert re.search(r"\| diskill/Reacher5L-v0 \| 10 x 25 \|", out), out
+
+
+@pytest.mark.slow
+def test_iteration_cost_benchmark_bbrl() -> None:
+    out = run_benchmark(
+        "iteration_cost.py", "--algo", "bbrl", "--iterations", "1", "--threads-torch", "1",
+        "--ids", "diskill/Reacher5L-v0", timeout=900,
+    )  # fmt: skip
+    row = re.search(r"\| diskill/Reacher5L-v0 \| 1 x (\d+) \| off \|(.*)\|$", out, re.MULTILINE)
+    assert row is not None, out
+    assert int(row.group(1)) == load_hyperparams("bbrl")["diskill/Reacher5L-v0"]["samples_per_iteration"]
+    phases = [float(v) for v in row.group(2).split("|")[:5]]
+    assert phases[4] == 0.0 and min(phases[1:4]) > 0.0, row.group(0)  # no context update; the others ran
 
 
 @pytest.mark.slow
