@@ -22,8 +22,13 @@ velocities, actuation, sensors), and lists the geom pairs in contact per physics
 contact cuts (the ``<exclude name="nocontact_...">`` entries deleted and the collision pass enabled, as
 ``tests/test_contact_exclusions.py`` builds it), interleaved, best of ``--repeats``.
 
+``--stops`` times ``execute`` on the trained samples of every task with ``end_checks`` (table tennis) with the
+ended episodes stopped and with the whole horizon simulated, interleaved, and checks that both give the same returns
+and infos byte for byte. ``--model ENV_ID=PATH`` takes a task's samples from another Di-SkilL model (e.g. a
+campaign run's ``model.zip``, for a task without a shipped model).
+
 Run: ``python benchmarks/episodes.py [--batch 256] [--repeats 3] [--memory-batch 5000] [--ids ...] [--no-trained]
-[--profile] [--profile-episodes 16] [--exclusions]``
+[--profile] [--profile-episodes 16] [--exclusions] [--stops] [--model ENV_ID=PATH ...]``
 """
 
 from __future__ import annotations
@@ -75,8 +80,14 @@ def physics_ms(env: MuJoCoBlackBoxEnv, episodes: int, repeats: int) -> float:
     return 1e3 * _best_of(run, repeats) / episodes
 
 
+#: ``--model ENV_ID=PATH``: Di-SkilL models that replace (or stand in for missing) shipped ones
+MODEL_FILES: dict[str, Path] = {}
+
+
 def trained_model_file(env_id: str) -> Path | None:
-    """The shipped Di-SkilL model of a task, ``None`` if there is none."""
+    """The Di-SkilL model of a task: ``--model``'s, else the shipped one, ``None`` if there is none."""
+    if env_id in MODEL_FILES:
+        return MODEL_FILES[env_id]
     name = env_id.replace("/", "-")
     path = TRAINED / f"{name}_1" / f"{name}.zip"
     return path if path.is_file() else None
@@ -237,6 +248,46 @@ def bench_exclusions(env_id: str, batch: int, repeats: int) -> dict[str, float]:
     }
 
 
+def bench_stops(env_id: str, batch: int, repeats: int) -> dict[str, float]:
+    """``execute`` ms per episode (1 thread) on trained samples with the task's end checks (the ended episodes
+    stopped) and with the whole horizon simulated, and the share of physics steps the stops leave."""
+    env = gym.make(env_id, num_threads=1).unwrapped
+    contexts, params = trained_samples(env, env_id, batch)
+    steps: list[int] = []
+    run = env._rollout.run
+
+    def counting_run(initial_state, control, **kwargs):
+        steps.append(control.shape[0] * control.shape[1])
+        return run(initial_state, control, **kwargs)
+
+    env._rollout.run = counting_run
+    results, simulated = {}, {}
+    for stop in (False, True):  # warm-up, and the results and simulated steps of each
+        env.stop_at_end = stop
+        steps.clear()
+        results[stop] = env.execute(contexts, params)
+        simulated[stop] = sum(steps)
+    best = {False: np.inf, True: np.inf}
+    for _ in range(repeats):  # interleaved, so that a change of the machine's load hits both alike
+        for stop in (False, True):
+            env.stop_at_end = stop
+            t0 = time.perf_counter()
+            env.execute(contexts, params)
+            best[stop] = min(best[stop], time.perf_counter() - t0)
+    (ret_full, infos_full), (ret_stop, infos_stop) = results[False], results[True]
+    identical = ret_full.tobytes() == ret_stop.tobytes() and all(
+        np.asarray(infos_full[k]).tobytes() == np.asarray(infos_stop[k]).tobytes() for k in infos_full
+    )
+    env.close()
+    return {
+        "full": 1e3 * best[False] / batch,
+        "stops": 1e3 * best[True] / batch,
+        "simulated": simulated[True] / simulated[False],
+        "executed": float(np.mean(infos_full["executed"])),
+        "identical": float(identical),
+    }
+
+
 def _resident_bytes() -> int:
     with open("/proc/self/statm") as f:  # Linux: resident pages are the second field
         return int(f.read().split()[1]) * resource.getpagesize()
@@ -280,8 +331,23 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="mj_step timers and contacts on trained samples")
     parser.add_argument("--profile-episodes", type=int, default=16)
     parser.add_argument("--exclusions", action="store_true", help="execute with and without the contact cuts")
+    parser.add_argument(
+        "--stops", action="store_true", help="execute with the tasks' end checks and over the whole horizon"
+    )
+    parser.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="ENV_ID=PATH",
+        help="a Di-SkilL model for a task's trained samples instead of trained/diskill/'s (repeatable)",
+    )
     parser.add_argument("--probe-memory", default=None, help=argparse.SUPPRESS)  # the subprocess of peak_memory_mb
     args = parser.parse_args()
+    for entry in args.model:
+        env_id, sep, path = entry.partition("=")
+        if not sep or not Path(path).is_file():
+            parser.error(f"--model expects ENV_ID=PATH to a model file, got {entry!r}")
+        MODEL_FILES[env_id] = Path(path)
     if args.probe_memory is not None:
         print(probe_memory(args.probe_memory, args.memory_batch))
         return
@@ -350,6 +416,24 @@ def main() -> None:
             top = sorted(pairs.items(), key=lambda item: -item[1])[:8]
             listed = ", ".join(f"{a}-{b} {n:.3f}" for (a, b), n in top) or "none"
             print(f"- {env_id}: {listed}")
+    with_stops = [env_id for env_id in with_model if gym.make(env_id).unwrapped.end_checks]
+    if args.stops and with_stops:
+        print(
+            f"\nEnd checks: execute on {args.batch} trained samples, 1 thread, best of {args.repeats} (interleaved); "
+            "ms per episode"
+        )
+        print(
+            "| task | model | executed | whole horizon | with the stops | stops / whole | physics steps left "
+            "| identical |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
+        for env_id in with_stops:
+            r = bench_stops(env_id, args.batch, args.repeats)
+            print(
+                f"| {short(env_id)} | {trained_model_file(env_id)} | {r['executed']:.0%} | {r['full']:.2f} "
+                f"| {r['stops']:.2f} | {r['stops'] / r['full']:.2f} | {r['simulated']:.0%} "
+                f"| {'yes' if r['identical'] else 'NO'} |"
+            )
     if args.exclusions and with_model:
         print(
             f"\nContact cuts: execute on {args.batch} trained samples, 1 thread, best of {args.repeats} (interleaved); "

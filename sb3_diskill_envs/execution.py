@@ -11,6 +11,7 @@ vectorised, from the recorded sensors.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -21,6 +22,8 @@ STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS  # [time, qpos, qvel, act, hist
 # MuJoCo's mjMAXVAL: ``mj_fwdActuation`` zeroes every control of a physics step in which one control is NaN
 # or has |ctrl| > mjMAXVAL (warning mjWARN_BADCTRL), so such controls are never executed as given.
 MAX_CONTROL = float(mujoco.mjMAXVAL)
+#: ``ended(sensordata)`` of :meth:`BatchRollout.run_to_end`: (B, n, nsensordata) -> (B,) bool
+EndTest = Callable[[np.ndarray], np.ndarray]
 
 
 def motors_to_pd_servos(model: mujoco.MjModel, p_gains: np.ndarray, d_gains: np.ndarray) -> None:
@@ -167,6 +170,7 @@ class BatchRollout:
         self.num_threads = num_threads or os.cpu_count() or 1
         self._datas: list[mujoco.MjData] | None = None
         self._pool: mj_rollout.Rollout | None = None
+        self._check_data: mujoco.MjData | None = None
 
     def _ensure_pool(self) -> None:
         if self._pool is None:
@@ -236,6 +240,71 @@ class BatchRollout:
         )
         return (sensordata, states) if with_states else sensordata
 
+    def constraint_free(self, states: np.ndarray) -> np.ndarray:
+        """Whether MuJoCo's constraint solver has nothing to solve at each state (no contact, no active limit).
+
+        At such a state the first physics step's acceleration is the unconstrained one, whatever the solver's warm
+        start, so a rollout continued from it (whose warm start is MuJoCo's reset) is bit-identical to the
+        uninterrupted one. One ``mj_fwdPosition`` per state (about 20 us on TT): for the few boundary states of
+        :meth:`run_to_end`, not for every step.
+
+        :param states: full physics states, (B, nstate)
+        :return: (B,) bool, ``nefc == 0``
+        """
+        data = mujoco.MjData(self.model) if self._check_data is None else self._check_data
+        self._check_data = data
+        free = np.empty(states.shape[0], dtype=bool)
+        for i, state in enumerate(states):
+            mujoco.mj_setState(self.model, data, state, STATE_SPEC)
+            mujoco.mj_fwdPosition(self.model, data)
+            free[i] = data.nefc == 0
+        return free
+
+    def run_to_end(
+        self, initial_state: np.ndarray, control: np.ndarray, checks: tuple[int, ...], ended: EndTest
+    ) -> np.ndarray:
+        """Simulate a batch like :meth:`run`, but stop each episode at the first check after its end.
+
+        The batch is simulated piece by piece between the physics steps ``checks``. After each piece, ``ended``
+        tells which episodes have ended within the rows recorded so far; only the others go on, from the states
+        the piece ended in. A continued rollout starts with a reset warm start, so an episode goes on from a
+        check only where the solver has nothing to solve there (:meth:`constraint_free`); the others (a contact
+        or a joint limit active at the check, a few percent on TT) are simulated once more from the start of
+        their last piece to the horizon, without further checks. So every recorded row is bit-identical to
+        :meth:`run`'s, and the rows after an episode's stop hold NaN.
+
+        :param initial_state: full physics states, (B, nstate)
+        :param control: controls for every physics step, (B, nstep, nu)
+        :param checks: increasing physics steps in (0, nstep) after which ended episodes stop
+        :param ended: ``ended(sensordata)`` -> (B,) bool for ``sensordata`` (B, n, nsensordata), the first n rows
+            of every episode (NaN rows for episodes stopped before): whether each episode's end lies in them
+        :return: sensordata, (B, nstep, nsensordata), NaN after each episode's stop
+        """
+        batch, nstep = control.shape[:2]
+        if list(checks) != sorted(set(checks)) or any(not 0 < c < nstep for c in checks):
+            raise ValueError(f"checks must be increasing physics steps in (0, {nstep}), got {checks}")
+        sensordata = np.full((batch, nstep, self.model.nsensordata), np.nan)
+        live = np.arange(batch)  # episodes still running
+        states = np.ascontiguousarray(initial_state, dtype=np.float64)  # (L, nstate) at ``start``
+        start, again = 0, []  # again: (rows, start, states) to simulate from ``start`` to the horizon
+        for stop in (*checks, nstep):
+            if live.size == 0:
+                break
+            if stop == nstep:
+                sensordata[live, start:] = self.run(states, control[live, start:])
+                break
+            piece, trajectory = self.run(states, control[live, start:stop], with_states=True)
+            sensordata[live, start:stop] = piece
+            going = ~ended(sensordata[:, :stop])[live]  # (L,)
+            rows, at_stop = live[going], trajectory[going, -1]  # the state after step stop - 1
+            exact = self.constraint_free(at_stop)
+            if not np.all(exact):
+                again.append((rows[~exact], start, states[going][~exact]))
+            live, states, start = rows[exact], at_stop[exact], stop
+        for rows, begin, begin_states in again:
+            sensordata[rows, begin:] = self.run(begin_states, control[rows, begin:])
+        return sensordata
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.close()
@@ -244,5 +313,5 @@ class BatchRollout:
     def __getstate__(self) -> dict:
         # Thread pools and MjData are rebuilt lazily after unpickling.
         state = self.__dict__.copy()
-        state["_pool"], state["_datas"] = None, None
+        state["_pool"], state["_datas"], state["_check_data"] = None, None, None
         return state

@@ -59,6 +59,17 @@ def test_episodes_benchmark_one_task() -> None:
     assert len(row[0].strip("|").split("|")) == 9, row  # every column filled, the peak memory included
 
 
+@pytest.mark.slow  # a benchmark's smoke test (tests/test_episode_end.py checks the stops in the default suite)
+def test_episodes_benchmark_stops() -> None:
+    out = run_benchmark(
+        "episodes.py", "--batch", "8", "--repeats", "1", "--memory-batch", "0", "--no-trained", "--stops",
+        "--ids", "diskill/TableTennis-v0",
+    )  # fmt: skip
+    row = [line for line in out.splitlines() if line.startswith("| TableTennis-v0 |")]
+    assert len(row) == 1, out
+    assert row[0].rstrip().endswith("| yes |"), row  # the same returns and infos with and without the stops
+
+
 @pytest.mark.slow
 def test_iteration_cost_benchmark_one_task() -> None:
     out = run_benchmark(

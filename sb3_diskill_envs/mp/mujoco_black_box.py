@@ -160,6 +160,14 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
     events_change_physics: bool = True
     #: Whether the replanning pipeline keeps the executed desired trajectory of a batch (:meth:`planned_trajectories`).
     record_desired: bool = False
+    #: Control steps at which ``execute`` stops the episodes that have ended (:meth:`episodes_ended`): the rest of
+    #: the horizon cannot change their results, so it is not simulated (the rows after the stop hold NaN). Empty
+    #: (the default): every episode runs the whole horizon. The results are bit-identical either way
+    #: (:meth:`~sb3_diskill_envs.execution.BatchRollout.run_to_end`).
+    end_checks: tuple[int, ...] = ()
+    #: False simulates the whole horizon in ``execute`` even where the task has :attr:`end_checks` (an instance
+    #: may set it, e.g. to time or test the stops).
+    stop_at_end: bool = True
     render_camera: str | None = None
     model_file: str
     frame_skip: int
@@ -207,7 +215,14 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         self._rollout = BatchRollout(self.model, num_threads=num_threads)
         # Episodes per simulated chunk of ``execute``: the memory budget, but at least 8 per thread so that
         # the threads stay busy until a chunk's end.
-        episode_bytes = 8 * (self.horizon * self.frame_skip + 1) * (self.model.nsensordata + 2 * self.model.nu)
+        row_floats = self.model.nsensordata + 2 * self.model.nu
+        if self.end_checks:  # the pieces between the checks also record their states
+            row_floats += mujoco.mj_stateSize(self.model, STATE_SPEC)
+            if list(self.end_checks) != sorted(set(self.end_checks)) or not 0 < self.end_checks[0]:
+                raise ValueError(f"end_checks must be increasing control steps > 0, got {self.end_checks}")
+            if self.end_checks[-1] >= self.horizon:
+                raise ValueError(f"end_checks must lie before the horizon {self.horizon}, got {self.end_checks}")
+        episode_bytes = 8 * (self.horizon * self.frame_skip + 1) * row_floats
         self.chunk_size = max(CHUNK_BYTES // episode_bytes, 8 * self._rollout.num_threads)
         self._sensors = sensor_slices(self.model)
         jnt = self.model.actuator_trnid[:, 0]  # (D,) tracked joints
@@ -422,7 +437,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             returns[~valid] = self.invalid_returns(violation[~valid])
         if np.any(valid):
             control = self._hold_for_frame_skip(servo[valid])
-            sensordata = self._rollout.run(self.initial_states(contexts[valid]), control)
+            sensordata = self._simulate_to_end(self.initial_states(contexts[valid]), control)
             record = EpisodeRecord(sensordata, self._sensors, self.frame_skip)
             ret_valid, terms = self.episode_returns(contexts[valid], record)
             returns[valid] = ret_valid
@@ -432,6 +447,32 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
                     infos[key] = np.zeros((batch, *np.shape(value)[1:]), dtype=np.asarray(value).dtype)
                 infos[key][valid] = value
         return returns, infos
+
+    def _simulate_to_end(self, states: np.ndarray, control: np.ndarray) -> np.ndarray:
+        """The sensors of ``execute``'s episodes: the whole horizon, or each episode up to the first of the
+        :attr:`end_checks` after its end (NaN after it) where the task has them and :attr:`stop_at_end`.
+
+        :param states: initial states, (B, nstate)
+        :param control: servo controls of every physics step, (B, T * frame_skip + 1, nu)
+        :return: (B, T * frame_skip + 1, nsensordata)
+        """
+        if not (self.stop_at_end and self.end_checks):
+            return self._rollout.run(states, control)
+        checks = tuple(self.frame_skip * k for k in self.end_checks)
+
+        def ended(sensordata: np.ndarray) -> np.ndarray:
+            return self.episodes_ended(EpisodeRecord(sensordata, self._sensors, self.frame_skip))
+
+        return self._rollout.run_to_end(states, control, checks, ended)
+
+    def episodes_ended(self, record: EpisodeRecord) -> np.ndarray:
+        """Task hook of :attr:`end_checks`: whether each episode's end lies within the rows of a partial record,
+        so that no later row can change its return or infos. Rows of episodes stopped before hold NaN.
+
+        :param record: the first n physics rows of every episode, (B, n, nsensordata)
+        :return: (B,) bool
+        """
+        raise NotImplementedError(f"{type(self).__name__} has end_checks but no episodes_ended")
 
     def record_executed(self, contexts: np.ndarray, params: np.ndarray) -> EpisodeRecord:
         """The sensors of a batch of episodes at every physics step, as ``execute`` runs them, for analysis.

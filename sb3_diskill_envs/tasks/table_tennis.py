@@ -173,9 +173,12 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     ## Episode end
     When the ball lands on the floor without a hit, when it lands on the floor or the table after a hit, or
     after 350 control steps of 8 ms (2 ms x frame skip 4): 2.8 s, as in the release (its black-box wrapper's
-    duration is the 350 steps x 8 ms). The simulation always runs the whole horizon; the return only uses the
-    rows up to the end, and ``trajectory_length`` is the number of physics steps up to the end. Contacts are
-    read from MuJoCo contact sensors at every physics step.
+    duration is the 350 steps x 8 ms). The return only uses the rows up to the end, and ``trajectory_length`` is
+    the number of physics steps up to the end. Contacts are read from MuJoCo contact sensors at every physics
+    step. ``execute`` stops simulating an episode at the first of its ``end_checks`` (every 10 control steps from
+    step 140) after the end, with returns and infos bit-identical to the whole horizon's
+    (:meth:`~sb3_diskill_envs.execution.BatchRollout.run_to_end`; ``env.unwrapped.stop_at_end = False``
+    simulates the whole horizon); rendering and ``record_executed`` always run the whole horizon.
 
     ## Arguments
     - ``variant``: ``"release"`` (default) reproduces the authors' released environment; ``"paper"`` the
@@ -227,6 +230,10 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
     d_gains = 0.5 * np.array([0.1, 0.4, 0.2, 0.4, 0.1, 0.4, 0.1])
     reward_terms = REWARD_TERMS
     mode_names = MODE_NAMES
+    # Episodes end at about half the horizon once the ball is hit (trained TT-H samples: 41-78% for 5-95% of them;
+    # a missed serve lands on the floor at 56%): from 40% on, execute stops the ended ones every 10 control steps,
+    # which leaves 54% (TT-H) to 60% (TT) of the physics steps to simulate (docs/COSTS.md).
+    end_checks = tuple(range(140, HORIZON, 10))
     #: whether the ball's initial x-velocity is part of the context (TT-H)
     random_velocity = False
 
@@ -393,6 +400,15 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
         for key, dtype in DIAGNOSTICS.items():  # the same keys whether or not any trajectory was executed
             infos.setdefault(key, np.zeros(returns.shape[0], dtype=dtype))
         return returns, infos
+
+    def episodes_ended(self, record: EpisodeRecord) -> np.ndarray:
+        """Whether each episode's end (:func:`episode_events`: the landing after a hit, else the ball on the floor)
+        lies within the record's rows: the return and infos use no later row."""
+        racket, table, floor = (
+            record.sensordata[..., record.slices[f"ball_{n}_contact"]][..., 0] > 0 for n in ("racket", "table", "floor")
+        )  # (B, n) each; NaN rows (episodes stopped before) read False
+        events = episode_events(racket, table, floor)
+        return np.where(events["hit"], events["landed"], floor.any(axis=1))
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         _, _, goal = self._split(contexts)
