@@ -253,20 +253,12 @@ def bench_stops(env_id: str, batch: int, repeats: int) -> dict[str, float]:
     stopped) and with the whole horizon simulated, and the share of physics steps the stops leave."""
     env = gym.make(env_id, num_threads=1).unwrapped
     contexts, params = trained_samples(env, env_id, batch)
-    steps: list[int] = []
-    run = env._rollout.run
-
-    def counting_run(initial_state, control, **kwargs):
-        steps.append(control.shape[0] * control.shape[1])
-        return run(initial_state, control, **kwargs)
-
-    env._rollout.run = counting_run
     results, simulated = {}, {}
     for stop in (False, True):  # warm-up, and the results and simulated steps of each
         env.stop_at_end = stop
-        steps.clear()
+        before = env._rollout.steps_simulated
         results[stop] = env.execute(contexts, params)
-        simulated[stop] = sum(steps)
+        simulated[stop] = env._rollout.steps_simulated - before
     best = {False: np.inf, True: np.inf}
     for _ in range(repeats):  # interleaved, so that a change of the machine's load hits both alike
         for stop in (False, True):

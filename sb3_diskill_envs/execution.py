@@ -171,6 +171,8 @@ class BatchRollout:
         self._datas: list[mujoco.MjData] | None = None
         self._pool: mj_rollout.Rollout | None = None
         self._check_data: mujoco.MjData | None = None
+        #: episodes x physics steps simulated by this object so far (what the stops of :meth:`run_to_end` save)
+        self.steps_simulated = 0
 
     def _ensure_pool(self) -> None:
         if self._pool is None:
@@ -224,6 +226,7 @@ class BatchRollout:
             return (sensordata, states) if with_states else sensordata
         self._ensure_pool()
         assert self._pool is not None and self._datas is not None
+        self.steps_simulated += batch * nstep
         datas = self._datas if self.num_threads > 1 else self._datas[:1]
         self._pool.rollout(
             [self.model] * batch,

@@ -53,31 +53,16 @@ def _tth_samples(tt_samples: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray,
     return tth_contexts[valid], np.tile(params, (3, 1))[valid]
 
 
-def _simulated_steps(env) -> list[int]:
-    """Count the episode x physics steps that the env's rollouts simulate."""
-    counted: list[int] = []
-    run = env._rollout.run
-
-    def counting_run(initial_state, control, **kwargs):
-        counted.append(control.shape[0] * control.shape[1])
-        return run(initial_state, control, **kwargs)
-
-    env._rollout.run = counting_run
-    return counted
-
-
 @pytest.mark.parametrize("env_id", ["diskill/TableTennis-v0", "diskill/TableTennisHard-v0"])
 def test_execute_with_stops_is_bit_identical(env_id, tt_samples):
     contexts, params = tt_samples if env_id == "diskill/TableTennis-v0" else _tth_samples(tt_samples)
     env = gym.make(env_id, num_threads=1).unwrapped
     assert env.end_checks and env.stop_at_end
-    counted = _simulated_steps(env)
     ret_stop, infos_stop = env.execute(contexts, params)
-    stopped_steps = sum(counted)
+    stopped_steps = env._rollout.steps_simulated
     env.stop_at_end = False
-    counted.clear()
     ret_full, infos_full = env.execute(contexts, params)
-    full_steps = sum(counted)
+    full_steps = env._rollout.steps_simulated - stopped_steps
 
     assert infos_full["executed"].mean() > 0.7 and infos_full["hit_ball"].mean() > 0.3  # hits, landings, misses
     assert ret_stop.tobytes() == ret_full.tobytes()
