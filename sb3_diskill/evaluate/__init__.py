@@ -34,6 +34,11 @@ importable on the cluster's nodes, and the run folders come back to this machine
 system is needed; ``auto`` needs a running cluster, ``ray start --head``). ``--workers 0`` runs everything in
 this process, one after another.
 
+A campaign of several command lines (other tasks, budgets or results folders) runs in one pool of workers with
+``--queue FILE``: one command line per line of the file, every line's runs in the file's order, each line with its
+own folder, log and aggregation (:mod:`sb3_diskill.evaluate.campaign_file`); the pool's flags (``--workers``,
+``--time-limit``, ``--runs-per-process``, ``--ray-address``) go beside ``--queue``.
+
 Hyperparameters: the entry of the env id in ``sb3_diskill/hyperparams/<algo>.yml`` (rl-zoo3 format;
 the ``default`` entry otherwise; ``lindiskill`` falls back to ``diskill.yml`` with ``LinearMPPolicy``),
 then ``--budget`` (replaces ``n_timesteps``) and ``--hyperparams-overrides key=value`` (or rl-zoo3's
@@ -78,7 +83,7 @@ Example::
 """
 
 from sb3_diskill.evaluate.aggregate import aggregate, collect_runs, permutation_test
-from sb3_diskill.evaluate.cli import RunLog, main, parse_args
+from sb3_diskill.evaluate.cli import RunLog, main, parse_args, run_queue
 from sb3_diskill.evaluate.launch import run_experiments, run_one_collect
 from sb3_diskill.evaluate.runs import RunProgress, make_env, run_one
 from sb3_diskill.evaluate.specs import (
@@ -124,4 +129,5 @@ __all__ = [
     "run_experiments",
     "run_one",
     "run_one_collect",
+    "run_queue",
 ]

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from sb3_diskill.evaluate.aggregate import aggregate
+from sb3_diskill.evaluate.campaign_file import POOL_FLAGS, read_queue, refuse_shared_runs
 from sb3_diskill.evaluate.checkpoints import CHECKPOINT_NAME
 from sb3_diskill.evaluate.export import export_trained
 from sb3_diskill.evaluate.launch import run_experiments
@@ -19,24 +21,37 @@ from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, RunSpec, 
 
 # ------------------------------------------------------------------------------------ logging
 class RunLog:
-    """Print and append to ``<out>/evaluate.log``."""
+    """Print and append to ``<out>/evaluate.log`` (to each of several logs: a queue's lines about all its runs).
 
-    def __init__(self, path: Path | None) -> None:
-        self.path = path
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
+    :param path: the log file, several, or None (print only)
+    """
+
+    def __init__(self, path: Path | Sequence[Path] | None) -> None:
+        self.paths = [] if path is None else [path] if isinstance(path, Path) else list(path)
+        for log in self.paths:
+            log.parent.mkdir(parents=True, exist_ok=True)
 
     def __call__(self, message: str) -> None:
         line = f"[{time.strftime('%H:%M:%S')}] {message}"
         print(line, flush=True)
-        if self.path is not None:
-            with open(self.path, "a") as f:
+        for log in self.paths:
+            with open(log, "a") as f:
                 f.write(line + "\n")
 
 
-def make_parser() -> argparse.ArgumentParser:
-    """The command line's parser (its flags; :func:`parse_args` checks their values)."""
-    parser = argparse.ArgumentParser(
+class _LineParser(argparse.ArgumentParser):
+    """The parser of a campaign file's line: an error raises instead of exiting (the queue names the line)."""
+
+    def error(self, message: str) -> NoReturn:
+        raise ValueError(message)
+
+
+def make_parser(parser_class: type[argparse.ArgumentParser] = argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The command line's parser (its flags; :func:`parse_args` checks their values).
+
+    :param parser_class: the parser's class (a campaign file's lines raise on errors instead of exiting)
+    """
+    parser = parser_class(
         prog="python -m sb3_diskill.evaluate",
         description="Multi-seed training + evaluation (paper protocol) and IQM/bootstrap-CI aggregation.",
     )
@@ -60,7 +75,7 @@ def make_parser() -> argparse.ArgumentParser:
         help="of those, measured for diversity (0: none; default: a fifth of the default contexts, min(100, max(2, "
         "budget // 1000)); a resumed or extended run keeps its config.json's)",
     )
-    parser.add_argument("--out", required=True, help="results folder")
+    parser.add_argument("--out", help="results folder (required unless --queue)")
     parser.add_argument("--workers", type=int, help="parallel processes (default: CPU cores; 0: in this process)")
     parser.add_argument("--threads", type=int, default=1, help="torch and simulation threads per run")
     parser.add_argument(
@@ -114,6 +129,12 @@ def make_parser() -> argparse.ArgumentParser:
         "--bootstrap", choices=("auto", "rliable", "numpy"), default="auto", help="bootstrap implementation"
     )
     parser.add_argument("--verbose", type=int, default=0, help="verbosity of each run (1: SB3 logs on stdout)")
+    parser.add_argument(
+        "--queue",
+        metavar="FILE",
+        help="a campaign file: one command line (these flags) per line, every line's runs in one pool of workers, in "
+        "the file's order; beside it only " + ", ".join("--" + d.replace("_", "-") for d in POOL_FLAGS),
+    )
     return parser
 
 
@@ -124,32 +145,64 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """
     parser = make_parser()
     args = parser.parse_args(argv)
+    check_args(parser, args)
+    return args
+
+
+def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Check a parsed command line's values (a bad one is ``parser.error``: argparse's usage error).
+
+    :param parser: the parser that parsed it
+    :param args: its arguments
+    """
+    if args.queue is not None:
+        given = [key for key in vars(args) if key not in ("queue", *POOL_FLAGS) and value_given(parser, args, key)]
+        if given:
+            flags = ", ".join("--" + key.replace("_", "-") for key in given)
+            parser.error(f"--queue takes the runs' flags from its file's lines, not beside it: {flags}")
+        _check_pool_flags(parser, args)
+        return
+    if args.out is None:
+        parser.error("--out is required (or --queue FILE)")
     if not args.aggregate_only and (not args.algos or not args.envs):
         parser.error("--algos and --envs are required unless --aggregate-only")
     if args.aggregate_only and not Path(args.out).is_dir():
         parser.error(f"--out {args.out}: no such folder (--aggregate-only reads the runs in it)")
     if args.n_diversity_contexts is not None and args.n_diversity_contexts < 0:
         parser.error(f"--n-diversity-contexts must be >= 0, got {args.n_diversity_contexts}")
-    for name in ("seeds", "threads", "n_eval_contexts", "reps", "runs_per_process"):  # None: the budget's default
+    for name in ("seeds", "threads", "n_eval_contexts", "reps"):  # None: the budget's default
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("budget", "eval_freq"):  # None: the YAML's n_timesteps / budget // 10
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.workers is not None and args.workers < 0:
-        parser.error(f"--workers must be >= 0 (0: in this process), got {args.workers}")
+    _check_pool_flags(parser, args)
     for name in ("resume", "extend"):
         if getattr(args, name) and args.overwrite:
             parser.error(f"--{name} continues runs and --overwrite starts them anew: give one of them")
     if args.extend and args.aggregate_only:
         parser.error("--extend runs runs: not with --aggregate-only")
-    for name in ("time_limit", "checkpoint_interval"):
+    for name in ("checkpoint_interval",):
         value = getattr(args, name)
         if value is not None and not value > 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0 seconds, got {value}")
     if not 0 < args.confidence < 1:
         parser.error(f"--confidence must be in (0, 1), got {args.confidence}")
-    return args
+
+
+def value_given(parser: argparse.ArgumentParser, args: argparse.Namespace, key: str) -> bool:
+    """Whether the command line gave the flag of ``key`` (its value differs from the parser's default)."""
+    return getattr(args, key) != parser.get_default(key)
+
+
+def _check_pool_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Check the flags of the pool of workers (the whole command's, with or without ``--queue``)."""
+    if args.workers is not None and args.workers < 0:
+        parser.error(f"--workers must be >= 0 (0: in this process), got {args.workers}")
+    if args.runs_per_process is not None and args.runs_per_process < 1:
+        parser.error(f"--runs-per-process must be >= 1, got {args.runs_per_process}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        parser.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
 
 
 class _Refused(Exception):
@@ -235,8 +288,8 @@ def plan_runs(args: argparse.Namespace, specs: Sequence[RunSpec], log: RunLog) -
     return todo
 
 
-def train_runs(args: argparse.Namespace, out: Path, log: RunLog) -> list[dict[str, Any]]:
-    """Build the runs the command line describes, decide which to start, run them; their summaries.
+def _planned(args: argparse.Namespace, out: Path, log: RunLog) -> list[RunSpec]:
+    """The runs of one command line to start: its specs built and planned.
 
     :raises _Refused: a bad task or hyperparameter (:func:`~sb3_diskill.evaluate.specs.build_specs`), or a run that
         cannot start as asked (:func:`plan_runs`)
@@ -250,11 +303,20 @@ def train_runs(args: argparse.Namespace, out: Path, log: RunLog) -> list[dict[st
         specs = build_specs(args, log)
     except ValueError as error:
         raise _Refused(str(error)) from error
-    todo = plan_runs(args, specs, log)
-    start = time.perf_counter()
-    summaries = run_experiments(todo, args.workers, args.ray_address, log, args.runs_per_process)
+    return plan_runs(args, specs, log)
+
+
+def _tally(summaries: Sequence[dict[str, Any]]) -> tuple[int, int]:
+    """(failed, paused) among run summaries."""
     failed = sum(s.get("status") not in ("ok", "paused") for s in summaries)
-    paused = sum(s.get("status") == "paused" for s in summaries)
+    return failed, sum(s.get("status") == "paused" for s in summaries)
+
+
+def _run(todo: list[RunSpec], args: argparse.Namespace, log: RunLog, log_for: Any = None) -> list[dict[str, Any]]:
+    """Run the planned runs in the command's pool; their summaries (logged as a count at the end)."""
+    start = time.perf_counter()
+    summaries = run_experiments(todo, args.workers, args.ray_address, log, args.runs_per_process, log_for=log_for)
+    failed, paused = _tally(summaries)
     log(
         f"{len(summaries) - failed - paused} runs done, {paused} paused (continue with --resume), {failed} failed, "
         f"in {time.perf_counter() - start:.1f} s"
@@ -262,25 +324,16 @@ def train_runs(args: argparse.Namespace, out: Path, log: RunLog) -> list[dict[st
     return summaries
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m sb3_diskill.evaluate``: train and evaluate the runs (unless ``--aggregate-only``), aggregate the
-    folder, export the best seeds where asked.
+def train_runs(args: argparse.Namespace, out: Path, log: RunLog) -> list[dict[str, Any]]:
+    """Build the runs the command line describes, decide which to start, run them; their summaries.
 
-    :param argv: the arguments (None: ``sys.argv[1:]``)
-    :return: the exit status: 0, 1 (a run failed, or nothing to aggregate), 2 (a run cannot start as asked)
+    :raises _Refused: as :func:`_planned`
     """
-    args = parse_args(argv)
-    out = Path(args.out)
-    log = RunLog(out / "evaluate.log")
-    failed = paused = 0
-    if not args.aggregate_only:
-        try:
-            summaries = train_runs(args, out, log)
-        except _Refused as refused:
-            log(f"error: {refused}")
-            return 2
-        failed = sum(s.get("status") not in ("ok", "paused") for s in summaries)
-        paused = sum(s.get("status") == "paused" for s in summaries)
+    return _run(_planned(args, out, log), args, log)
+
+
+def _finish(args: argparse.Namespace, out: Path, log: RunLog, failed: int, paused: int) -> int:
+    """Aggregate the folder after the runs (or alone), export the best seeds where asked; the exit status."""
     try:
         # after runs, the folder's results.md covers every run in it: a campaign that adds an algorithm to a folder
         # keeps the others in its table; --aggregate-only aggregates what --algos / --envs name
@@ -306,3 +359,73 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.export_trained:
         export_trained(out, Path(args.export_trained), gif=not args.no_gif, log=log, algos=args.algos, envs=args.envs)
     return 1 if failed else 0
+
+
+def run_queue(args: argparse.Namespace) -> int:
+    """``--queue FILE``: every line's runs in one pool, in the file's order; then each line's folder aggregated
+    (:mod:`~sb3_diskill.evaluate.campaign_file`).
+
+    :param args: the command line (``--queue`` and the pool's flags)
+    :return: the exit status: 0, 1 (a run failed, or a folder had nothing to aggregate), 2 (the file or a run
+        cannot start as asked: nothing is run)
+    """
+    path = Path(args.queue)
+    try:
+        line_parser = make_parser(_LineParser)
+        lines = read_queue(path, line_parser, lambda line: check_args(line_parser, line))
+    except ValueError as error:
+        print(f"python -m sb3_diskill.evaluate: error: {error}", file=sys.stderr, flush=True)
+        return 2
+    logs = {Path(line.out): RunLog(Path(line.out) / "evaluate.log") for _, line in lines}
+    queue_log = RunLog([Path(out) / "evaluate.log" for out in logs])
+    queue_log(f"evaluate --queue {path}: {len(lines)} command lines into {', '.join(map(str, logs))}")
+    deadline = None if args.time_limit is None else time.time() + args.time_limit
+    todo: list[RunSpec] = []
+    planned: list[tuple[int, list[str]]] = []
+    folder_of: dict[str, Path] = {}
+    try:
+        for number, line in lines:
+            line.time_limit = args.time_limit
+            runs = _planned(line, Path(line.out), logs[Path(line.out)])
+            for spec in runs:
+                spec.deadline = deadline  # one deadline for the whole queue
+                folder_of[spec.run_dir] = Path(line.out)
+            planned.append((number, [spec.run_dir for spec in runs]))
+            todo += runs
+        refuse_shared_runs(planned, path)
+    except (_Refused, ValueError) as refused:
+        queue_log(f"error: {refused}")
+        return 2
+    summaries = _run(todo, args, queue_log, log_for=lambda spec: logs[folder_of[spec["run_dir"]]])
+    status, finished = 0, set()
+    for _, line in lines:
+        out = Path(line.out)
+        if out in finished:  # a folder named by several lines is aggregated once (it covers every run in it)
+            continue
+        finished.add(out)
+        failed, paused = _tally([s for s in summaries if folder_of.get(s.get("run_dir", "")) == out])
+        status = max(status, _finish(line, out, logs[out], failed, paused))
+    return status
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m sb3_diskill.evaluate``: train and evaluate the runs (unless ``--aggregate-only``), aggregate the
+    folder, export the best seeds where asked; with ``--queue``, the same for every line of a campaign file.
+
+    :param argv: the arguments (None: ``sys.argv[1:]``)
+    :return: the exit status: 0, 1 (a run failed, or nothing to aggregate), 2 (a run cannot start as asked)
+    """
+    args = parse_args(argv)
+    if args.queue is not None:
+        return run_queue(args)
+    out = Path(args.out)
+    log = RunLog(out / "evaluate.log")
+    failed = paused = 0
+    if not args.aggregate_only:
+        try:
+            summaries = train_runs(args, out, log)
+        except _Refused as refused:
+            log(f"error: {refused}")
+            return 2
+        failed, paused = _tally(summaries)
+    return _finish(args, out, log, failed, paused)

@@ -116,6 +116,7 @@ def run_experiments(
     ray_address: str | None = None,
     log: Callable[[str], None] = print,
     runs_per_process: int | None = None,
+    log_for: Callable[[dict[str, Any]], Callable[[str], None]] | None = None,
 ) -> list[dict[str, Any]]:
     """Run every spec: in local spawned processes, in this process (``workers=0``) or on Ray.
 
@@ -130,20 +131,28 @@ def run_experiments(
         envs: seconds) is paid once. Every run seeds its model, envs and generators itself, so a reused
         process gives the numbers of a fresh one (``workers=0`` runs all runs in this one process). 1: every
         run in a fresh process. Python 3.10 always reuses.
-    :return: one summary per run, in completion order
+    :param log_for: where a run's own lines go, given its spec (as a dict; default: ``log``): a queue of several
+        results folders logs each run into its folder's log
+    :return: one summary per run, in completion order, each with its ``run_dir``
     """
     reset_stop()  # a SIGTERM of an earlier campaign in this process does not stop this one
     specs = [asdict(spec) for spec in specs]
     summaries: list[dict[str, Any]] = []
     if not specs:
         return summaries
+
+    def done(spec: dict[str, Any], summary: dict[str, Any]) -> None:
+        summary.setdefault("run_dir", spec["run_dir"])  # (in memory only: summary.json is the run's)
+        summaries.append(summary)
+        (log if log_for is None else log_for(spec))(_describe(summary))
+
     if ray_address is not None:
-        return _run_ray(specs, workers, ray_address, log)
+        _run_ray(specs, workers, ray_address, log, done)
+        return summaries
     if workers == 0:
         with _on_sigterm(request_stop):  # the running run pauses itself (RunCheckpoint chains to this)
             for spec in specs:
-                summaries.append(run_one(spec))
-                log(_describe(summaries[-1]))
+                done(spec, run_one(spec))
         return summaries
     workers = min(len(specs), workers or os.cpu_count() or 1)
     threads = max(spec["threads"] for spec in specs)
@@ -178,8 +187,7 @@ def run_experiments(
                     except Exception as error:  # noqa: BLE001  (the worker process itself died)
                         summary = {**{k: spec[k] for k in ("algo", "env_id", "seed")}, "status": "error"}
                         summary["error"] = repr(error)
-                summaries.append(summary)
-                log(_describe(summary))
+                done(spec, summary)
     return summaries
 
 
@@ -201,7 +209,13 @@ def _on_sigterm(handler: Callable[[], None]) -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log: Callable[[str], None]) -> list:
+def _run_ray(
+    specs: list[dict[str, Any]],
+    workers: int | None,
+    address: str,
+    log: Callable[[str], None],
+    done: Callable[[dict[str, Any], dict[str, Any]], None],
+) -> None:
     try:
         import ray  # optional: the extra sb3-diskill[ray]
     except ImportError as error:
@@ -231,7 +245,6 @@ def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log
         else:
             clear_outputs(run_dir)  # the worker starts afresh: nothing of an earlier attempt may stay here
             pending[task.remote(spec)] = spec
-    summaries = []
     while pending:
         done, _ = ray.wait(list(pending), num_returns=1)
         spec = pending.pop(done[0])
@@ -242,6 +255,4 @@ def _run_ray(specs: list[dict[str, Any]], workers: int | None, address: str, log
         _write_files(Path(spec["run_dir"]), summary.pop("files", {}))
         if summary.get("status") == "ok":
             (Path(spec["run_dir"]) / CHECKPOINT_NAME).unlink(missing_ok=True)
-        summaries.append(summary)
-        log(_describe(summary))
-    return summaries
+        done(spec, summary)
