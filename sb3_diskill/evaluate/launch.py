@@ -141,18 +141,18 @@ def run_experiments(
     if not specs:
         return summaries
 
-    def done(spec: dict[str, Any], summary: dict[str, Any]) -> None:
+    def finished(spec: dict[str, Any], summary: dict[str, Any]) -> None:
         summary.setdefault("run_dir", spec["run_dir"])  # (in memory only: summary.json is the run's)
         summaries.append(summary)
         (log if log_for is None else log_for(spec))(_describe(summary))
 
     if ray_address is not None:
-        _run_ray(specs, workers, ray_address, log, done)
+        _run_ray(specs, workers, ray_address, log, finished)
         return summaries
     if workers == 0:
         with _on_sigterm(request_stop):  # the running run pauses itself (RunCheckpoint chains to this)
             for spec in specs:
-                done(spec, run_one(spec))
+                finished(spec, run_one(spec))
         return summaries
     workers = min(len(specs), workers or os.cpu_count() or 1)
     threads = max(spec["threads"] for spec in specs)
@@ -187,7 +187,7 @@ def run_experiments(
                     except Exception as error:  # noqa: BLE001  (the worker process itself died)
                         summary = {**{k: spec[k] for k in ("algo", "env_id", "seed")}, "status": "error"}
                         summary["error"] = repr(error)
-                done(spec, summary)
+                finished(spec, summary)
     return summaries
 
 
@@ -214,7 +214,7 @@ def _run_ray(
     workers: int | None,
     address: str,
     log: Callable[[str], None],
-    done: Callable[[dict[str, Any], dict[str, Any]], None],
+    finished: Callable[[dict[str, Any], dict[str, Any]], None],
 ) -> None:
     try:
         import ray  # optional: the extra sb3-diskill[ray]
@@ -255,4 +255,4 @@ def _run_ray(
         _write_files(Path(spec["run_dir"]), summary.pop("files", {}))
         if summary.get("status") == "ok":
             (Path(spec["run_dir"]) / CHECKPOINT_NAME).unlink(missing_ok=True)
-        done(spec, summary)
+        finished(spec, summary)
