@@ -37,7 +37,8 @@ this process, one after another.
 A campaign of several command lines (other tasks, budgets or results folders) runs in one pool of workers with
 ``--queue FILE``: one command line per line of the file, every line's runs in the file's order, each line with its
 own folder, log and aggregation (:mod:`sb3_diskill.evaluate.campaign_file`); the pool's flags (``--workers``,
-``--time-limit``, ``--runs-per-process``, ``--ray-address``) go beside ``--queue``.
+``--time-limit``, ``--runs-per-process``, ``--ray-address``) go beside ``--queue``. ``--status`` (with or without
+``--queue``) prints where each run stands and runs nothing (:mod:`sb3_diskill.evaluate.status`).
 
 Hyperparameters: the entry of the env id in ``sb3_diskill/hyperparams/<algo>.yml`` (rl-zoo3 format;
 the ``default`` entry otherwise; ``lindiskill`` falls back to ``diskill.yml`` with ``LinearMPPolicy``),

@@ -21,7 +21,7 @@ from pathlib import Path
 #: the flags of the pool, given beside ``--queue`` and in no line (argparse destinations)
 POOL_FLAGS = ("workers", "ray_address", "runs_per_process", "time_limit")
 #: flags that make no sense in a line: a line trains its runs
-LINE_REFUSED = ("queue", "aggregate_only", *POOL_FLAGS)
+LINE_REFUSED = ("queue", "aggregate_only", "status", *POOL_FLAGS)
 
 
 def _flag(dest: str) -> str:

@@ -17,6 +17,7 @@ from sb3_diskill.evaluate.export import export_trained
 from sb3_diskill.evaluate.launch import run_experiments
 from sb3_diskill.evaluate.runs import extendable_budget, keep_saved_settings, resume_mismatch
 from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, RunSpec, build_specs
+from sb3_diskill.evaluate.status import format_status, run_status
 
 
 # ------------------------------------------------------------------------------------ logging
@@ -130,6 +131,12 @@ def make_parser(parser_class: type[argparse.ArgumentParser] = argparse.ArgumentP
     )
     parser.add_argument("--verbose", type=int, default=0, help="verbosity of each run (1: SB3 logs on stdout)")
     parser.add_argument(
+        "--status",
+        action="store_true",
+        help="print where each run stands (state, episodes, latest evaluation, rate, hours left) and exit; runs "
+        "nothing and writes nothing (with --queue: every line's runs)",
+    )
+    parser.add_argument(
         "--queue",
         metavar="FILE",
         help="a campaign file: one command line (these flags) per line, every line's runs in one pool of workers, in "
@@ -156,7 +163,8 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
     :param args: its arguments
     """
     if args.queue is not None:
-        given = [key for key in vars(args) if key not in ("queue", *POOL_FLAGS) and value_given(parser, args, key)]
+        beside = ("queue", "status", *POOL_FLAGS)
+        given = [key for key in vars(args) if key not in beside and value_given(parser, args, key)]
         if given:
             flags = ", ".join("--" + key.replace("_", "-") for key in given)
             parser.error(f"--queue takes the runs' flags from its file's lines, not beside it: {flags}")
@@ -166,6 +174,8 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
         parser.error("--out is required (or --queue FILE)")
     if not args.aggregate_only and (not args.algos or not args.envs):
         parser.error("--algos and --envs are required unless --aggregate-only")
+    if args.status and args.aggregate_only:
+        parser.error("--status reads the runs of --algos / --envs: not with --aggregate-only")
     if args.aggregate_only and not Path(args.out).is_dir():
         parser.error(f"--out {args.out}: no such folder (--aggregate-only reads the runs in it)")
     if args.n_diversity_contexts is not None and args.n_diversity_contexts < 0:
@@ -361,6 +371,20 @@ def _finish(args: argparse.Namespace, out: Path, log: RunLog, failed: int, pause
     return 1 if failed else 0
 
 
+def print_status(args: argparse.Namespace, title: str) -> list[Any]:
+    """Print where the runs of one command line stand (:mod:`~sb3_diskill.evaluate.status`); their statuses.
+
+    :raises _Refused: a bad task or hyperparameter
+    """
+    try:
+        specs = build_specs(args, lambda message: None)
+    except ValueError as error:
+        raise _Refused(str(error)) from error
+    statuses = [run_status(spec) for spec in specs]
+    print(format_status(statuses, title) + "\n", flush=True)
+    return statuses
+
+
 def run_queue(args: argparse.Namespace) -> int:
     """``--queue FILE``: every line's runs in one pool, in the file's order; then each line's folder aggregated
     (:mod:`~sb3_diskill.evaluate.campaign_file`).
@@ -376,6 +400,14 @@ def run_queue(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"python -m sb3_diskill.evaluate: error: {error}", file=sys.stderr, flush=True)
         return 2
+    if args.status:
+        try:
+            statuses = [s for n, line in lines for s in print_status(line, f"**{path} line {n}** ({line.out})")]
+        except _Refused as refused:
+            print(f"python -m sb3_diskill.evaluate: error: {refused}", file=sys.stderr, flush=True)
+            return 2
+        print(format_status(statuses, f"**{path}, all lines**").split("\n")[-1], flush=True)
+        return 0
     logs = {Path(line.out): RunLog(Path(line.out) / "evaluate.log") for _, line in lines}
     queue_log = RunLog([Path(out) / "evaluate.log" for out in logs])
     queue_log(f"evaluate --queue {path}: {len(lines)} command lines into {', '.join(map(str, logs))}")
@@ -418,6 +450,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     if args.queue is not None:
         return run_queue(args)
+    if args.status:
+        try:
+            print_status(args, f"**{args.out}**")
+        except _Refused as refused:
+            print(f"python -m sb3_diskill.evaluate: error: {refused}", file=sys.stderr, flush=True)
+            return 2
+        return 0
     out = Path(args.out)
     log = RunLog(out / "evaluate.log")
     failed = paused = 0

@@ -1,0 +1,136 @@
+"""``evaluate ... --status``: where each run of a command (or of a campaign file's lines) stands; nothing is run.
+
+Read from the run folders only: ``attempts.jsonl`` (one line per start and end of an attempt, with the episodes and
+the wall time), ``summary.json`` (a finished run) and ``evaluations.npz`` (the latest evaluation). The rate of a run
+is that of its last ended attempt that trained (episodes per second of wall time), so the hours left hold for the
+machine and the company that attempt had; a run that has not ended an attempt yet has none.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sb3_diskill.evaluate.specs import RunSpec
+
+
+@dataclass
+class RunStatus:
+    """Where one run stands.
+
+    :param name: algorithm, task and seed
+    :param state: ``finished``, ``paused``, ``started`` (an attempt began and has not ended: running now, or killed),
+        ``to extend`` (finished at a smaller budget) or ``not started``
+    :param episodes: episodes trained (at the last recorded start or end)
+    :param budget: the command's budget for it
+    :param latest: (episodes, mean return, success rate) of the latest evaluation, if any
+    :param rate: episodes per second of the last ended attempt that trained, if any
+    """
+
+    name: str
+    state: str
+    episodes: int
+    budget: int
+    latest: tuple[int, float, float] | None
+    rate: float | None
+
+    @property
+    def hours_left(self) -> float | None:
+        """Hours to the budget at :attr:`rate` (0 when finished; None without a rate)."""
+        if self.state == "finished":
+            return 0.0
+        if self.rate is None or self.rate <= 0:
+            return None
+        return max(self.budget - self.episodes, 0) / self.rate / 3600
+
+
+def _attempts(run_dir: Path) -> list[dict]:
+    path = run_dir / "attempts.jsonl"
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _last_rate(attempts: Sequence[dict]) -> float | None:
+    """Episodes per second of the last attempt that ended after training (its start and end entries)."""
+    start = None
+    rate = None
+    for entry in attempts:
+        if entry.get("event") == "start":
+            start = entry
+        elif entry.get("event") == "end" and start is not None:
+            trained = entry.get("num_timesteps", 0) - start.get("num_timesteps", 0)
+            if trained > 0 and entry.get("wall_s", 0) > 0:
+                rate = trained / entry["wall_s"]
+            start = None
+    return rate
+
+
+def run_status(spec: RunSpec) -> RunStatus:
+    """Where the run of ``spec`` stands, read from its folder.
+
+    :param spec: the run (its folder and the command's budget)
+    :return: its status
+    """
+    run_dir = Path(spec.run_dir)
+    name = f"{spec.algo} on {spec.env_id} seed {spec.seed}"
+    attempts = _attempts(run_dir)
+    latest = None
+    if (run_dir / "evaluations.npz").is_file():
+        with np.load(run_dir / "evaluations.npz") as data:
+            if len(data["timesteps"]):
+                success = float(np.mean(data["successes"][-1])) if "successes" in data.files else float("nan")
+                latest = (int(data["timesteps"][-1]), float(np.mean(data["results"][-1])), success)
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
+    episodes = int(attempts[-1].get("num_timesteps", 0)) if attempts else 0
+    if summary is not None:
+        episodes = int(summary.get("episodes", summary.get("num_timesteps", episodes)))
+        state = "finished" if int(summary["budget"]) >= spec.budget else "to extend"
+    elif not attempts:
+        state = "not started"
+    elif attempts[-1].get("event") == "end":
+        state = "paused"
+    else:
+        state = "started"
+    return RunStatus(name, state, episodes, spec.budget, latest, _last_rate(attempts))
+
+
+def _hours(hours: float | None) -> str:
+    return "-" if hours is None else f"{hours:.1f}"
+
+
+def format_status(statuses: Sequence[RunStatus], title: str) -> str:
+    """A Markdown table of the runs and a line of totals.
+
+    :param statuses: the runs
+    :param title: the line above the table (the command or the campaign file's line)
+    :return: the text
+    """
+    rows = [
+        title,
+        "",
+        "| run | state | episodes | latest evaluation (episodes: return, success) | episodes/s | hours left |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in statuses:
+        latest = "-" if s.latest is None else f"{s.latest[0]:,}: {s.latest[1]:.3g}, {s.latest[2]:.3f}"
+        rate = "-" if s.rate is None else f"{s.rate:.0f}"
+        rows.append(
+            f"| {s.name} | {s.state} | {s.episodes:,} of {s.budget:,} | {latest} | {rate} | {_hours(s.hours_left)} |"
+        )
+    known = [s.hours_left for s in statuses if s.hours_left is not None]
+    unknown = sum(s.hours_left is None for s in statuses)
+    counts = {state: sum(s.state == state for s in statuses) for state in dict.fromkeys(s.state for s in statuses)}
+    if not known:
+        left = "no run has a rate yet"
+    else:
+        left = f"{sum(known):.1f} h of one core left" + (
+            f" for the runs with a rate, {unknown} without one" if unknown else ""
+        )
+    rows += ["", f"{', '.join(f'{n} {state}' for state, n in counts.items())}; {left}"]
+    return "\n".join(rows)

@@ -1,0 +1,94 @@
+"""``python -m sb3_diskill.evaluate ... --status``: where each run stands, read from its folder (nothing runs)."""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from sb3_diskill import evaluate as cli
+from sb3_diskill.evaluate.status import format_status, run_status
+from tests.sizes import BANDIT, TINY
+
+
+def _spec(run_dir: Path, budget: int = 1000) -> cli.RunSpec:
+    return cli.RunSpec("diskill", BANDIT, 0, budget, 100, 10, str(run_dir), "MPPolicy")
+
+
+def _attempts(run_dir: Path, *entries: dict) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "attempts.jsonl").write_text("".join(json.dumps(entry) + "\n" for entry in entries))
+
+
+def test_states_rates_and_hours_left_on_hand_made_run_folders(tmp_path):
+    assert run_status(_spec(tmp_path / "none")).state == "not started"
+    # two attempts: 0 -> 100 in 50 s, then 100 -> 400 in 30 s: the rate is the last ended attempt's, 10 per second
+    paused = tmp_path / "paused"
+    _attempts(
+        paused,
+        {"event": "start", "num_timesteps": 0},
+        {"event": "end", "status": "paused", "num_timesteps": 100, "wall_s": 50.0},
+        {"event": "start", "num_timesteps": 100},
+        {"event": "end", "status": "paused", "num_timesteps": 400, "wall_s": 30.0},
+    )
+    np.savez(
+        paused / "evaluations.npz", timesteps=[0, 300], results=[[1.0, 3.0], [2.0, 4.0]], successes=[[0, 0], [1, 0]]
+    )
+    status = run_status(_spec(paused))
+    assert (status.state, status.episodes, status.rate) == ("paused", 400, 10.0)
+    assert status.latest == (300, 3.0, 0.5)
+    assert status.hours_left == pytest.approx(600 / 10 / 3600)
+    # an attempt that began and has not ended: running now (or killed); its rate is the last ended one's
+    _attempts(
+        tmp_path / "started",
+        {"event": "start", "num_timesteps": 0},
+        {"event": "end", "status": "paused", "num_timesteps": 200, "wall_s": 100.0},
+        {"event": "start", "num_timesteps": 200},
+    )
+    started = run_status(_spec(tmp_path / "started"))
+    assert (started.state, started.episodes, started.rate) == ("started", 200, 2.0)
+    # an attempt that ended without training (paused before its first iteration) gives no rate
+    _attempts(
+        tmp_path / "idle", {"event": "start", "num_timesteps": 0}, {"event": "end", "num_timesteps": 0, "wall_s": 1}
+    )
+    assert run_status(_spec(tmp_path / "idle")).rate is None and run_status(_spec(tmp_path / "idle")).hours_left is None
+    # finished at the command's budget, or at a smaller one (to extend)
+    (paused / "summary.json").write_text(json.dumps({"budget": 1000, "episodes": 1000}))
+    assert run_status(_spec(paused)).state == "finished" and run_status(_spec(paused)).hours_left == 0.0
+    extend = run_status(_spec(paused, budget=4000))
+    assert (extend.state, extend.episodes) == ("to extend", 1000) and extend.hours_left == pytest.approx(3000 / 36000)
+    text = format_status([status, started, extend], "title")
+    assert text.splitlines()[0] == "title" and "| 400 of 1,000 | 300: 3, 0.500 | 10 | 0.0 |" in text
+    assert text.splitlines()[-1] == "1 paused, 1 started, 1 to extend; 0.2 h of one core left"  # 0.017 + 0.111 + 0.083
+
+
+def test_status_reads_a_command_and_a_queue_and_writes_nothing(tmp_path, capsys):
+    hp = tmp_path / "hp"
+    hp.mkdir()
+    (hp / "diskill.yml").write_text(yaml.safe_dump({BANDIT: dict(TINY)}))
+    out = tmp_path / "out"
+    argv = ["--algos", "diskill", "--envs", BANDIT, "--seeds", "2", "--budget", "48", "--eval-freq", "24"]
+    argv += ["--n-eval-contexts", "10", "--n-diversity-contexts", "2", "--analysis-freq", "0", "--no-tensorboard"]
+    argv += ["--hyperparams-dir", str(hp), "--out", str(out), "--reps", "200"]
+    assert cli.main([*argv, "--seeds", "1", "--workers", "0"]) == 0  # seed 0 finishes, seed 1 never started
+    files, log = sorted(tmp_path.rglob("*")), (out / "evaluate.log").read_text()
+    capsys.readouterr()
+    assert cli.main([*argv, "--status"]) == 0
+    text = capsys.readouterr().out
+    assert f"| diskill on {BANDIT} seed 0 | finished | 48 of 48 |" in text
+    assert f"| diskill on {BANDIT} seed 1 | not started | 0 of 48 |" in text
+    assert "1 finished, 1 not started" in text
+    queue = tmp_path / "campaign.txt"
+    queue.write_text(shlex.join([*argv, "--budget", "96", "--extend"]) + "\n")
+    assert cli.main(["--queue", str(queue), "--status"]) == 0
+    text = capsys.readouterr().out
+    assert f"| diskill on {BANDIT} seed 0 | to extend | 48 of 96 |" in text and f"{queue}, all lines" not in text
+    assert text.strip().splitlines()[-1].startswith("1 to extend, 1 not started; ")
+    assert sorted(tmp_path.rglob("*")) == sorted([*files, queue])  # nothing written
+    assert (out / "evaluate.log").read_text() == log
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--aggregate-only", "--status", "--out", str(out)])
