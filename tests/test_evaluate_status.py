@@ -33,7 +33,7 @@ def test_states_rates_and_hours_left_on_hand_made_run_folders(tmp_path):
         {"event": "start", "num_timesteps": 0},
         {"event": "end", "status": "paused", "num_timesteps": 100, "wall_s": 50.0},
         {"event": "start", "num_timesteps": 100},
-        {"event": "end", "status": "paused", "num_timesteps": 400, "wall_s": 30.0},
+        {"event": "end", "status": "paused", "num_timesteps": 400, "wall_s": 30.0, "time": "2026-12-25T12:53:10+0000"},
     )
     np.savez(
         paused / "evaluations.npz", timesteps=[0, 300], results=[[1.0, 3.0], [2.0, 4.0]], successes=[[0, 0], [1, 0]]
@@ -62,7 +62,9 @@ def test_states_rates_and_hours_left_on_hand_made_run_folders(tmp_path):
     extend = run_status(_spec(paused, budget=4000))
     assert (extend.state, extend.episodes) == ("to extend", 1000) and extend.hours_left == pytest.approx(3000 / 36000)
     text = format_status([status, started, extend], "title")
-    assert text.splitlines()[0] == "title" and "| 400 of 1,000 | 300: 3, 0.500 | 10 | 0.0 |" in text
+    assert (
+        text.splitlines()[0] == "title" and "| 400 of 1,000 | 300: 3, 0.500 | 10 (2026-12-25T12:53, ?) | 0.0 |" in text
+    )
     assert text.splitlines()[-1] == "1 paused, 1 started, 1 to extend; 0.2 h of one core left"  # 0.017 + 0.111 + 0.083
 
 

@@ -29,6 +29,7 @@ class RunStatus:
     :param budget: the command's budget for it
     :param latest: (episodes, mean return, success rate) of the latest evaluation, if any
     :param rate: episodes per second of the last ended attempt that trained, if any
+    :param rate_from: when that attempt ended and on which commit (``attempts.jsonl``'s time and commit), if any
     """
 
     name: str
@@ -37,6 +38,7 @@ class RunStatus:
     budget: int
     latest: tuple[int, float, float] | None
     rate: float | None
+    rate_from: str | None = None
 
     @property
     def hours_left(self) -> float | None:
@@ -55,10 +57,11 @@ def _attempts(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _last_rate(attempts: Sequence[dict]) -> float | None:
-    """Episodes per second of the last attempt that ended after training (its start and end entries)."""
+def _last_rate(attempts: Sequence[dict]) -> tuple[float | None, str | None]:
+    """Episodes per second of the last attempt that ended after training (its start and end entries), and when and
+    on which commit it ended."""
     start = None
-    rate = None
+    rate, rate_from = None, None
     for entry in attempts:
         if entry.get("event") == "start":
             start = entry
@@ -66,8 +69,9 @@ def _last_rate(attempts: Sequence[dict]) -> float | None:
             trained = entry.get("num_timesteps", 0) - start.get("num_timesteps", 0)
             if trained > 0 and entry.get("wall_s", 0) > 0:
                 rate = trained / entry["wall_s"]
+                rate_from = f"{entry.get('time', '?')[:16]}, {entry.get('commit', '?')[:7]}"
             start = None
-    return rate
+    return rate, rate_from
 
 
 def run_status(spec: RunSpec) -> RunStatus:
@@ -97,7 +101,7 @@ def run_status(spec: RunSpec) -> RunStatus:
         state = "paused"
     else:
         state = "started"
-    return RunStatus(name, state, episodes, spec.budget, latest, _last_rate(attempts))
+    return RunStatus(name, state, episodes, spec.budget, latest, *_last_rate(attempts))
 
 
 def _hours(hours: float | None) -> str:
@@ -114,12 +118,13 @@ def format_status(statuses: Sequence[RunStatus], title: str) -> str:
     rows = [
         title,
         "",
-        "| run | state | episodes | latest evaluation (episodes: return, success) | episodes/s | hours left |",
+        "| run | state | episodes | latest evaluation (episodes: return, success) | episodes/s (attempt ended, commit) "
+        "| hours left |",
         "|---|---|---|---|---|---|",
     ]
     for s in statuses:
         latest = "-" if s.latest is None else f"{s.latest[0]:,}: {s.latest[1]:.3g}, {s.latest[2]:.3f}"
-        rate = "-" if s.rate is None else f"{s.rate:.0f}"
+        rate = "-" if s.rate is None else f"{s.rate:.0f} ({s.rate_from})"
         rows.append(
             f"| {s.name} | {s.state} | {s.episodes:,} of {s.budget:,} | {latest} | {rate} | {_hours(s.hours_left)} |"
         )
