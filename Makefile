@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-all lint bench clean
+.PHONY: install demo test test-all lint type bench clean
 
 # torch first, as its CPU build: pip's default index would pull a CUDA build (GBs) that these small networks do not
 # use. Elsewhere pick another, e.g. `make install TORCH="torch --index-url https://download.pytorch.org/whl/cpu"`.
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	@echo "== installing $(TORCH) (CPU build first; override with TORCH=...)"
 	$(PY) -m pip install --quiet $(TORCH)
 	@echo "== installing sb3-diskill (editable) with its test extra: stable-baselines3, sb3-contrib, rl-zoo3,"
-	@echo "   gymnasium, mujoco, tensorboard, matplotlib, rliable, pytest, ruff, ray, mp-pytorch (a few minutes)"
+	@echo "   gymnasium, mujoco, tensorboard, matplotlib, rliable, pytest, ruff, mypy, ray, mp-pytorch (a few minutes)"
 	$(PY) -m pip install --quiet -e ".[tests]"
 	touch $(STAMP)
 	@echo "== installed: $$($(PY) -c 'import torch, stable_baselines3, mujoco; print("torch", torch.__version__, \
@@ -36,6 +36,9 @@ test-all: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check sb3_diskill sb3_diskill_envs tests benchmarks
+
+type: $(STAMP)
+	$(PY) -m mypy
 
 bench: $(STAMP)
 	$(PY) benchmarks/episodes.py

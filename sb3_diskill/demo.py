@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_diskill import DiSkilL
 
@@ -68,7 +70,9 @@ def main(argv: list[str] | None = None) -> None:
     elapsed = time.perf_counter() - start
     model.save(args.save)
 
-    env = model.get_env().envs[0].unwrapped
+    vec_env = model.get_env()
+    assert isinstance(vec_env, DummyVecEnv)  # SB3 wraps the env id in a DummyVecEnv
+    env: Any = vec_env.envs[0].unwrapped  # the black-box env (sample_contexts, execute)
     contexts = env.sample_contexts(500, np.random.default_rng(args.seed + 1))
     with th.no_grad():
         ctx = th.as_tensor(contexts, dtype=model.policy.dtype)

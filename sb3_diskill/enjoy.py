@@ -36,7 +36,7 @@ import json
 import os
 import sys
 import types
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +79,7 @@ def _guard_hub_download() -> None:
         sys.modules["rl_zoo3.load_from_hub"] = stub
 
 
-def variant_algorithms() -> dict[str, type]:
+def variant_algorithms() -> dict[str, type[BlackBoxAlgorithm]]:
     """The names of evaluate's variants (:data:`sb3_diskill.zoo.VARIANTS`: the TT ablations, sample reuse,
     replanning) -> the class that loads their models.
 
@@ -172,7 +172,7 @@ def _variant_device(argv: Sequence[str]) -> list[str]:
 OFFSCREEN_GL = ("egl", "osmesa")
 
 
-def display_available(environ: dict[str, str] | None = None, platform: str | None = None) -> bool:
+def display_available(environ: Mapping[str, str] | None = None, platform: str | None = None) -> bool:
     """Whether a window can be opened: not with an offscreen ``MUJOCO_GL``, and on Linux only with a display server.
 
     :param environ: environment variables (default: ``os.environ``)
@@ -188,7 +188,9 @@ def display_available(environ: dict[str, str] | None = None, platform: str | Non
     return bool(environ.get("DISPLAY") or environ.get("WAYLAND_DISPLAY"))
 
 
-def headless_argv(argv: Sequence[str], environ: dict[str, str] | None = None, platform: str | None = None) -> list[str]:
+def headless_argv(
+    argv: Sequence[str], environ: Mapping[str, str] | None = None, platform: str | None = None
+) -> list[str]:
     """``argv`` with ``--no-render`` added when no window can be opened (see :func:`display_available`).
 
     :param argv: enjoy's arguments

@@ -205,7 +205,10 @@ def register_samplers() -> None:
     Idempotent. ``rl_zoo3.exp_manager`` reads ``HYPERPARAMS_SAMPLER``/``HYPERPARAMS_CONVERTER`` (the dicts of
     ``rl_zoo3.hyperparams_opt``) and its module-level ``TrialEvalCallback`` when ``-optimize`` runs.
     """
+    # rl-zoo3's dicts, typed (inferred) with the signatures of its own samplers and converters
+    samplers: dict[str, Any] = rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER
+    converters: dict[str, Any] = rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER
     for algo, sampler in SAMPLERS.items():
-        rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = sampler
-        rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = convert_params
-    rl_zoo3.exp_manager.TrialEvalCallback = BlackBoxTrialEvalCallback
+        samplers[algo] = sampler
+        converters[algo] = convert_params
+    rl_zoo3.exp_manager.TrialEvalCallback = BlackBoxTrialEvalCallback  # type: ignore[misc]  # replaces rl-zoo3's class

@@ -139,7 +139,7 @@ def _drawn_episode(
         ignores), the episode's return and its randomness (a row of ``draw_episodes``; None: the task has none)
     :raises RuntimeError: the randomness drawn again is not the episode's
     """
-    base = env.unwrapped
+    base: Any = env.unwrapped  # the black-box env: num_plans, draw_episodes, episode_infos beyond gym.Env's API
     with episode_randomness(base, seed):
         observation, _ = env.reset(options={"context": context})
         if replans(base):  # one step per plan; the state keeps the episode's expert (SB3's recurrent convention)
@@ -157,7 +157,8 @@ def _drawn_episode(
         else:
             action, _ = model.predict(observation[None], deterministic=deterministic)  # (1, P)
             params = np.asarray(action, dtype=np.float64).reshape(-1)  # (P,)
-            _, total, _, _, info = env.step(params)
+            _, reward, _, _, info = env.step(params)
+            total = float(reward)
     drawn = base.draw_episodes(1, np.random.default_rng(seed))  # (1, ...) or None
     for key, value in base.episode_infos(drawn, 1).items():
         if not np.array_equal(np.asarray(info[key]), np.asarray(value)[0]):
@@ -169,7 +170,7 @@ def _drawn_episode(
 
 
 def record_episodes(
-    model: object,
+    model: Any,
     env: gym.Env,
     path: str | Path,
     n_episodes: int,
@@ -211,7 +212,7 @@ def record_episodes(
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes}")
     if every is not None and (int(every) != every or every < 1):
         raise ValueError(f"every must be an integer >= 1 or None, got {every}")
-    base = env.unwrapped
+    base: Any = env.unwrapped  # the black-box env: sample_contexts, render_episode, model beyond gym.Env's API
     if getattr(base, "render_mode", None) != "rgb_array" or not callable(getattr(base, "render_episode", None)):
         env_id = env.spec.id if env.spec is not None else type(base).__name__
         raise ValueError(

@@ -52,7 +52,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if batches_envs(args):
         # rl-zoo3's own hook for the VecEnv class (a class attribute: a function needs staticmethod); it falls back
         # to DummyVecEnv where a hyperparameter wraps the envs
-        ExperimentManager.default_vec_env_cls = staticmethod(batched_or_dummy_vec_env)
+        # (typed as a VecEnv class; rl-zoo3 only calls it with the env functions, as it calls a class)
+        ExperimentManager.default_vec_env_cls = staticmethod(batched_or_dummy_vec_env)  # type: ignore[assignment]
     try:
         rl_zoo3.train.train()
     finally:

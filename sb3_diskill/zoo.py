@@ -186,7 +186,8 @@ def register_algorithms() -> dict[str, Any]:
     from sb3_diskill.hyperparams_opt import register_samplers  # imports optuna and rl_zoo3 (see above)
 
     importlib.import_module(ENV_PACKAGE)
-    algos = rl_zoo3.utils.ALGOS  # the one dict that train, enjoy and exp_manager read
+    # the one dict that train, enjoy and exp_manager read (typed with classes: it gets LazyAlgorithm stand-ins too)
+    algos: dict[str, Any] = rl_zoo3.utils.ALGOS
     for name, path in ALGORITHMS.items():
         lazy = LazyAlgorithm(name, path)
         try:
@@ -371,7 +372,7 @@ def model_folder(algo: str, env_id: str, exp_id: int = 0, default: str = "logs",
                 flush=True,
             )
             return str(folder)
-    run = f"{env_name}_<n>" if exp_id == 0 else f"{env_name}_{exp_id}" if exp_id > 0 else f"{env_name}.zip"
+    run_name = f"{env_name}_<n>" if exp_id == 0 else f"{env_name}_{exp_id}" if exp_id > 0 else f"{env_name}.zip"
     searched = []
     for index, folder in enumerate(shipped_dirs):
         if folder.is_dir():
@@ -381,7 +382,7 @@ def model_folder(algo: str, env_id: str, exp_id: int = 0, default: str = "logs",
             searched.append(f"{folder / algo}/ (no {folder}/{why})")
     shipped = sorted({p.name for d in shipped_dirs if (d / algo).is_dir() for p in (d / algo).iterdir()})
     raise ModelNotFoundError(
-        f"{script}: no trained model of {algo} on {env_name.gym_id} (run folder {run}); looked in "
+        f"{script}: no trained model of {algo} on {env_name.gym_id} (run folder {run_name}); looked in "
         f"{_display(default)}/{algo}/ (rl-zoo3's -f {default}) and the shipped models in {' and '.join(searched)}. "
         f"Shipped runs of {algo}: {', '.join(shipped) or 'none'}. Train one (python -m sb3_diskill.train --algo "
         f"{algo} --env {env_name.gym_id}) or give -f FOLDER [--exp-id N]."

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import importlib
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -68,13 +68,22 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _figure_saver(path: Path) -> Callable[..., None]:
-    """A stand-in for ``plt.show``: writes the open figures (the first to ``path``, then ``path``-2, -3, ...)."""
-    from matplotlib import pyplot as plt  # after main's matplotlib.use("Agg"), which must precede pyplot
+class _FigureSaver:
+    """A stand-in for ``plt.show``: writes the open figures (the first to ``path``, then ``path``-2, -3, ...).
 
-    written: list[Path] = []
+    :param path: the file of the first figure
+    """
 
-    def save(*args: object, **kwargs: object) -> None:
+    def __init__(self, path: Path) -> None:
+        from matplotlib import pyplot as plt  # after main's matplotlib.use("Agg"), which must precede pyplot
+
+        self._plt = plt
+        self.path = path
+        #: the files written so far
+        self.written: list[Path] = []
+
+    def __call__(self, *args: object, **kwargs: object) -> None:
+        plt, path, written = self._plt, self.path, self.written
         path.parent.mkdir(parents=True, exist_ok=True)
         for number in plt.get_fignums():
             target = path if not written else path.with_stem(f"{path.stem}-{len(written) + 1}")
@@ -82,9 +91,6 @@ def _figure_saver(path: Path) -> Callable[..., None]:
             written.append(target)
             print(f"Saved {target}")
         plt.close("all")
-
-    save.written = written  # type: ignore[attr-defined]
-    return save
 
 
 def main(argv: Sequence[str] | None = None) -> list[Path]:
@@ -111,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> list[Path]:
     program, saved_argv = sys.argv[0], sys.argv
     sys.argv = [f"{program} {tool}", *folder_env_ids(arguments)]
     show = module.plt.show
-    saver = _figure_saver(save) if save is not None else None
+    saver = _FigureSaver(save) if save is not None else None
     if saver is not None:
         module.plt.show = saver  # the module's pyplot: matplotlib.pyplot itself, restored below
     try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal, overload
 
 import mujoco
 import numpy as np
@@ -180,6 +181,33 @@ class BatchRollout:
             # nthread=0 runs on the calling thread (no pool) when one thread is asked for.
             self._pool = mj_rollout.Rollout(nthread=self.num_threads if self.num_threads > 1 else 0)
 
+    @overload
+    def run(
+        self,
+        initial_state: np.ndarray,
+        control: np.ndarray,
+        with_states: Literal[False] = False,
+        initial_warmstart: np.ndarray | None = None,
+    ) -> np.ndarray: ...
+
+    @overload
+    def run(
+        self,
+        initial_state: np.ndarray,
+        control: np.ndarray,
+        with_states: Literal[True],
+        initial_warmstart: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+
+    @overload
+    def run(
+        self,
+        initial_state: np.ndarray,
+        control: np.ndarray,
+        with_states: bool = False,
+        initial_warmstart: np.ndarray | None = None,
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
+
     def run(
         self,
         initial_state: np.ndarray,
@@ -223,7 +251,7 @@ class BatchRollout:
         sensordata = np.empty((batch, nstep, self.model.nsensordata))
         states = np.empty((batch, nstep, nstate)) if with_states else None
         if batch == 0 or nstep == 0:
-            return (sensordata, states) if with_states else sensordata
+            return (sensordata, states) if states is not None else sensordata  # states is None iff not with_states
         self._ensure_pool()
         assert self._pool is not None and self._datas is not None
         self.steps_simulated += batch * nstep
@@ -241,7 +269,7 @@ class BatchRollout:
             sensordata=sensordata,
             chunk_size=None,
         )
-        return (sensordata, states) if with_states else sensordata
+        return (sensordata, states) if states is not None else sensordata  # states is None iff not with_states
 
     def constraint_free(self, states: np.ndarray) -> np.ndarray:
         """Whether MuJoCo's constraint solver has nothing to solve at each state (no contact, no active limit).

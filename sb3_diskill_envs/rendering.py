@@ -4,10 +4,14 @@ same context)."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import gymnasium as gym
 import imageio.v3 as iio
 import numpy as np
+
+if TYPE_CHECKING:
+    from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 
 TILE_GAP = 4  # white pixels between two tiled episodes
 
@@ -53,7 +57,7 @@ def save_episode(
         give smaller files (e.g. the tiled GIFs of :mod:`sb3_diskill.evaluate.export`)
     :return: number of frames written
     """
-    base = env.unwrapped
+    base = cast("MuJoCoBlackBoxEnv", env.unwrapped)  # what ``env`` must be (not checked: duck-typed)
     if getattr(base, "render_mode", None) != "rgb_array":
         raise ValueError("env must be made with render_mode='rgb_array'")
     context, params = np.asarray(context, dtype=np.float64), np.asarray(params, dtype=np.float64)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from importlib import resources
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
@@ -19,6 +19,9 @@ from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 from sb3_diskill_envs.mp.black_box import as_real_array
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 
 def reset_context(options: Mapping[str, Any] | None) -> np.ndarray | None:
@@ -61,7 +64,7 @@ def checked_actions(actions: np.ndarray, envs: Sequence[MujocoEnv], action_dim: 
     return np.clip(actions, -1.0, 1.0)
 
 
-def step_one(env: MujocoEnv, action: np.ndarray, action_dim: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+def step_one(env: ContextualStepEnv, action: np.ndarray, action_dim: int) -> tuple[np.ndarray, float, bool, bool, dict]:
     """``env.step(action)`` of a step-based task: the one-env case of its class's ``step_batch``.
 
     :param env: the env
@@ -188,7 +191,7 @@ class ContextualStepEnv(MujocoEnv):
 
     @classmethod
     def step_batch(
-        cls, envs: Sequence[ContextualStepEnv], actions: np.ndarray
+        cls, envs: Sequence[Self], actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """Step several envs of this class at once; ``step`` is the case of one env.
 

@@ -19,6 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_diskill import BBRL, SVSL, DiSkilL
+from sb3_diskill.svsl.policies import SVSLPolicy
 from sb3_diskill_envs.tasks.bandit import MultimodalBanditEnv
 from tests.sizes import (
     ALGORITHMS,
@@ -359,6 +360,9 @@ def test_constructor_refuses_envs_policies_and_threads_it_cannot_use(cls):
         cls("MPPolicy", "diskill/Reacher5LStep-v0")
     with pytest.raises(ValueError, match=r"no policy 'MlpPolicy'; valid aliases: 'MPPolicy'"):
         cls("MlpPolicy", BANDIT)
+    if cls is not SVSL:  # a policy class of another family, passed as a class (SB3 takes classes as well as aliases)
+        with pytest.raises(TypeError, match=rf"{cls.__name__} needs a policy of Gaussian experts .*SVSLPolicy"):
+            cls(SVSLPolicy, BANDIT)
     assert cls("MPPolicy", BANDIT).torch_threads == 1  # one thread by default: the networks are tiny
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="torch_threads"):

@@ -246,6 +246,7 @@ def evaluate_diversity(
         if has_modes:
             episode_modes[run] = np.asarray(infos["mode"], dtype=np.int64)
     if known.any():
+        assert executed is not None  # known episodes are executed's
         source = rows[known]
         episode_returns[known] = executed.returns[source]
         episode_success[known] = executed.successes[source]

@@ -59,15 +59,14 @@ def black_box_env(env: gym.Env | VecEnv | str) -> Any:
     :param env: an env id, a (wrapped) Gymnasium env or a VecEnv (its first env is used)
     :return: an object with the black-box env's methods and attributes
     """
-    if isinstance(env, str):
-        env = gym.make(env)
-    if isinstance(env, VecEnv):
-        envs = getattr(env, "envs", None)  # DummyVecEnv: the envs live here
-        env = envs[0] if envs is not None else _VecEnvBlackBox(env)
-    unwrapped = getattr(env, "unwrapped", env)
+    inner: Any = gym.make(env) if isinstance(env, str) else env  # an env or a _VecEnvBlackBox
+    if isinstance(inner, VecEnv):
+        envs = getattr(inner, "envs", None)  # DummyVecEnv: the envs live here
+        inner = envs[0] if envs is not None else _VecEnvBlackBox(inner)
+    unwrapped = getattr(inner, "unwrapped", inner)
     for method in ("sample_contexts", "execute"):
         if not callable(getattr(unwrapped, method, None)):
-            raise ValueError(f"env must be a black-box env with `{method}` (a diskill/ black-box id), got {env}")
+            raise ValueError(f"env must be a black-box env with `{method}` (a diskill/ black-box id), got {inner}")
     return unwrapped
 
 

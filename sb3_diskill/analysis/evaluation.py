@@ -223,7 +223,8 @@ class BlackBoxEvalCallback(BaseCallback):
         if self.log_path is None or not self.evaluations_timesteps:
             return
         target = self.log_path if self.log_path.suffix == ".npz" else Path(f"{self.log_path}.npz")
-        arrays = {
+        # name -> array; Any, as np.savez's hints would match its **kwds against allow_pickle (a bool) too
+        arrays: dict[str, Any] = {
             "timesteps": np.asarray(self.evaluations_timesteps, dtype=np.int64),
             "results": np.stack(self.evaluations_results),
             "successes": np.stack(self.evaluations_successes),

@@ -169,7 +169,9 @@ class TensorBoardAnalysisCallback(BaseCallback):
     def _init_callback(self) -> None:
         # the model's iterations so far: a resumed run or a second learn() plots on the same count
         self.iterations = int(getattr(self.model, "_n_updates", 0))
-        self.env = black_box_env(self._env_arg if self._env_arg is not None else self.model.get_env())
+        env = self._env_arg if self._env_arg is not None else self.model.get_env()
+        assert env is not None, "the model learns without an env"  # learn() needs one
+        self.env = black_box_env(env)
         if self.contexts is None and "trajectories" in self.plots:
             self.contexts = np.asarray(self.env.sample_contexts(self.n_contexts, np.random.default_rng(self.seed)))
         if self.save_path is not None:
@@ -248,7 +250,7 @@ class TensorBoardAnalysisCallback(BaseCallback):
         figures = {}
         candidates = None  # classified once, on the first solved / unsolved plot, for both
         seed = self.seed
-        panel_kwargs = {"n_samples": self.n_samples, "threshold": self.threshold, "seed": seed}
+        panel_kwargs: dict[str, Any] = {"n_samples": self.n_samples, "threshold": self.threshold, "seed": seed}
         for name in self.plots:
             if name in _MOE_PLOTS and not policy.learns_context_distributions:
                 if self.verbose >= 1:
@@ -273,6 +275,7 @@ class TensorBoardAnalysisCallback(BaseCallback):
                         policy, self.env, _KIND_PLOTS[name], self.n_contexts, candidates=candidates, **panel_kwargs
                     )
                 else:
+                    assert self.contexts is not None  # drawn in _init_callback for the "trajectories" plot
                     figures[name] = plots.plot_trajectory_panels(policy, self.env, self.contexts, **panel_kwargs)
             except Exception as error:  # noqa: BLE001  (a plot must never end a training run)
                 warnings.warn(

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -37,6 +37,9 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 #: the wrappers whose work :class:`BatchedStepVecEnv` does itself (their checks excepted)
 EMULATED_WRAPPERS = (Monitor, TimeLimit, OrderEnforcing, PassiveEnvChecker)
+
+#: a task class's ``step_batch(envs, actions)``: observations, rewards, terminated and one info per env
+_StepBatch = Callable[[Sequence[gym.Env], np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]]
 
 
 def _wrappers(env: gym.Env) -> list[gym.Wrapper]:
@@ -91,8 +94,11 @@ class BatchedStepVecEnv(VecEnv):
         classes = {type(env) for env in self.envs}
         if len(classes) > 1:
             raise TypeError(f"BatchedStepVecEnv needs envs of one class, got {sorted(c.__name__ for c in classes)}")
-        self._step_batch = type(self.envs[0]).step_batch
-        self._monitors = [next((w for w in _wrappers(e) if isinstance(w, Monitor)), None) for e in self.wrapped_envs]
+        # not on gym.Env's type: batching_problem checked that each env's class has one
+        self._step_batch: _StepBatch = cast(Any, type(self.envs[0])).step_batch
+        self._monitors: list[Monitor | None] = [
+            next((w for w in _wrappers(e) if isinstance(w, Monitor)), None) for e in self.wrapped_envs
+        ]
         limits = [next((w for w in _wrappers(e) if isinstance(w, TimeLimit)), None) for e in self.wrapped_envs]
         # (n,) TimeLimit's horizon per env; no limit: never truncated
         self._max_steps = np.array([w._max_episode_steps if w else np.iinfo(np.int64).max for w in limits])
@@ -130,7 +136,7 @@ class BatchedStepVecEnv(VecEnv):
         dones = terminated | truncated
         for i in range(self.num_envs):
             infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-        for i in np.flatnonzero(dones):
+        for i in np.flatnonzero(dones).tolist():
             if self._monitors[i] is not None:
                 infos[i]["episode"] = self._monitor_episode_end(i, infos[i])
             infos[i]["terminal_observation"] = obs[i].copy()
@@ -140,6 +146,7 @@ class BatchedStepVecEnv(VecEnv):
     def _monitor_episode_end(self, i: int, info: dict[str, Any]) -> dict[str, Any]:
         """What env ``i``'s Monitor does at an episode end: its ``episode`` info, lists and file row."""
         monitor = self._monitors[i]
+        assert monitor is not None  # called only for the envs with a Monitor
         episode_return, length = float(self._episode_returns[i]), int(self._episode_steps[i])
         elapsed = time.time() - monitor.t_start
         episode = {"r": round(episode_return, 6), "l": length, "t": round(elapsed, 6)}
@@ -178,6 +185,11 @@ class BatchedStepVecEnv(VecEnv):
         return [is_wrapped(env, wrapper_class) for env in self._targets(indices)]  # their work is done here
 
 
+def _returning(env: gym.Env) -> Callable[[], gym.Env]:
+    """A function that returns ``env`` (an ``env_fns`` entry for an env already made)."""
+    return lambda: env
+
+
 def batched_or_dummy_vec_env(env_fns: Sequence[Callable[[], gym.Env]], **kwargs: Any) -> VecEnv:
     """A :class:`BatchedStepVecEnv` where the envs allow it, else SB3's ``DummyVecEnv`` (the same numbers, slower).
 
@@ -188,7 +200,7 @@ def batched_or_dummy_vec_env(env_fns: Sequence[Callable[[], gym.Env]], **kwargs:
     :param kwargs: ``DummyVecEnv`` takes none; any given raise its ``TypeError``
     """
     envs = [fn() for fn in env_fns]
-    makers = [lambda env=env: env for env in envs]  # each env made once, handed to the VecEnv chosen
+    makers = [_returning(env) for env in envs]  # each env made once, handed to the VecEnv chosen
     if not kwargs and envs and all(batching_problem(env) is None for env in envs):
         return BatchedStepVecEnv(makers)
     return DummyVecEnv(makers, **kwargs)

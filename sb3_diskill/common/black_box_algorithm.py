@@ -12,6 +12,7 @@ import inspect
 import io
 import json
 import os
+import pathlib
 import time
 import warnings
 import zipfile
@@ -45,7 +46,7 @@ from sb3_diskill.common.paper_settings import (
     settings_chosen,
 )
 from sb3_diskill.moe import gaussian, sample_reuse
-from sb3_diskill.moe.policies import predict_contexts
+from sb3_diskill.moe.policies import ExpertsPolicy, MixturePolicy, predict_contexts
 from sb3_diskill.moe.projections import TrustRegionProjection
 from sb3_diskill.moe.replanning import episode_experts, plan_advantages, plan_critic_update, plan_mask
 from sb3_diskill.moe.updates import (
@@ -155,6 +156,14 @@ class BlackBoxAlgorithm(BaseAlgorithm):
     #: the YAML entry's ``n_timesteps`` (episodes) for a model built by :meth:`from_paper`, else None:
     #: ``model.learn(model.paper_n_timesteps)`` runs the paper's budget
     paper_n_timesteps: int | None = None
+
+    policy: MixturePolicy
+    #: the contexts' Box (replanning: the plan observations'); the parameters' Box (``supported_action_spaces``)
+    observation_space: spaces.Box
+    action_space: spaces.Box
+    _timings: dict[str, float]
+    _last_infos: dict[str, np.ndarray]
+    _warned_skipped_update: bool
 
     def __init__(
         self,
@@ -268,7 +277,9 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             return
         env_id = self._env_name(self.env)  # an env without a registered id gives its class name: no entry
         algo = self._paper_algo(self.policy_class)
-        entry = None if algo is None else paper_entry(algo, env_id)
+        if algo is None:
+            return
+        entry = paper_entry(algo, env_id)
         if entry is None:
             return
         defaults = inspect.signature(type(self).__init__).parameters
@@ -362,7 +373,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
 
     def _context_box(self) -> spaces.Box:
         """The Box of the start contexts: ``context_space`` with replanning, else ``observation_space``."""
-        return self.context_space if self._replans() else self.observation_space
+        return self.context_space if self._replans() and self.context_space is not None else self.observation_space
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """SB3's ``set_env``, after checking that the env replans exactly when the model does (with the same start
@@ -397,7 +408,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             )
 
     @classmethod
-    def _check_saved_replan_setting(cls, path: str | os.PathLike | io.BufferedIOBase, env: GymEnv) -> None:
+    def _check_saved_replan_setting(cls, path: str | pathlib.Path | io.BufferedIOBase, env: GymEnv) -> None:
         """:meth:`load`'s check that ``env`` replans exactly when the saved model does (its file holds a
         ``context_space`` only then); the start context Boxes are compared by :meth:`set_env`.
 
@@ -505,13 +516,13 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :raises ValueError: results of another shape, non-finite, or inconsistent
         :raises RuntimeError: the env goes on after its ``num_plans`` plans
         """
+        assert self.env is not None
         env_id = self._env_name(self.env)
         num_plans = check_count(self._env_attribute(self.env, "num_plans"), f"{env_id}'s num_plans", minimum=1)
         batch = len(contexts)
         # The task's episode randomness (e.g. a goal switch) comes from the env's np_random in start_plans: seeded
         # from the model's generator, as the contexts are (_sample_contexts), so that a run is a function of its
         # seed and a loaded model goes on as the uninterrupted run (the env's own generator is not saved with it)
-        assert self.env is not None
         self.env.set_attr("np_random", np.random.default_rng(self._rng.integers(2**63)), indices=[0])
         observations = self._check_plan_observations(self._black_box("start_plans", contexts), batch, "start_plans")
         plan_obs, params = [], []
@@ -573,6 +584,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         obs = np.asarray(observations, dtype=np.float64)
         expected = (batch, self.observation_space.shape[0])
         if obs.shape != expected or not np.all(np.isfinite(obs)):
+            assert self.env is not None  # the env answered
             raise ValueError(
                 f"the {method} of {self._env_name(self.env)} returned plan observations of shape {obs.shape}; "
                 f"expected finite values of shape {expected}"
@@ -597,6 +609,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :param batch: the number B of episodes executed
         """
         required = list(self.required_info_keys)
+        assert self.env is not None  # the env answered
         if not isinstance(infos, Mapping):
             raise TypeError(
                 f"the execute of {self._env_name(self.env)} returned infos of type {type(infos).__name__}; "
@@ -734,10 +747,22 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self.projection = TrustRegionProjection(self.projection_type, self.mean_bound, self.cov_bound)
         if self._replans():  # the experts take plan observations, the gating the start contexts
             policy_kwargs = {**policy_kwargs, "context_space": self.context_space}
-        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
+        policy_class = self.policy_class
+        if not (isinstance(policy_class, type) and issubclass(policy_class, ExpertsPolicy)):
+            raise TypeError(
+                f'{type(self).__name__} needs a policy of Gaussian experts ("MPPolicy", "LinearMPPolicy" or a '
+                f"subclass of ExpertsPolicy), got {policy_class!r}"
+            )
+        self.policy = policy_class(self.observation_space, self.action_space, self.lr_schedule, **policy_kwargs)
         self.policy = self.policy.to(self.device)
 
     # ------------------------------------------------------------------ shared by the algorithms' iterations
+    def _experts_policy(self) -> ExpertsPolicy:
+        """The policy, whose Gaussian experts and critics the trust-region updates below train (DiSkilL, BBRL)."""
+        policy = self.policy
+        assert isinstance(policy, ExpertsPolicy)  # built by _setup_trust_region_policy
+        return policy
+
     def _expert_and_critic_updates(
         self,
         expert_batch: IterationBatch,
@@ -757,7 +782,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :param start: ``time.perf_counter()`` when the expert update starts
         :return: both updates' statistics, and ``time.perf_counter()`` after them
         """
-        policy = self.policy
+        policy = self._experts_policy()
         with self._update("expert_update", [policy.experts], [policy.expert_optimizer]) as update:
             update.stats = self._trust_region_expert_update(expert_batch, advantages, alpha)
         stats = update.stats
@@ -777,7 +802,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :param alpha: entropy scale of the experts' objective
         :return: the update's statistics
         """
-        policy = self.policy
+        policy = self._experts_policy()
         return expert_update(
             policy.experts,
             policy.expert_optimizer,
@@ -824,7 +849,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         """
         with th.no_grad():
             samples, weights = plans.samples(alpha, log_resp)
-            values = self.policy.critics(samples.contexts)  # (K, n m) V_o(z_j)
+            values = self._experts_policy().critics(samples.contexts)  # (K, n m) V_o(z_j)
             advantages = plan_advantages(samples.executed_returns(), values, weights, self.normalize_advantages)
         return samples, advantages
 
@@ -836,7 +861,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :return: the update's statistics
         """
         samples, weights = plans.samples()  # raw returns-to-go: the critic's targets
-        policy = self.policy
+        policy = self._experts_policy()
         return plan_critic_update(
             policy.critics,
             policy.critic_optimizer,
@@ -880,7 +905,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :param contexts: (K, N, dc)
         :param params: (K, N, dtheta)
         """
-        mean, chol = self.policy.experts(contexts)  # (K, N, dtheta), (K, dtheta, dtheta)
+        mean, chol = self._experts_policy().experts(contexts)  # (K, N, dtheta), (K, dtheta, dtheta)
         return gaussian.log_prob(params, mean, chol[:, None])
 
     def _push_samples(
@@ -911,7 +936,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         :param batch: the executed batch
         :return: the update's statistics
         """
-        policy = self.policy
+        policy = self._experts_policy()
         return critic_update(
             policy.critics, policy.critic_optimizer, batch.contexts, batch.executed_returns(), self.critic_epochs
         )
@@ -921,6 +946,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self._last_returns = returns
         self._last_infos = infos
         self._sim_steps += int(np.sum(infos.get("trajectory_length", 0)))
+        assert self.ep_info_buffer is not None and self.ep_success_buffer is not None  # made by _setup_learn
         self.ep_info_buffer.extend({"r": float(r), "l": 1} for r in returns[-self._stats_window_size :])
         self.ep_success_buffer.extend(np.asarray(infos["success"], dtype=bool)[-self._stats_window_size :].tolist())
         record_monitor_rows(episode_monitor(self.env, type(self).__name__), returns, infos)
@@ -1166,6 +1192,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self.logger.record("rollout/executed_rate", float(np.mean(infos["executed"])))
         if self._replans():  # the plans an episode ran, on average
             self.logger.record("rollout/plans_mean", float(np.mean(self._plans_run(infos))))
+        assert self.ep_info_buffer is not None  # made by _setup_learn
         self.logger.record("rollout/ep_rew_mean_window", safe_mean([ep["r"] for ep in self.ep_info_buffer]))
         for key, value in self._train_stats.items():
             self.logger.record(f"train/{key}", value)
@@ -1184,17 +1211,17 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         self._rng = np.random.default_rng(seed)
         self._sim_steps = 0
         self._n_updates = 0
-        self._timings: dict[str, float] = {}
+        self._timings = {}
         self._train_stats: dict[str, float] = {}
         self._last_returns = np.zeros(1)
-        self._last_infos: dict[str, np.ndarray] = {"success": np.zeros(1), "executed": np.zeros(1)}
+        self._last_infos = {"success": np.zeros(1), "executed": np.zeros(1)}
         self._skipped_updates = 0  # updates undone for non-finite values (train/skipped_updates)
         self._warned_skipped_update = False
 
     @classmethod
     def load(  # type: ignore[override]
         cls: type[SelfBlackBoxAlgorithm],
-        path: str | os.PathLike | io.BufferedIOBase,
+        path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,
         device: th.device | str = "auto",
         custom_objects: dict[str, Any] | None = None,
@@ -1231,7 +1258,11 @@ class BlackBoxAlgorithm(BaseAlgorithm):
         if inspect.isabstract(cls):
             saver = saved_class(read_model_data(path).get("_algorithm_class"))
             if saver is not None and saver is not cls and issubclass(saver, cls) and not inspect.isabstract(saver):
-                arguments = {"device": device, "custom_objects": custom_objects, "print_system_info": print_system_info}
+                arguments: dict[str, Any] = {
+                    "device": device,
+                    "custom_objects": custom_objects,
+                    "print_system_info": print_system_info,
+                }
                 return saver.load(path, env=env, force_reset=force_reset, safe=safe, **arguments, **kwargs)
         if safe:
             saved = read_model_data(path).get("_algorithm_class")
@@ -1287,7 +1318,7 @@ class BlackBoxAlgorithm(BaseAlgorithm):
             self.__dict__.pop(SPEC_KEY, None)
 
     @classmethod
-    def _check_saved_class(cls, path: str | os.PathLike | io.BufferedIOBase) -> None:
+    def _check_saved_class(cls, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """Raise a TypeError when the file's ``data`` names an algorithm that is not ``cls`` or a subclass."""
         file = open_path(path, "r", verbose=0, suffix="zip")
         position = file.tell()

@@ -53,14 +53,14 @@ class PlanBatch:
         :return: the plans as (K, n, m, ...)
         """
 
-        def group(x: th.Tensor | None) -> th.Tensor | None:
-            return None if x is None else x.reshape(num_groups, -1, *x.shape[2:])
+        def group(x: th.Tensor) -> th.Tensor:
+            return x.reshape(num_groups, -1, *x.shape[2:])
 
         return PlanBatch(
             observations=group(self.observations),
             params=group(self.params),
-            segment_returns=group(self.segment_returns),
-            mask=group(self.mask),
+            segment_returns=None if self.segment_returns is None else group(self.segment_returns),
+            mask=None if self.mask is None else group(self.mask),
         )
 
     def executed_mask(self) -> th.Tensor:
@@ -80,6 +80,7 @@ class PlanBatch:
             :func:`~sb3_diskill.moe.replanning.plan_weights`
         """
         mask = self.executed_mask()
+        assert self.segment_returns is not None  # executed_mask checked it
         num_groups, n, m = mask.shape
         targets = augmented_returns_to_go(self.segment_returns, mask, alpha, log_resp)  # (K, n, m)
         batch = IterationBatch(

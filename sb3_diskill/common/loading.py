@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 import io
 import json
-import os
+import pathlib
 import zipfile
 from collections.abc import Mapping
 from typing import Any
@@ -27,7 +27,7 @@ __all__ = ["REBUILT_ON_LOAD", "SafeLoading", "read_model_data", "safe_custom_obj
 REBUILT_ON_LOAD = frozenset({"lr_schedule"})
 
 
-def read_model_data(path: str | os.PathLike | io.BufferedIOBase) -> dict[str, Any]:
+def read_model_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
     """The ``data`` JSON of an SB3 model zip, read without decoding anything in it (the stream is rewound)."""
     file = open_path(path, "r", verbose=0, suffix="zip")
     position = file.tell()
@@ -70,7 +70,7 @@ def saved_class(name: Any) -> type | None:
 
 
 def safe_custom_objects(
-    path: str | os.PathLike | io.BufferedIOBase,
+    path: str | pathlib.Path | io.BufferedIOBase,
     policy_aliases: Mapping[str, type],
     custom_objects: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:

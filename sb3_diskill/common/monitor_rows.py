@@ -74,7 +74,7 @@ def record_monitor_rows(
         "l": lengths.tolist(),
         "t": [elapsed] * num,
     }
-    for key in writer.logger.fieldnames[3:]:  # the monitor's info_keywords
+    for key in tuple(writer.logger.fieldnames)[3:]:  # the monitor's info_keywords (typeshed: a Collection)
         source = "success" if key == "is_success" and key not in infos else key
         if source not in infos:
             raise KeyError(f"the monitor records info keyword {key!r}; the episodes' infos have {sorted(infos)}")

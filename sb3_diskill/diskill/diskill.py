@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypedDict, TypeVar
 
 import numpy as np
 import torch as th
@@ -58,6 +58,17 @@ class DiSkilLBatch(IterationBatch):
         ``gating_normalization`` says (:meth:`DiSkilL._sample_log_gating`); column o*n + i is sample i of expert o
     """
 
+    env_contexts: th.Tensor  # (N, dc)
+    idx: th.Tensor  # (K, n)
+    log_ctx_old: th.Tensor  # (K, N)
+    log_gating_old: th.Tensor  # (K, N)
+    log_gating_samples: th.Tensor  # (K, K*n)
+
+
+class StartBatch(TypedDict):
+    """The context part of a :class:`DiSkilLBatch` (:meth:`DiSkilL._sample_start_contexts`), its fields by name."""
+
+    contexts: th.Tensor  # (K, n, dc)
     env_contexts: th.Tensor  # (N, dc)
     idx: th.Tensor  # (K, n)
     log_ctx_old: th.Tensor  # (K, N)
@@ -448,7 +459,7 @@ class DiSkilL(BlackBoxAlgorithm):
         self._time("context_update", start)
         return stats
 
-    def _sample_start_contexts(self) -> dict[str, th.Tensor]:
+    def _sample_start_contexts(self) -> StartBatch:
         """The context part of the sampling phase: an env context batch, pi_old(c|o) over it and each expert's n
         contexts (start contexts on a replanning env).
 
@@ -464,7 +475,7 @@ class DiSkilL(BlackBoxAlgorithm):
             idx = policy.context_dist.sample(log_ctx_old, n)  # (K, n) with replacement
             contexts = env_contexts[idx]  # (K, n, dc)
             log_gating_samples = self._sample_log_gating(log_ctx_old, log_gating_old, idx)  # (K, K*n)
-        return dict(
+        return StartBatch(
             contexts=contexts,
             env_contexts=env_contexts,
             idx=idx,

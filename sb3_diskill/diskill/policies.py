@@ -54,6 +54,8 @@ class MPPolicy(ExpertsPolicy):
         the reference batch and the gating stay on the start contexts (:mod:`sb3_diskill.moe.replanning`)
     """
 
+    reference_contexts: th.Tensor  # buffer (N_ref, dc), registered in __init__
+
     def __init__(
         self,
         observation_space: spaces.Box,

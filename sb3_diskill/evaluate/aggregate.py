@@ -454,7 +454,7 @@ def _markdown(
     for row in rows:
         final[(row["env"], row["algo"])] = row  # rows are in checkpoint order: the last one stays
     for (env_id, algo), row in final.items():
-        cells = (
+        cells: tuple[Any, ...] = (
             *(env_id, algo, row["seeds"], row["episodes"], row.get("eval_contexts", "?")),
             *(_fmt(row, "return"), _fmt(row, "success")),
         )

@@ -282,7 +282,8 @@ def eval_state_from_npz(path: Path, upto: int, rng_seed: int) -> dict[str, Any]:
     active = arrays.get("diversity_active")
     missing = 0
     if active is not None:
-        measured = ~np.isnan(np.asarray(active[keep], dtype=np.float64)).any(axis=1)  # (N,): checkpoints with diversity
+        # (N,): checkpoints with diversity
+        measured = np.asarray(~np.isnan(np.asarray(active[keep], dtype=np.float64)).any(axis=1))
         missing = int(np.argmax(measured)) if measured.any() else len(measured)
     for key, name, dtype in (
         ("diversity_active", "evaluations_diversity_active", np.int64),

@@ -38,7 +38,7 @@ import json
 import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import imageio.v3 as iio
@@ -56,6 +56,9 @@ from sb3_diskill.evaluate.specs import load_algo_class
 from sb3_diskill.saving.atomic import atomic_write_text
 from sb3_diskill_envs.rendering import TILE_GAP, save_episode, tile_episodes
 from sb3_diskill_envs.tasks.goal_switch import SWITCH_INFO
+
+if TYPE_CHECKING:
+    from sb3_diskill_envs.mp.mujoco_black_box import MuJoCoBlackBoxEnv
 
 #: Width (px) of the tiled frames of ``skills.gif``: GitHub shows a README image about 880 px wide, and a GIF's size
 #: grows with its pixels (the first 5LR ``skills.gif``, three 480 px tiles, was 2.6 MB).
@@ -257,8 +260,8 @@ def diverse_episodes(
     policy = model.policy
     with th.no_grad():
         context_t = policy._as_contexts(np.repeat(contexts[best : best + 1], len(experts), axis=0))  # (B, dc)
-        params = expert_params(policy, context_t, th.as_tensor(experts), sample=False)  # (B, P)
-    return context_t.cpu().numpy(), params.cpu().numpy(), description
+        params_t = expert_params(policy, context_t, th.as_tensor(experts), sample=False)  # (B, P)
+    return context_t.cpu().numpy(), params_t.cpu().numpy(), description
 
 
 def save_skills_gif(
@@ -284,9 +287,9 @@ def save_skills_gif(
     side = min(480, (SKILLS_GIF_WIDTH - TILE_GAP * (len(contexts) - 1)) // len(contexts))
     env = gym.make(env_id, render_mode="rgb_array", **{**env_kwargs, "width": side, "height": side})
     try:
-        every = 2 * env.unwrapped.render_every
+        base = cast("MuJoCoBlackBoxEnv", env.unwrapped)  # a MuJoCo black-box task
+        every = 2 * base.render_every
         if np.ndim(params) == 3:  # replanned episodes: every plan of each
-            base = env.unwrapped
             row = None if episode is None else np.asarray(episode)
             tiles = [base.render_episode(c, p, every=every, episode=row) for c, p in zip(contexts, params, strict=True)]
             return _write_frames(path, base, tile_episodes(tiles), every)

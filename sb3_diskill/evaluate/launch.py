@@ -136,9 +136,9 @@ def run_experiments(
     :return: one summary per run, in completion order, each with its ``run_dir``
     """
     reset_stop()  # a SIGTERM of an earlier campaign in this process does not stop this one
-    specs = [asdict(spec) for spec in specs]
+    spec_dicts: list[dict[str, Any]] = [asdict(spec) for spec in specs]  # what run_one takes
     summaries: list[dict[str, Any]] = []
-    if not specs:
+    if not spec_dicts:
         return summaries
 
     def finished(spec: dict[str, Any], summary: dict[str, Any]) -> None:
@@ -147,15 +147,15 @@ def run_experiments(
         (log if log_for is None else log_for(spec))(_describe(summary))
 
     if ray_address is not None:
-        _run_ray(specs, workers, ray_address, log, finished)
+        _run_ray(spec_dicts, workers, ray_address, log, finished)
         return summaries
     if workers == 0:
         with _on_sigterm(request_stop):  # the running run pauses itself (RunCheckpoint chains to this)
-            for spec in specs:
+            for spec in spec_dicts:
                 finished(spec, run_one(spec))
         return summaries
-    workers = min(len(specs), workers or os.cpu_count() or 1)
-    threads = max(spec["threads"] for spec in specs)
+    workers = min(len(spec_dicts), workers or os.cpu_count() or 1)
+    threads = max(spec["threads"] for spec in spec_dicts)
     context = mp.get_context("spawn")
     stop_event = context.Event()
     kwargs: dict[str, Any] = dict(max_workers=workers, mp_context=context)
@@ -165,9 +165,12 @@ def run_experiments(
         kwargs["max_tasks_per_child"] = int(runs_per_process)
     # each process imports torch and the envs before its run's first line: seconds on a busy machine
     fresh = "" if runs_per_process is None else f", a fresh one after every {runs_per_process} run(s)"
-    log(f"running {len(specs)} runs in {workers} local processes (each starts by importing torch and the envs{fresh})")
+    log(
+        f"running {len(spec_dicts)} runs in {workers} local processes (each starts by importing torch and the "
+        f"envs{fresh})"
+    )
     with ProcessPoolExecutor(initializer=_init_worker, initargs=(threads, stop_event), **kwargs) as pool:
-        futures = {pool.submit(run_one, spec): spec for spec in specs}
+        futures = {pool.submit(run_one, spec): spec for spec in spec_dicts}
 
         def stop() -> None:  # SIGTERM here: queued runs stay as they are, running ones checkpoint and pause
             log("SIGTERM: the running runs checkpoint at their iteration end and pause; queued runs are not started")

@@ -52,7 +52,7 @@ def _evaluate(node: ast.expr, names: Mapping[str, Any], text: str) -> Any:
         return {_evaluate(k, names, text): _evaluate(v, names, text) for k, v in pairs}  # type: ignore[arg-type]
     if isinstance(node, (ast.Name, ast.Attribute)):
         dotted = _dotted(node)
-        if dotted in names:
+        if dotted is not None and dotted in names:
             return names[dotted]
         if dotted in ("True", "False", "None"):
             return {"True": True, "False": False, "None": None}[dotted]

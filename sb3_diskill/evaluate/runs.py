@@ -82,9 +82,11 @@ def make_env(env_id: str, env_kwargs: dict[str, Any], threads: int) -> Any:
     """``gym.make`` with ``num_threads=threads`` where the env takes it (MuJoCo batch execution)."""
     kwargs = dict(env_kwargs)
     try:
-        creator = gym.envs.registration.load_env_creator(gym.spec(env_id).entry_point)
-        if "num_threads" in inspect.signature(creator).parameters:
-            kwargs.setdefault("num_threads", threads)
+        entry_point = gym.spec(env_id).entry_point
+        if isinstance(entry_point, str):  # "module:Name" (another entry point: the kwargs as they are)
+            creator = gym.envs.registration.load_env_creator(entry_point)
+            if "num_threads" in inspect.signature(creator).parameters:
+                kwargs.setdefault("num_threads", threads)
     except Exception:  # noqa: BLE001  (an id gym.spec cannot resolve: leave the kwargs as they are)
         pass
     return gym.make(env_id, **kwargs)
@@ -129,6 +131,7 @@ class RunProgress(BaseCallback):
         self._next = (done // self.step + 1) * self.step
         elapsed = time.perf_counter() - self._start
         left = elapsed * max(self.budget - done, 0) / max(done - self._done_at_start, 1)  # at this attempt's pace
+        assert self.model.ep_info_buffer is not None  # made by learn's setup
         returns = [info["r"] for info in self.model.ep_info_buffer]
         success = self.model.ep_success_buffer
         # the rolling window of training episodes (exploration noise, the latest batch), not an evaluation
@@ -466,7 +469,10 @@ class _RunModel:
     @property
     def steps_per_episode(self) -> int:
         """The model's ``num_timesteps`` per episode (one black-box step is one episode)."""
-        return self.horizon if self.step_based else 1
+        if not self.step_based:
+            return 1
+        assert self.horizon is not None  # a step-based run has one
+        return self.horizon
 
 
 def _not_started(spec: dict[str, Any]) -> dict[str, Any] | None:
@@ -504,6 +510,7 @@ def _starting_point(
     if resuming:
         model_bytes, state = read_checkpoint(run_dir / CHECKPOINT_NAME)
     else:
+        assert old_budget is not None  # extending
         model_bytes, state = _extension_state(spec, run_dir, old_budget)
         done = run_dir / "summary.json"
         if done.is_file():  # the earlier budget's verdict stays beside the new one; the run is unfinished now
@@ -547,7 +554,8 @@ def _build_model(spec: dict[str, Any], run_dir: Path, start: _RunStart) -> _RunM
     if start.fresh:
         model = cls(spec["policy"], env, seed=spec["seed"], verbose=spec["verbose"], **kwargs)
         return _RunModel(model, env, eval_env, step, twin, horizon)
-    load_kwargs = {"force_reset": False} if step else {}  # PPO continues from its saved _last_obs
+    load_kwargs: dict[str, Any] = {"force_reset": False} if step else {}  # PPO continues from its saved _last_obs
+    assert start.model_bytes is not None and start.state is not None  # not fresh: a checkpoint or a final model
     model = cls.load(
         io.BytesIO(start.model_bytes),
         env=env,
@@ -573,6 +581,7 @@ def _attach_logger(spec: dict[str, Any], run_dir: Path, model: Any, start: _RunS
     logger = configure(str(run_dir / "tb"), formats)  # opens progress.csv anew: the kept rows go back in
     restore_progress_csv(logger, start.progress)
     if not start.fresh:
+        assert start.state is not None  # not fresh
         _purge_tensorboard_after(logger, int(start.state["num_timesteps"]))
     model.set_logger(logger)
 
@@ -598,6 +607,7 @@ def _make_eval_checkpoint(
         "verbose": spec["verbose"],
     }
     if run.step_based:
+        assert run.twin is not None and run.horizon is not None  # a step-based run has both
         eval_callback: BlackBoxEvalCallback = step_based.StepBasedEvalCallback(
             run.eval_env, run.twin, env_kwargs=spec["env_kwargs"], **eval_kwargs
         )
@@ -610,6 +620,7 @@ def _make_eval_checkpoint(
         )
         random_envs, ready, extra_state = {"env": run.env, "eval_env": run.eval_env}, None, None
     if not start.fresh:
+        assert start.state is not None  # not fresh
         eval_callback.load_state_dict(start.state["eval_callback"])
     checkpoint = RunCheckpoint(
         run_dir / CHECKPOINT_NAME,
@@ -652,7 +663,7 @@ def _save_final(run_dir: Path, run: _RunModel, checkpoint: RunCheckpoint, ready:
     model.save(run_dir / "model")
     if run.step_based and model.get_vec_normalize_env() is not None:  # rl-zoo3's file name, for enjoy
         model.get_vec_normalize_env().save(str(run_dir / step_based.VEC_NORMALIZE_FILE))
-    if not run.step_based or ready():  # a step-based run continues exactly only from an episode start
+    if ready is None or ready():  # a step-based run (ready given) continues exactly only from an episode start
         # lean: the evaluation history is evaluations.npz's (a second copy in JSON would be larger than it)
         history = final_state["eval_callback"]
         final_state["eval_callback"] = {

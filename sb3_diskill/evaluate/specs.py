@@ -14,6 +14,7 @@ from typing import Any
 
 import gymnasium as gym
 import yaml
+from stable_baselines3.common.base_class import BaseAlgorithm
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.evaluate.paths import resolve_inside
@@ -65,7 +66,7 @@ DEFAULT_HYPERPARAMS_DIR = next(
 
 
 # ------------------------------------------------------------------------------ hyperparameters
-def load_algo_class(algo: str) -> type:
+def load_algo_class(algo: str) -> type[BaseAlgorithm]:
     """The algorithm class of a name in :data:`ALGOS` (imported lazily: SVSL may not exist yet)."""
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; expected one of {sorted(ALGOS)}")
@@ -136,7 +137,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str | None, dict[str, Any]]:
     return overrides
 
 
-def constructor_keys(cls: type) -> set[str]:
+def constructor_keys(cls: type[BaseAlgorithm]) -> set[str]:
     return set(inspect.signature(cls.__init__).parameters) - {"self", "policy"} - RESERVED_KEYS
 
 
@@ -202,7 +203,7 @@ def check_env_id(env_id: str) -> None:
         raise ValueError(f"--envs {env_id}: {error}; the package's ids: {ours}") from error
 
 
-def episodes_per_iteration(cls: type, hyperparams: dict[str, Any]) -> int | None:
+def episodes_per_iteration(cls: type[BaseAlgorithm], hyperparams: dict[str, Any]) -> int | None:
     """Episodes of one iteration of ``cls`` with ``hyperparams`` (constructor defaults otherwise).
 
     :param cls: the algorithm class

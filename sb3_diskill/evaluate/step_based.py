@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -43,6 +43,9 @@ from sb3_diskill.analysis.evaluation import BlackBoxEvalCallback, EvalResult
 from sb3_diskill.common.batched_vec_env import BatchedStepVecEnv
 from sb3_diskill_envs import STEP_BASED_IDS
 
+if TYPE_CHECKING:
+    from sb3_diskill_envs.step_batch import ContextualStepEnv
+
 #: evaluate's step-based algorithms (class "module:Name", policy)
 STEP_BASED_ALGOS: dict[str, tuple[str, str]] = {"ppo": ("stable_baselines3.ppo:PPO", "MlpPolicy")}
 #: rl-zoo3 keys that shape the training env of a step-based run (not constructor arguments)
@@ -51,6 +54,9 @@ VEC_ENV_KEYS = frozenset({"n_envs", "normalize", "normalize_kwargs"})
 VEC_NORMALIZE_FILE = "vecnormalize.pkl"
 #: most envs stepped together in an evaluation
 MAX_EVAL_ENVS = 100
+#: ``make_vec_env``'s VecEnv class (SB3's hint names DummyVecEnv and SubprocVecEnv; it takes any VecEnv class
+#: built from a list of env constructors, as BatchedStepVecEnv is)
+_BATCHED_VEC_ENV = cast(Any, BatchedStepVecEnv)
 
 
 def step_twin(env_id: str) -> str:
@@ -89,7 +95,7 @@ def make_training_env(
     :return: the VecEnv
     """
     n_envs = int(vec_env.get("n_envs", 1))
-    venv: VecEnv = make_vec_env(twin, n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=BatchedStepVecEnv)
+    venv: VecEnv = make_vec_env(twin, n_envs, seed=seed, env_kwargs=env_kwargs, vec_env_cls=_BATCHED_VEC_ENV)
     if vec_env.get("normalize"):
         venv = VecNormalize(venv, gamma=gamma, **dict(vec_env.get("normalize_kwargs") or {}))
     return venv
@@ -125,7 +131,8 @@ def capture_env_state(venv: VecEnv) -> tuple[dict[str, Any], dict[str, bytes]]:
     :param venv: the training VecEnv
     :return: ``{"contexts": [...]}`` (each env's current context) and ``VecNormalize``'s pickled statistics
     """
-    contexts = [np.asarray(env.unwrapped.context, dtype=np.float64).tolist() for env in _envs(venv)]
+    envs = [cast("ContextualStepEnv", env.unwrapped) for env in _envs(venv)]  # the step-based twin's envs
+    contexts = [np.asarray(env.context, dtype=np.float64).tolist() for env in envs]
     files = {VEC_NORMALIZE_FILE: pickle.dumps(venv)} if isinstance(venv, VecNormalize) else {}
     return {"contexts": contexts}, files
 
@@ -172,6 +179,7 @@ def evaluate_step_based(model: BaseAlgorithm, contexts: np.ndarray, venv: VecEnv
         obs = venv.reset()
         running = np.ones(m, dtype=bool)  # every task here ends all its episodes at the same step
         while running.any():
+            assert not isinstance(obs, tuple)  # the twins' observations are arrays
             actions, _ = model.predict(obs if normalizer is None else normalizer.normalize_obs(obs), deterministic=True)
             obs, rewards, dones, infos = venv.step(actions)
             returns[start : start + m] += np.where(running, rewards, 0.0)
@@ -182,7 +190,9 @@ def evaluate_step_based(model: BaseAlgorithm, contexts: np.ndarray, venv: VecEnv
     return EvalResult(contexts, np.zeros(n, dtype=np.int64), returns, successes, lengths)
 
 
-def load_with_statistics(algo_class: type, model_path: Path, stats_path: Path | None, venv: VecEnv) -> BaseAlgorithm:
+def load_with_statistics(
+    algo_class: type[BaseAlgorithm], model_path: Path, stats_path: Path | None, venv: VecEnv
+) -> BaseAlgorithm:
     """A saved step-based model with the observation statistics it trained with, for :func:`evaluate_step_based`.
 
     :param algo_class: its algorithm (``PPO``)
@@ -222,7 +232,7 @@ class StepBasedEvalCallback(BlackBoxEvalCallback):
         self.twin = twin
         self.horizon = horizon_of(twin)
         self._venv = make_vec_env(
-            twin, eval_batch(self.n_eval_contexts), env_kwargs=env_kwargs, vec_env_cls=BatchedStepVecEnv
+            twin, eval_batch(self.n_eval_contexts), env_kwargs=env_kwargs, vec_env_cls=_BATCHED_VEC_ENV
         )
 
     def episodes_done(self) -> int:

@@ -402,12 +402,14 @@ class ExpertObjective:
         g_log_det = g_log_det_proj  # (K,)
         grad_m = th.zeros_like(m) if self.full_kl or cov_proj.any_active else None
         if cov_proj.any_active:
-            eta_star, g_inv = cov_proj.eta_star, th.cholesky_inverse(cov_proj.g_chol)  # (K,), (K, d, d) G^-1
+            eta_star, g_chol, deriv, dlogdet_g = cov_proj.eta_star, cov_proj.g_chol, cov_proj.deriv, cov_proj.dlogdet_g
+            assert eta_star is not None and g_chol is not None and deriv is not None and dlogdet_g is not None
+            g_inv = th.cholesky_inverse(g_chol)  # (K, d, d) G^-1
             # dloss/deta, then the implicit gradient through f(eta*, L) = eps: upstream on f is -g_eta / f'(eta*)
             g_eta = (grads.g_quad * (terms.v_old_sq - terms.quad)).sum(1) * terms.inv1[:, 0] + g_log_det_proj * (
-                d / (1.0 + eta) - cov_proj.dlogdet_g
+                d / (1.0 + eta) - dlogdet_g
             )
-            g_f = th.where(cov_proj.active, -g_eta / cov_proj.deriv, th.zeros_like(g_eta))  # (K,)
+            g_f = th.where(cov_proj.active, -g_eta / deriv, th.zeros_like(g_eta))  # (K,)
             g_log_det = g_log_det - 0.5 * g_f  # f = 0.5 (... - log|Sigma| ...)
             c_trace = 0.5 * (1.0 + eta_star) * g_f  # on |y|^2 = tr(M G^-1 M^T)
             c_log_det_g = -g_log_det_proj + 0.5 * g_f  # on log|G(eta*)| (log|Sigma~| and f)
@@ -416,6 +418,7 @@ class ExpertObjective:
                 c_trace[:, None, None] * (m_g_inv @ g_inv) + (c_log_det_g * eta_star)[:, None, None] * m_g_inv
             )  # (K, d, d)
         if self.full_kl:
+            assert grad_m is not None and terms.linv_chol is not None  # both made where full_kl
             # kappa * cov_part: 0.5 (tr(Sigma~_d^-1 Sigma) - log|Sigma|) with Sigma~_d fixed
             grad_chol = grad_chol + (kappa / (1.0 + eta))[:, None, None] * (linv.mT @ terms.linv_chol)
             grad_m = grad_m + (kappa * eta / (1.0 + eta))[:, None, None] * m

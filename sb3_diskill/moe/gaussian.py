@@ -171,6 +171,8 @@ class CholeskyParameter(nn.Module):
     :param device: device of the raw parameter
     """
 
+    diag_offset: torch.Tensor  # buffer (K, d), registered in __init__
+
     def __init__(
         self,
         num_experts: int,

@@ -212,6 +212,9 @@ class BoxNormalizer(nn.Module):
         ``-inf`` and ``inf``.
     """
 
+    shift: th.Tensor  # buffer (dim,), registered in __init__
+    scale: th.Tensor  # buffer (dim,), registered in __init__
+
     def __init__(
         self,
         dim: int,

@@ -186,7 +186,8 @@ class MixturePolicy(BasePolicy, ABC):
             return log_g.argmax(dim=0)
         return th.multinomial(log_g.T.exp(), 1).squeeze(-1)
 
-    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+    def _predict(self, observation: PyTorchObs | np.ndarray, deterministic: bool = False) -> th.Tensor:
+        assert not isinstance(observation, dict)  # contexts (or plan observations): Box spaces, no dict
         if self.replans:  # without a state every row is an episode start: the gating at its z[:, :dc]
             inputs = self._as_expert_inputs(observation, "observation")
             experts = self.select_experts(inputs[:, : self.context_dim], deterministic)

@@ -27,7 +27,8 @@ the squared Mahalanobis distance, i.e. to the mean part of the KL.
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, Literal, overload
 
 import numpy as np
 import torch
@@ -102,7 +103,7 @@ def _check_same_dtype(**tensors: torch.Tensor) -> None:
         raise ValueError(f"all inputs must have the same dtype, got {dtypes}")
 
 
-def _broadcast(shapes: dict[str, tuple[int, ...]]) -> torch.Size:
+def _broadcast(shapes: Mapping[str, tuple[int, ...]]) -> torch.Size:
     try:
         return torch.broadcast_shapes(*shapes.values())
     except RuntimeError:
@@ -120,6 +121,18 @@ def _align_chol(chol: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
     if mean.ndim - 1 == chol.ndim - 2 + 1:
         return chol.unsqueeze(-3)
     return chol
+
+
+@overload
+def _check_mean_inputs(
+    mean: torch.Tensor, mean_old: torch.Tensor, chol_old: torch.Tensor, names: tuple[str, str, str]
+) -> torch.Tensor: ...
+
+
+@overload
+def _check_mean_inputs(
+    mean: torch.Tensor, mean_old: torch.Tensor, chol_old: None, names: tuple[str, str, str]
+) -> None: ...
 
 
 def _check_mean_inputs(
@@ -386,6 +399,18 @@ def _solve_kl_eta(m: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tens
         torch.as_tensor(eta, dtype=torch.float64, device=m.device),
         torch.as_tensor(deriv, dtype=torch.float64, device=m.device),
     )
+
+
+@overload
+def _kl_projected_parts(
+    chol: torch.Tensor, m: torch.Tensor, log_diag_ratio: torch.Tensor, eta: torch.Tensor, with_chol: Literal[True]
+) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+@overload
+def _kl_projected_parts(
+    chol: torch.Tensor, m: torch.Tensor, log_diag_ratio: torch.Tensor, eta: torch.Tensor, with_chol: Literal[False]
+) -> tuple[torch.Tensor, None]: ...
 
 
 def _kl_projected_parts(

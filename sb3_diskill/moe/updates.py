@@ -11,6 +11,7 @@ import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import cast
 
 import torch as th
 from torch import nn
@@ -102,7 +103,8 @@ def expert_update(
     objective = ExpertObjective(
         projection, mean_old, chol_old, params, advantages, alpha, trust_region_coeff, full_kl_regression
     )
-    loss, parts = th.zeros(()), {}
+    loss = th.zeros(())
+    parts: dict[str, th.Tensor] = {}
     finite = th.ones((), dtype=th.bool)  # every epoch's loss finite (read once, after the loop: no sync per step)
     # fused: the objective's gradient in closed form, and the networks' backward by hand where they are tanh MLPs
     backprop = ExpertBackprop(experts, inputs) if fused and supports_expert_backprop(experts) else None
@@ -198,7 +200,7 @@ def critic_update(
     return {"critic_loss": loss.item()}
 
 
-def clip_grad_norm_per_member(parameters: list[th.Tensor], max_norm: float) -> th.Tensor:
+def clip_grad_norm_per_member(parameters: Sequence[th.Tensor], max_norm: float) -> th.Tensor:
     """Clip the gradient norm of each of the K members of batched networks separately.
 
     Every parameter has the member axis first, (K, ...); member k's norm is taken over all its
@@ -211,7 +213,8 @@ def clip_grad_norm_per_member(parameters: list[th.Tensor], max_norm: float) -> t
     grads = [p.grad for p in parameters if p.grad is not None]
     if not grads:
         return th.zeros(0)
-    norms = th.sqrt(sum(g.reshape(g.shape[0], -1).pow(2).sum(dim=1) for g in grads))  # (K,)
+    # a tensor: grads is not empty (sum's start 0 is only its type's other case)
+    norms = th.sqrt(cast(th.Tensor, sum(g.reshape(g.shape[0], -1).pow(2).sum(dim=1) for g in grads)))  # (K,)
     scale = th.clamp(max_norm / (norms + 1e-6), max=1.0)  # (K,)
     for g in grads:
         g.mul_(scale.reshape(-1, *([1] * (g.ndim - 1))))

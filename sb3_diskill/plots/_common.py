@@ -6,13 +6,13 @@ The policies are used through the :class:`~sb3_diskill.moe.policies.MixturePolic
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import matplotlib
 import numpy as np
 import torch as th
 from matplotlib.axes import Axes
-from matplotlib.colors import to_rgb
+from matplotlib.colors import ListedColormap, to_rgb
 from matplotlib.figure import Figure
 
 from sb3_diskill.moe.mixture import active_expert_mask, active_threshold
@@ -40,7 +40,9 @@ def expert_colors(num_experts: int) -> np.ndarray:
     if num_experts <= 10:
         return np.array([to_rgb(f"C{i}") for i in range(num_experts)])
     if num_experts <= 20:
-        return np.asarray(matplotlib.colormaps["tab20"].colors[:num_experts])
+        tab20 = matplotlib.colormaps["tab20"]
+        assert isinstance(tab20, ListedColormap)  # a qualitative colormap: a list of colours
+        return np.asarray(tab20.colors)[:num_experts]
     return np.asarray(matplotlib.colormaps["hsv"](np.linspace(0, 1, num_experts, endpoint=False))[:, :3])
 
 
@@ -89,6 +91,7 @@ def context_labels(env: Any, dims: Sequence[int]) -> tuple[str, str]:
 
 def new_axes(ax: Axes | None, size: tuple[float, float] = (4.5, 4.0)) -> tuple[Figure, Axes]:
     if ax is not None:
-        return ax.figure, ax
+        # the axes' figure (a SubFigure for axes in one, which the plots draw into alike; typed Figure for the callers)
+        return cast(Figure, ax.figure), ax
     fig = Figure(figsize=size, layout="constrained")
     return fig, fig.add_subplot()

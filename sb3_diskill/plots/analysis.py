@@ -122,7 +122,9 @@ def fit_columns(fig: Figure, axes: list[Axes], colorbars: Sequence[bool]) -> lis
         lines = [part for line in given for part in _wrap(line, room, font)]
         ax.title.set_text("\n".join(lines))
         added = max(added, (len(lines) - len(given)) * LINE_SPACING * font.get_size_in_points() / 72)
-    axes[0].get_gridspec().set_width_ratios(widths)
+    gridspec = axes[0].get_gridspec()
+    assert gridspec is not None  # the panels are subplots of one gridspec row
+    gridspec.set_width_ratios(widths)
     fig.set_size_inches(sum(widths), PANEL_HEIGHT + added)
     return widths
 

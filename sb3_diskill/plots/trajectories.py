@@ -14,7 +14,7 @@ replanning env.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -243,7 +243,7 @@ def plot_trajectories(
     ax: Axes | None = None,
     n_samples: int = 5,
     threshold: float | None = None,
-    path_fn: PathExtractor | None = None,
+    path_fn: PathExtractor | PlanPathExtractor | None = None,
     seed: int = 0,
     n_contexts: int = 2,
     n_candidates: int = 64,
@@ -304,7 +304,7 @@ def _draw_trajectories(
     ax: Axes,
     n_samples: int,
     threshold: float | None,
-    path_fn: PathExtractor | None,
+    path_fn: PathExtractor | PlanPathExtractor | None,
     seed: int,
     title: str | None,
     legend: bool = True,
@@ -335,7 +335,14 @@ def _draw_trajectories(
     for r in order:
         color, path = colors[experts[r]], tp.paths[r]
         if path.shape[0] == 1:
-            ax.scatter(*path[0], color=color, s=40 if is_mean[r] else 10, marker="o" if is_mean[r] else ".", zorder=3)
+            ax.scatter(
+                path[0, 0],
+                path[0, 1],
+                color=color,
+                s=40 if is_mean[r] else 10,
+                marker="o" if is_mean[r] else ".",
+                zorder=3,
+            )
         else:
             label = "_path"
             if is_mean[r] and not labelled:
@@ -367,8 +374,8 @@ def _draw_trajectories(
 def _check_paths(env: Any, path_fn: PathExtractor | PlanPathExtractor | None) -> None:
     """Refuse, before anything runs, a trajectory plot of a replanning env without a plan path extractor (the
     ValueError of :func:`~sb3_diskill.plots.task_paths.find_plan_path_extractor`)."""
-    if replans(env):
-        find_plan_path_extractor(env, path_fn)
+    if replans(env):  # a replanning env's path_fn is a plan path extractor (plot_trajectories' contract)
+        find_plan_path_extractor(env, cast("PlanPathExtractor | None", path_fn))
 
 
 def _paths(
@@ -383,11 +390,11 @@ def _paths(
     """The task-space paths of the episodes of (R, dc) contexts with (R,) experts, their means (``is_mean``) or
     samples: of one primitive each, or on a replanning env of the replanned episodes."""
     if replans(env):
-        extractor = find_plan_path_extractor(env, path_fn)  # type: ignore[arg-type]
+        extractor = find_plan_path_extractor(env, cast("PlanPathExtractor | None", path_fn))
         _, episodes = replanned_episodes(policy, env, contexts, experts, is_mean, rng)
         return extractor(env, contexts, episodes)
     params = _expert_params(policy, contexts, experts, is_mean, rng)  # (R, dtheta)
-    return find_path_extractor(env, path_fn)(env, contexts, params)  # type: ignore[arg-type]
+    return find_path_extractor(env, cast("PathExtractor | None", path_fn))(env, contexts, params)
 
 
 def _draw_targets(ax: Axes, targets: np.ndarray, labels: tuple[str, ...] | None) -> None:
@@ -417,7 +424,7 @@ def plot_trajectory_panels(
     n_contexts: int = 3,
     n_samples: int = 5,
     threshold: float | None = None,
-    path_fn: PathExtractor | None = None,
+    path_fn: PathExtractor | PlanPathExtractor | None = None,
     seed: int = 0,
     n_candidates: int = 64,
     candidates: CandidateContexts | None = None,
@@ -456,6 +463,7 @@ def plot_trajectory_panels(
         _draw_trajectories(policy, env, context[None], axes[i], n_samples, threshold, path_fn, seed, title, False)
     entries = _shared_legend_entries(axes)
     if kind is not None:
+        assert candidates is not None  # set with kind
         fig.suptitle(candidates.title(kind))
         if contexts.shape[0] == 0:
             _say_none(axes[0], candidates.none_text(kind), "")

@@ -41,6 +41,13 @@ class SVSLPolicy(MixturePolicy):
     :param dtype: floating-point type of all parameters
     """
 
+    expert_weight: th.Tensor
+    expert_bias: th.Tensor
+    expert_chol: th.Tensor
+    context_mean: th.Tensor
+    context_chol: th.Tensor
+    _num_components: th.Tensor
+
     def __init__(
         self,
         observation_space: spaces.Box,

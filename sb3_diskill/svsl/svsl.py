@@ -15,6 +15,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
@@ -153,6 +154,9 @@ class SVSL(BlackBoxAlgorithm):
     #: ValueError at construction (sb3_diskill.moe.replanning, point 7)
     supports_replanning: ClassVar[bool] = False
     policy: SVSLPolicy
+    policy_class: type[SVSLPolicy]
+    #: the context Box (SVSL does not replan, so the observations are the contexts; SVSLPolicy refuses other spaces)
+    observation_space: spaces.Box
 
     def __init__(
         self,

@@ -242,13 +242,14 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
 
     # ------------------------------------------------------------------------------------- spaces
     @property
-    def observation_space(self) -> spaces.Box:  # type: ignore[override]
+    def observation_space(self) -> spaces.Box:
         """The context Box, or with replanning the plan observation Box (:attr:`plan_observation_space`)."""
         return self._context_space if self.replan is None else self._plan_space
 
     @observation_space.setter
-    def observation_space(self, space: spaces.Box) -> None:
+    def observation_space(self, space: spaces.Space[np.ndarray]) -> None:
         # A task sets its context Box here (after the base's __init__); the plan observation Box follows it.
+        assert isinstance(space, spaces.Box)  # a context space is a Box (the setter takes gym.Env's type)
         self._context_space = space
         self._plan_space = plan_observation_space(space, self.mp_config.num_dof)
 
@@ -269,9 +270,11 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         high = np.full(cfg.num_params, bound)
         i = 0
         if cfg.learn_tau:
+            assert cfg.tau_bound is not None  # required when learn_tau (ProDMPConfig.__post_init__)
             low[i], high[i] = cfg.tau_bound
             i += 1
         if cfg.learn_delay:
+            assert cfg.delay_bound is not None  # required when learn_delay (ProDMPConfig.__post_init__)
             low[i], high[i] = cfg.delay_bound
         return low, high
 
@@ -324,6 +327,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
         i = 0
         for learned, bound in ((cfg.learn_tau, cfg.tau_bound), (cfg.learn_delay, cfg.delay_bound)):
             if learned:
+                assert bound is not None  # required when learned (ProDMPConfig.__post_init__)
                 lo, hi = bound
                 violation += np.maximum(params[:, i] - hi, 0.0) + np.maximum(lo - params[:, i], 0.0)
                 i += 1
@@ -722,7 +726,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             plan j: their targets before t_j, zeros after)
         """
         plans = self._plans
-        if plans is None or plans.desired_pos is None:
+        if plans is None or plans.desired_pos is None or plans.desired_vel is None:  # both set with record_desired
             raise RuntimeError("set record_desired = True, then run a batch (start_plans ...)")
         return {"desired_pos": plans.desired_pos.copy(), "desired_vel": plans.desired_vel.copy()}
 
@@ -794,6 +798,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
                     plans.delay = np.zeros(plans.contexts.shape[0])
                 plans.delay[rows] = params[:, delay_index]
             else:
+                assert plans.delay is not None  # set by plan 0
                 params[:, delay_index] = plans.delay[rows]
         gen = torch.as_tensor(self._generation_params(params))
         init_pos, init_vel = plans.init_pos[rows], plans.init_vel[rows]
@@ -808,7 +813,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
                 continuing &= gen[:, tau_index] == plans.tau[rows]  # ... in the same phase
             previous = (plans.coef[rows], continuing)
         with torch.no_grad():
-            pos, vel, coef = plan_trajectory(
+            pos_t, vel_t, coef = plan_trajectory(
                 cfg,
                 gen,
                 torch.as_tensor(init_pos),
@@ -823,8 +828,9 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
             plans.tau = None if tau_index is None else torch.zeros(plans.contexts.shape[0], dtype=coef.dtype)
         plans.coef[rows] = coef
         if tau_index is not None:
+            assert plans.tau is not None  # set with plans.coef when tau is learned
             plans.tau[rows] = gen[:, tau_index]
-        pos, vel = pos.numpy()[:, t0:], vel.numpy()[:, t0:]  # (R, T - t0, D): the targets of control steps t0 ..
+        pos, vel = pos_t.numpy()[:, t0:], vel_t.numpy()[:, t0:]  # (R, T - t0, D): the targets of control steps t0 ..
         servo, violation = self._checked_servo(pos, vel, params)  # the plan as if it ran to the horizon
         violation[bad] = MAX_VIOLATION
         valid = violation <= 0.0
@@ -891,6 +897,7 @@ class MuJoCoBlackBoxEnv(ContextualBlackBoxEnv):
                 plans.state_record[rows, lo * fs] = states
                 plans.state_record[rows, lo * fs + 1 : hi * fs + 1] = trajectory[:, : (hi - lo) * fs]
             if not last:
+                assert trajectory is not None  # recorded for every segment but the last
                 states = trajectory[:, -1]
         if keep and not self.events_change_physics:  # the marker in the recorded states from each event on
             assert plans.state_record is not None

@@ -492,12 +492,14 @@ def _split_params(config: ProDMPConfig, params: Tensor) -> tuple[Tensor, Tensor,
     offset = 0
     if config.learn_tau:
         tau = params[..., offset]  # (*Bp)
+        assert config.tau_bound is not None  # required when learn_tau (ProDMPConfig.__post_init__)
         _check_bound("tau", offset, tau, config.tau_bound)
         offset += 1
     else:
         tau = torch.tensor(config.duration, dtype=dtype, device=device)  # ()
     if config.learn_delay:
         delay = params[..., offset]  # (*Bp)
+        assert config.delay_bound is not None  # required when learn_delay (ProDMPConfig.__post_init__)
         _check_bound("delay", offset, delay, config.delay_bound)
         offset += 1
     else:

@@ -388,16 +388,16 @@ class PlansInFlight:
     delay: np.ndarray | None = None
     next_plan: int = 0
     #: rows whose every plan so far was executed (a rejected plan clears its row)
-    active: np.ndarray = field(default=None)  # type: ignore[assignment]
+    active: np.ndarray = field(kw_only=True)  # always given by ``start_plans``
     #: the rejection return and violation of rejected rows (0 elsewhere)
-    returns: np.ndarray = field(default=None)  # type: ignore[assignment]
-    violation: np.ndarray = field(default=None)  # type: ignore[assignment]
+    returns: np.ndarray = field(kw_only=True)  # always given by ``start_plans``
+    violation: np.ndarray = field(kw_only=True)  # always given by ``start_plans``
     #: plans each row ran, the rejected one included
-    plans_run: np.ndarray = field(default=None)  # type: ignore[assignment]
+    plans_run: np.ndarray = field(kw_only=True)  # always given by ``start_plans``
     #: physics steps before the rejected plan's start, for rejected rows (0 for the others until the end)
-    trajectory_length: np.ndarray = field(default=None)  # type: ignore[assignment]
+    trajectory_length: np.ndarray = field(kw_only=True)  # always given by ``start_plans``
     #: the (effective) parameters of the plan that rejected each row (rows never rejected: 0)
-    rejection_params: np.ndarray = field(default=None)  # type: ignore[assignment]
+    rejection_params: np.ndarray = field(kw_only=True)  # always given by ``start_plans``
     #: (B, T, D) the executed desired positions and velocities (with the env's ``record_desired``), or ``None``
     desired_pos: np.ndarray | None = None
     desired_vel: np.ndarray | None = None

@@ -110,6 +110,7 @@ class MultimodalBanditEnv(ContextualBlackBoxEnv):
         :return: Contexts of shape ``(n, 2)``, uniform in ``[-1, 1]^2``.
         """
         # n and rng are checked (and None replaced by np_random) by the base class's wrapper
+        assert rng is not None
         low, high = self.observation_space.low, self.observation_space.high
         return rng.uniform(low, high, size=(int(n), self.CONTEXT_DIM))  # (n, 2)
 

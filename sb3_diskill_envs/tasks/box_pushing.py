@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import mujoco
 import numpy as np
@@ -204,7 +204,8 @@ class BoxPushingObstacleEnv(PandaBlackBoxEnv, EzPickle):
         self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, dtype=np.float64)
         self._start_state, self._context_adr, self._context_offset = _start_state(self.model, self._template_state)
 
-    def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_contexts(self, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        assert rng is not None  # the base class's wrapper replaces None by np_random
         return sample_contexts(n, rng, self.context_distribution)
 
     def contexts_valid(self, contexts: np.ndarray) -> np.ndarray:
@@ -234,19 +235,22 @@ class BoxPushingObstacleEnv(PandaBlackBoxEnv, EzPickle):
         return {"paths": paths, **box_path_targets(contexts)}
 
     @staticmethod
-    def _states_after_steps(record: EpisodeRecord) -> tuple[np.ndarray, ...]:
+    def _states_after_steps(
+        record: EpisodeRecord,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The states after each control step: box position (B, T, 3) and orientation (B, T, 4), rod tip (B, T, 3)
         and orientation (B, T, 4), joint positions and velocities (B, T, 7) each."""
         after = slice(1, None)  # row 0 of the control rows is the start
         sensors = (("box_pos",), ("box_quat",), ("tip_pos",), ("rod_quat",), JOINT_POS_SENSORS, JOINT_VEL_SENSORS)
-        return tuple(record.control(*names)[:, after] for names in sensors)
+        box_pos, box_quat, tip_pos, rod_quat, qpos, qvel = (record.control(*names)[:, after] for names in sensors)
+        return box_pos, box_quat, tip_pos, rod_quat, qpos, qvel
 
     def step_rewards(self, contexts: np.ndarray, record: EpisodeRecord) -> np.ndarray:
         """The rewards of :func:`box_pushing_step_terms` at every control step, summed (the goal terms come at the
         end), (B, T)."""
         box_pos, _, tip_pos, rod_quat, qpos, qvel = self._states_after_steps(record)
         step = box_pushing_step_terms(box_pos, tip_pos, rod_quat, qpos, qvel, self.action_costs(record), self.variant)
-        return sum(step[name] for name in STEP_TERMS)
+        return cast(np.ndarray, sum(step[name] for name in STEP_TERMS))  # a sum of (B, T) arrays
 
     def episode_returns(self, contexts: np.ndarray, record: EpisodeRecord) -> tuple[np.ndarray, dict[str, Any]]:
         goal_pos, goal_quat = goal_poses(contexts)
@@ -436,8 +440,8 @@ class BoxPushingObstacleStepEnv(ContextualStepEnv, EzPickle):
                 sensordata[done][:, index("box_pos")],
                 sensordata[done][:, index("box_quat")],
                 qvel[done],
-                np.concatenate([envs[i]._goal_pos for i in done]),
-                np.concatenate([envs[i]._goal_quat for i in done]),
+                np.concatenate([envs[i]._goal_pos for i in done.tolist()]),  # Python ints index a Sequence
+                np.concatenate([envs[i]._goal_quat for i in done.tolist()]),
                 variant,
             )
             for name, value in final.items():

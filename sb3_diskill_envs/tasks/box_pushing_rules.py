@@ -9,6 +9,8 @@ appendix's formula as printed.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from sb3_diskill_envs.tasks.panda import joint_bound_error, quat_angle, yaw_quat
@@ -211,7 +213,7 @@ def box_pushing_return(
     step = box_pushing_step_terms(box_pos, tip_pos, rod_quat, qpos, qvel, action_cost, variant)
     terms = {name: value.sum(axis=1) for name, value in step.items()}
     terms.update(box_pushing_final_terms(box_pos[:, -1], box_quat[:, -1], qvel[:, -1], goal_pos, goal_quat, variant))
-    returns = sum(terms[name] for name in STEP_TERMS + FINAL_TERMS)
+    returns = cast(np.ndarray, sum(terms[name] for name in STEP_TERMS + FINAL_TERMS))  # a sum of (B,) arrays
     terms["success"] = (terms["box_goal_distance"] < SUCCESS_DISTANCE) & (terms["box_goal_rotation"] < SUCCESS_ROTATION)
     return returns, terms
 

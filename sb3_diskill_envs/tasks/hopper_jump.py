@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from gymnasium import spaces
@@ -117,7 +117,7 @@ def hopper_jump_return(
         "reward_contact_distance": -contact_distance_weight * contact_distance,  # -R_cdist (a penalty)
         "reward_healthy": HEALTHY_REWARD * healthy,  # R_healthy
     }
-    returns = sum(terms[k] for k in REWARD_TERMS)
+    returns = cast(np.ndarray, sum(terms[k] for k in REWARD_TERMS))  # a sum of (B,) arrays
     infos = {
         "max_height": max_height,
         "goal_distance": goal_distance,
@@ -273,7 +273,8 @@ class HopperJumpEnv(MuJoCoBlackBoxEnv, EzPickle):
         self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, dtype=np.float64)
         self._rootz_adr, self._goal_adr = (int(i) for i in state_qpos_indices(self.model, "rootz", "goal_x"))
 
-    def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_contexts(self, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        assert rng is not None  # the base class's wrapper replaces None by np_random
         return sample_hopper_contexts(n, rng)
 
     def context_set_description(self) -> str:

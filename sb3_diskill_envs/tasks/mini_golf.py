@@ -329,7 +329,8 @@ class MiniGolfEnv(PandaBlackBoxEnv, EzPickle):
         #: (2,) the blue post's (x, y): a worldbody geom, so its ``pos`` is in world coordinates
         self.static_obstacle_xy = model.geom("static_obstacle").pos[:2].copy()
 
-    def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_contexts(self, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        assert rng is not None  # the base class's wrapper replaces None by np_random
         return rng.uniform(self._context_low, self._context_high, size=(n, 4))
 
     def initial_states(self, contexts: np.ndarray) -> np.ndarray:

@@ -189,7 +189,8 @@ class Reacher5LEnv(MuJoCoBlackBoxEnv, EzPickle):
         self.observation_space = spaces.Box(-GOAL_RADIUS, GOAL_RADIUS, shape=(2,), dtype=np.float64)
         self._target_adr = state_qpos_indices(self.model, "target_x", "target_y")
 
-    def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_contexts(self, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        assert rng is not None  # the base class's wrapper replaces None by np_random
         return sample_goals(n, rng)
 
     def contexts_valid(self, contexts: np.ndarray) -> np.ndarray:
@@ -312,7 +313,7 @@ class Reacher5LStepEnv(ContextualStepEnv, EzPickle):
         terminated = np.array([env._steps >= HORIZON for env in envs])
         done = np.flatnonzero(terminated)
         if done.size:  # the sparse terms, from the state after the last step
-            tip = np.stack([envs[i].data.site_xpos[envs[i]._tip_id, :2] for i in done])  # (d, 2)
+            tip = np.stack([envs[i].data.site_xpos[envs[i]._tip_id, :2] for i in done.tolist()])  # (d, 2)
             # obs columns 10:12 are the goal, 12:17 the joint velocities
             _, terms = reacher_return(np.zeros((done.size, 1)), tip, obs[done, 10:12], obs[done, 12:17])
             reward_goal[done], reward_velocity[done] = terms["reward_goal"], terms["reward_velocity"]

@@ -291,9 +291,10 @@ class TableTennisEnv(MuJoCoBlackBoxEnv, EzPickle):
             return np.ones(contexts.shape[0], dtype=bool)
         return serve_is_valid(ball_xy, vel_x, self.ball_radius)
 
-    def sample_contexts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_contexts(self, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
         """Uniform contexts on the valid set: draws from the Box, keeps the valid ones, draws again for the
         missing ones (batched rejection, as the release resamples its invalid serves)."""
+        assert rng is not None  # the base class's wrapper replaces None by np_random
         low, high = self.context_space.low, self.context_space.high
         chunks, have = [], 0
         while have < n:
