@@ -15,13 +15,14 @@ from torch import nn
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
 from sb3_diskill.bbrl.policies import BBRLPolicy
-from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
+from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS
 from sb3_diskill.common.iteration_batch import IterationBatch
+from sb3_diskill.common.trust_region_algorithm import TrustRegionAlgorithm
 from sb3_diskill.moe import gaussian, sample_reuse
 from sb3_diskill.moe.updates import normalize_per_expert
 
 
-class BBRL(BlackBoxAlgorithm):
+class BBRL(TrustRegionAlgorithm):
     """BBRL, the paper's strongest baseline: contexts come from the env, one expert learns them all.
 
     Every iteration: ``samples_per_iteration`` contexts from the env, one parameter vector each from

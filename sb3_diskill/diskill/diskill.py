@@ -15,8 +15,9 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
 
 import sb3_diskill_envs  # noqa: F401  (registers the diskill/ envs)
-from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS, BlackBoxAlgorithm
+from sb3_diskill.common.black_box_algorithm import DEFAULT_ANALYSIS_FREQ, DEFAULT_TORCH_THREADS
 from sb3_diskill.common.iteration_batch import IterationBatch
+from sb3_diskill.common.trust_region_algorithm import TrustRegionAlgorithm
 from sb3_diskill.diskill.context_objective import ContextObjective
 from sb3_diskill.diskill.policies import LinearMPPolicy, MPPolicy
 from sb3_diskill.moe import gaussian, sample_reuse
@@ -103,7 +104,7 @@ class ReuseTerms:
     stats: dict[str, float]
 
 
-class DiSkilL(BlackBoxAlgorithm):
+class DiSkilL(TrustRegionAlgorithm):
     """Di-SkilL (paper Alg. 1): K Gaussian experts, each with an energy-based context distribution.
 
     Every iteration: draw ``context_batch_size`` contexts from the env (no simulation); every
