@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shlex
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import pytest
 import yaml
 
 from sb3_diskill import evaluate as cli
-from sb3_diskill.evaluate.status import format_status, run_status
+from sb3_diskill.evaluate.status import RunStatus, format_status, hours_at_workers, run_status, totals_line
 from tests.sizes import BANDIT, TINY
 
 
@@ -88,9 +89,28 @@ def test_status_reads_a_command_and_a_queue_and_writes_nothing(tmp_path, capsys)
     queue.write_text(shlex.join([*argv, "--budget", "96", "--extend"]) + "\n")
     assert cli.main(["--queue", str(queue), "--status"]) == 0
     text = capsys.readouterr().out
-    assert f"| diskill on {BANDIT} seed 0 | to extend | 48 of 96 |" in text and f"{queue}, all lines" not in text
-    assert text.strip().splitlines()[-1].startswith("1 to extend, 1 not started; ")
+    assert f"| diskill on {BANDIT} seed 0 | to extend | 48 of 96 |" in text
+    # seed 1 never ran: its hours are estimated at seed 0's rate; the wall hours at the machine's cores
+    assert text.strip().splitlines()[-1].startswith(f"**{queue}, all lines**: 1 to extend, 1 not started; 0.0 h")
+    assert re.search(r"about 0\.0 h at \d+ workers, in this order$", text.strip())
     assert sorted(tmp_path.rglob("*")) == sorted([*files, queue])  # nothing written
     assert (out / "evaluate.log").read_text() == log
     with pytest.raises(SystemExit):
         cli.parse_args(["--aggregate-only", "--status", "--out", str(out)])
+
+
+def test_hours_of_runs_without_a_rate_and_at_several_workers_on_hand_checked_cases():
+    def run(group: str, episodes: int, rate: float | None, state: str = "paused") -> RunStatus:
+        return RunStatus(f"{group} seed", group, state, episodes, 36_000, None, rate)
+
+    # a's runs: 36,000 left at 10/s = 1 h, at 30/s = 1/3 h; its third, not started, at the mean rate (20/s) 0.5 h
+    runs = [run("a", 0, 10.0), run("a", 0, 30.0), run("a", 0, None, "not started"), run("c", 0, None)]
+    assert hours_at_workers([3.0, 1.0, 1.0, 1.0], 2) == 3.0  # the short ones share the second worker
+    assert hours_at_workers([2.0, 2.0, 2.0], 2) == 4.0 and hours_at_workers([2.0, 2.0], 1) == 4.0
+    line = totals_line(runs[:3], workers=2)
+    # 1 h + 1/3 h + 0.5 h (36,000 at 20/s) = 1.83 h; at 2 workers: 1 h | 1/3 h + 0.5 h -> 1.0 h
+    assert line == (
+        "2 paused, 1 not started; 1.8 h of one core left (0.5 h of it at the rate of the same algorithm and task's "
+        "other runs); about 1.0 h at 2 workers, in this order"
+    ), line
+    assert totals_line(runs, workers=2).endswith("; 1 runs without an estimate")  # c has no rate in its group

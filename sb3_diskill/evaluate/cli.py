@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -17,7 +18,7 @@ from sb3_diskill.evaluate.export import export_trained
 from sb3_diskill.evaluate.launch import run_experiments
 from sb3_diskill.evaluate.runs import extendable_budget, keep_saved_settings, resume_mismatch
 from sb3_diskill.evaluate.specs import ALGOS, DEFAULT_HYPERPARAMS_DIR, RunSpec, build_specs
-from sb3_diskill.evaluate.status import format_status, run_status
+from sb3_diskill.evaluate.status import format_status, run_status, totals_line
 
 
 # ------------------------------------------------------------------------------------ logging
@@ -371,8 +372,12 @@ def _finish(args: argparse.Namespace, out: Path, log: RunLog, failed: int, pause
     return 1 if failed else 0
 
 
-def print_status(args: argparse.Namespace, title: str) -> list[Any]:
+def print_status(args: argparse.Namespace, title: str, workers: int | None = None) -> list[Any]:
     """Print where the runs of one command line stand (:mod:`~sb3_diskill.evaluate.status`); their statuses.
+
+    :param args: the command line
+    :param title: the line above the table
+    :param workers: parallel workers for the wall hours (None: none)
 
     :raises _Refused: a bad task or hyperparameter
     """
@@ -381,7 +386,7 @@ def print_status(args: argparse.Namespace, title: str) -> list[Any]:
     except ValueError as error:
         raise _Refused(str(error)) from error
     statuses = [run_status(spec) for spec in specs]
-    print(format_status(statuses, title) + "\n", flush=True)
+    print(format_status(statuses, title, workers) + "\n", flush=True)
     return statuses
 
 
@@ -406,7 +411,8 @@ def run_queue(args: argparse.Namespace) -> int:
         except _Refused as refused:
             print(f"python -m sb3_diskill.evaluate: error: {refused}", file=sys.stderr, flush=True)
             return 2
-        print(format_status(statuses, f"**{path}, all lines**").split("\n")[-1], flush=True)
+        workers = args.workers or os.cpu_count() or 1
+        print(f"**{path}, all lines**: {totals_line(statuses, workers)}", flush=True)
         return 0
     logs = {Path(line.out): RunLog(Path(line.out) / "evaluate.log") for _, line in lines}
     queue_log = RunLog([Path(out) / "evaluate.log" for out in logs])
@@ -452,7 +458,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_queue(args)
     if args.status:
         try:
-            print_status(args, f"**{args.out}**")
+            print_status(args, f"**{args.out}**", args.workers or os.cpu_count() or 1)
         except _Refused as refused:
             print(f"python -m sb3_diskill.evaluate: error: {refused}", file=sys.stderr, flush=True)
             return 2

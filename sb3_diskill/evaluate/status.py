@@ -3,11 +3,14 @@
 Read from the run folders only: ``attempts.jsonl`` (one line per start and end of an attempt, with the episodes and
 the wall time), ``summary.json`` (a finished run) and ``evaluations.npz`` (the latest evaluation). The rate of a run
 is that of its last ended attempt that trained (episodes per second of wall time), so the hours left hold for the
-machine and the company that attempt had; a run that has not ended an attempt yet has none.
+machine and the company that attempt had; a run that has not ended an attempt yet has none, and its hours are
+estimated from the mean rate of the runs of the same algorithm and task that have one. The hours of the whole set at
+N workers follow from giving each run, in order, to the worker that is free first.
 """
 
 from __future__ import annotations
 
+import heapq
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,6 +26,7 @@ class RunStatus:
     """Where one run stands.
 
     :param name: algorithm, task and seed
+    :param group: algorithm and task (runs whose rates estimate each other's)
     :param state: ``finished``, ``paused``, ``started`` (an attempt began and has not ended: running now, or killed),
         ``to extend`` (finished at a smaller budget) or ``not started``
     :param episodes: episodes trained (at the last recorded start or end)
@@ -33,6 +37,7 @@ class RunStatus:
     """
 
     name: str
+    group: str
     state: str
     episodes: int
     budget: int
@@ -101,18 +106,76 @@ def run_status(spec: RunSpec) -> RunStatus:
         state = "paused"
     else:
         state = "started"
-    return RunStatus(name, state, episodes, spec.budget, latest, *_last_rate(attempts))
+    group = f"{spec.algo} on {spec.env_id}"
+    return RunStatus(name, group, state, episodes, spec.budget, latest, *_last_rate(attempts))
+
+
+def estimated_hours(statuses: Sequence[RunStatus]) -> list[float | None]:
+    """Each run's hours left: at its own rate, else at the mean rate of its group's runs that have one (None: no run
+    of its group has a rate)."""
+    rates: dict[str, list[float]] = {}
+    for s in statuses:
+        if s.rate is not None and s.rate > 0:
+            rates.setdefault(s.group, []).append(s.rate)
+    hours: list[float | None] = []
+    for s in statuses:
+        if s.hours_left is not None:
+            hours.append(s.hours_left)
+        elif s.group in rates:
+            hours.append(max(s.budget - s.episodes, 0) / (sum(rates[s.group]) / len(rates[s.group])) / 3600)
+        else:
+            hours.append(None)
+    return hours
+
+
+def hours_at_workers(hours: Sequence[float], workers: int) -> float:
+    """Wall hours for runs of these lengths, in this order, each given to the worker that is free first.
+
+    :param hours: the runs' hours, in the order they start
+    :param workers: parallel workers (>= 1)
+    """
+    free = [0.0] * max(1, workers)
+    for length in hours:
+        heapq.heappush(free, heapq.heappop(free) + length)
+    return max(free)
+
+
+def totals_line(statuses: Sequence[RunStatus], workers: int | None = None) -> str:
+    """The runs per state, the hours of one core left (measured and estimated) and, given ``workers``, the wall hours.
+
+    :param statuses: the runs, in the order they run
+    :param workers: parallel workers (None: no wall hours)
+    """
+    counts = {state: sum(s.state == state for s in statuses) for state in dict.fromkeys(s.state for s in statuses)}
+    hours = estimated_hours(statuses)
+    known = [h for h in hours if h is not None]
+    own = sum(s.hours_left for s in statuses if s.hours_left is not None)
+    parts = [", ".join(f"{n} {state}" for state, n in counts.items())]
+    if not known:
+        parts.append("no run has a rate yet")
+    else:
+        left = f"{sum(known):.1f} h of one core left"
+        if sum(known) - own > 0.05:
+            left += f" ({sum(known) - own:.1f} h of it at the rate of the same algorithm and task's other runs)"
+        parts.append(left)
+        missing = len(hours) - len(known)
+        if missing:
+            parts.append(f"{missing} runs without an estimate")
+        elif workers is not None:
+            parts.append(f"about {hours_at_workers(known, workers):.1f} h at {workers} workers, in this order")
+    return "; ".join(parts)
 
 
 def _hours(hours: float | None) -> str:
     return "-" if hours is None else f"{hours:.1f}"
 
 
-def format_status(statuses: Sequence[RunStatus], title: str) -> str:
-    """A Markdown table of the runs and a line of totals.
+def format_status(statuses: Sequence[RunStatus], title: str, workers: int | None = None) -> str:
+    """A Markdown table of the runs and a line of totals (:func:`totals_line`).
 
-    :param statuses: the runs
+    :param statuses: the runs, in the order they run
     :param title: the line above the table (the command or the campaign file's line)
+    :param workers: parallel workers for the wall hours (None: none given)
     :return: the text
     """
     rows = [
@@ -128,14 +191,5 @@ def format_status(statuses: Sequence[RunStatus], title: str) -> str:
         rows.append(
             f"| {s.name} | {s.state} | {s.episodes:,} of {s.budget:,} | {latest} | {rate} | {_hours(s.hours_left)} |"
         )
-    known = [s.hours_left for s in statuses if s.hours_left is not None]
-    unknown = sum(s.hours_left is None for s in statuses)
-    counts = {state: sum(s.state == state for s in statuses) for state in dict.fromkeys(s.state for s in statuses)}
-    if not known:
-        left = "no run has a rate yet"
-    else:
-        left = f"{sum(known):.1f} h of one core left" + (
-            f" for the runs with a rate, {unknown} without one" if unknown else ""
-        )
-    rows += ["", f"{', '.join(f'{n} {state}' for state, n in counts.items())}; {left}"]
+    rows += ["", totals_line(statuses, workers)]
     return "\n".join(rows)
