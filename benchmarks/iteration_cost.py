@@ -1,4 +1,4 @@
-"""Cost of one Di-SkilL (or BBRL) iteration, split into its phases, at the paper's sizes.
+"""Cost of one Di-SkilL (or LinDi-SkilL, or BBRL) iteration, split into its phases, at the paper's sizes.
 
 Phases: context sampling (env batch + per-expert sampling + parameter sampling), execution (one batched
 ``execute``), expert update, critic update, context update. Sizes and hyperparameters are the package's
@@ -24,7 +24,8 @@ parameters (the plan loop runs them between the env calls).
 BBRL (``--algo bbrl``): the same phases from ``sb3_diskill/hyperparams/bbrl.yml`` (one expert of
 ``samples_per_iteration`` episodes; no context update, its column is 0), so that a campaign's BBRL hours come from a
 measured iteration too; BBRL runs many more, smaller iterations than Di-SkilL for the same episodes (TT-H: 10766 of
-209 against 4500 of 500).
+209 against 4500 of 500). LinDi-SkilL (``--algo lindiskill``): Di-SkilL with linear experts, from
+``sb3_diskill/hyperparams/lindiskill.yml``.
 
 Run: ``python benchmarks/iteration_cost.py [--algo diskill] [--iterations 3] [--threads-torch 1]
 [--reuse-iterations 0] [--replan-every 50 --max-plans 1 2 4] [--ids diskill/Reacher5L-v0 ...]``
@@ -73,7 +74,9 @@ def main() -> None:
         default=None,
         help="with --replan-every: the most plans per episode, one row per value (default: as many as fit)",
     )
-    parser.add_argument("--algo", choices=("diskill", "bbrl"), default="diskill", help="the algorithm (its YAML)")
+    parser.add_argument(
+        "--algo", choices=("diskill", "lindiskill", "bbrl"), default="diskill", help="the algorithm (its YAML)"
+    )
     parser.add_argument("--ids", nargs="*", default=list(DEFAULT_IDS))
     args = parser.parse_args()
     if args.max_plans is not None and args.replan_every is None:
