@@ -93,6 +93,18 @@ def test_iteration_cost_benchmark_bbrl() -> None:
 
 
 @pytest.mark.slow
+def test_iteration_cost_benchmark_lindiskill() -> None:
+    out = run_benchmark(
+        "iteration_cost.py", "--algo", "lindiskill", "--iterations", "1", "--threads-torch", "1",
+        "--ids", "diskill/TableTennisHard-v0", timeout=900,
+    )  # fmt: skip
+    assert out.splitlines()[1].startswith("lindiskill: seconds per iteration"), out
+    row = re.search(r"\| diskill/TableTennisHard-v0 \| 10 x 50 \| off \|(.*)\|$", out, re.MULTILINE)
+    assert row is not None, out
+    assert min(float(v) for v in row.group(1).split("|")[2:5]) > 0.0, row.group(0)  # expert, critic, context ran
+
+
+@pytest.mark.slow
 def test_ppo_cost_benchmark_one_task() -> None:
     out = run_benchmark("ppo_cost.py", "--iterations", "1", "--ids", "diskill/Reacher5LStep-v0", timeout=900)
     assert "vec env batched" in out, out  # as evaluate steps the envs
