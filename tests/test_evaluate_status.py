@@ -52,6 +52,9 @@ def test_states_rates_and_hours_left_on_hand_made_run_folders(tmp_path):
     )
     started = run_status(_spec(tmp_path / "started"))
     assert (started.state, started.episodes, started.rate) == ("started", 200, 2.0)
+    # ... and where it has evaluated since it started, it stands there
+    np.savez(tmp_path / "started" / "evaluations.npz", timesteps=[0, 250], results=[[0.0], [1.0]], successes=[[0], [1]])
+    assert run_status(_spec(tmp_path / "started")).episodes == 250
     # an attempt that ended without training (paused before its first iteration) gives no rate
     _attempts(
         tmp_path / "idle", {"event": "start", "num_timesteps": 0}, {"event": "end", "num_timesteps": 0, "wall_s": 1}

@@ -29,7 +29,7 @@ class RunStatus:
     :param group: algorithm and task (runs whose rates estimate each other's)
     :param state: ``finished``, ``paused``, ``started`` (an attempt began and has not ended: running now, or killed),
         ``to extend`` (finished at a smaller budget) or ``not started``
-    :param episodes: episodes trained (at the last recorded start or end)
+    :param episodes: episodes trained (at the last recorded start or end, or the latest evaluation if later)
     :param budget: the command's budget for it
     :param latest: (episodes, mean return, success rate) of the latest evaluation, if any
     :param rate: episodes per second of the last ended attempt that trained, if any
@@ -97,6 +97,8 @@ def run_status(spec: RunSpec) -> RunStatus:
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
     episodes = int(attempts[-1].get("num_timesteps", 0)) if attempts else 0
+    if latest is not None:  # a running attempt has evaluated past where it started
+        episodes = max(episodes, latest[0])
     if summary is not None:
         episodes = int(summary.get("episodes", summary.get("num_timesteps", episodes)))
         state = "finished" if int(summary["budget"]) >= spec.budget else "to extend"
