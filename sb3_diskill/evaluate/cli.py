@@ -141,7 +141,7 @@ def make_parser(parser_class: type[argparse.ArgumentParser] = argparse.ArgumentP
         "--queue",
         metavar="FILE",
         help="a campaign file: one command line (these flags) per line, every line's runs in one pool of workers, in "
-        "the file's order; beside it only " + ", ".join("--" + d.replace("_", "-") for d in POOL_FLAGS),
+        "the file's order; beside it only --status and " + ", ".join("--" + d.replace("_", "-") for d in POOL_FLAGS),
     )
     return parser
 
