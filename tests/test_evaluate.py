@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
+import zipfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -38,6 +39,8 @@ def test_callback_records_checkpoints_at_iteration_boundaries(tmp_path):
     model.learn(120, callback=callback)
     data = np.load(tmp_path / "evaluations.npz")
     np.testing.assert_array_equal(data["timesteps"], [0, 48, 96, 120])  # start, every 48 episodes, end
+    with zipfile.ZipFile(tmp_path / "evaluations.npz") as archive:  # compressed: campaigns commit these files
+        assert {info.compress_type for info in archive.infolist()} == {zipfile.ZIP_DEFLATED}
     assert data["results"].shape == data["successes"].shape == data["ep_lengths"].shape == (4, 30)
     assert data["successes"].dtype == bool
     rows = [row for row in _progress(tmp_path / "log") if row.get("eval/mean_reward")]

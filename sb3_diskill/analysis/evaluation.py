@@ -245,8 +245,10 @@ class BlackBoxEvalCallback(BaseCallback):
             if missing:
                 stacked = np.concatenate([np.full((missing, stacked.shape[1]), np.nan), stacked])
             arrays[key] = stacked
+        # compressed: campaigns commit these files (TT-H at 91 checkpoints: 994 KB -> 418 KB, about 50 ms a write);
+        # np.load reads both kinds, the arrays are the same
         with atomic_path(target) as tmp, open(tmp, "wb") as file:  # a file object: np.savez adds no suffix
-            np.savez(file, **arrays)
+            np.savez_compressed(file, **arrays)
 
     #: attributes of the evaluation history that :meth:`state_dict` carries, besides every ``evaluations_*`` list
     _STATE_ATTRIBUTES: tuple[str, ...] = ("best_mean_reward", "_next_eval")
