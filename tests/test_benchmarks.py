@@ -79,29 +79,28 @@ def test_iteration_cost_benchmark_one_task() -> None:
     assert re.search(r"\| diskill/Reacher5L-v0 \| 10 x 25 \|", out), out
 
 
+def _iteration_cost_phases(algo: str, env_id: str, size: str) -> tuple[str, list[float]]:
+    """``iteration_cost.py --algo <algo>`` on one task at one thread: its output and the task row's five phases."""
+    out = run_benchmark(
+        "iteration_cost.py", "--algo", algo, "--iterations", "1", "--threads-torch", "1", "--ids", env_id, timeout=900
+    )
+    assert out.splitlines()[1].startswith(f"{algo}: seconds per iteration"), out
+    row = re.search(rf"\| {re.escape(env_id)} \| {size} \| off \|(.*)\|$", out, re.MULTILINE)
+    assert row is not None, out
+    return row.group(0), [float(v) for v in row.group(1).split("|")[:5]]
+
+
 @pytest.mark.slow
 def test_iteration_cost_benchmark_bbrl() -> None:
-    out = run_benchmark(
-        "iteration_cost.py", "--algo", "bbrl", "--iterations", "1", "--threads-torch", "1",
-        "--ids", "diskill/Reacher5L-v0", timeout=900,
-    )  # fmt: skip
-    row = re.search(r"\| diskill/Reacher5L-v0 \| 1 x (\d+) \| off \|(.*)\|$", out, re.MULTILINE)
-    assert row is not None, out
-    assert int(row.group(1)) == load_hyperparams("bbrl")["diskill/Reacher5L-v0"]["samples_per_iteration"]
-    phases = [float(v) for v in row.group(2).split("|")[:5]]
-    assert phases[4] == 0.0 and min(phases[1:4]) > 0.0, row.group(0)  # no context update; the others ran
+    samples = load_hyperparams("bbrl")["diskill/Reacher5L-v0"]["samples_per_iteration"]
+    row, phases = _iteration_cost_phases("bbrl", "diskill/Reacher5L-v0", f"1 x {samples}")
+    assert phases[4] == 0.0 and min(phases[1:4]) > 0.0, row  # no context update; the others ran
 
 
 @pytest.mark.slow
 def test_iteration_cost_benchmark_lindiskill() -> None:
-    out = run_benchmark(
-        "iteration_cost.py", "--algo", "lindiskill", "--iterations", "1", "--threads-torch", "1",
-        "--ids", "diskill/TableTennisHard-v0", timeout=900,
-    )  # fmt: skip
-    assert out.splitlines()[1].startswith("lindiskill: seconds per iteration"), out
-    row = re.search(r"\| diskill/TableTennisHard-v0 \| 10 x 50 \| off \|(.*)\|$", out, re.MULTILINE)
-    assert row is not None, out
-    assert min(float(v) for v in row.group(1).split("|")[2:5]) > 0.0, row.group(0)  # expert, critic, context ran
+    row, phases = _iteration_cost_phases("lindiskill", "diskill/TableTennisHard-v0", "10 x 50")
+    assert min(phases[2:5]) > 0.0, row  # expert, critic and context updates ran
 
 
 @pytest.mark.slow
